@@ -1,0 +1,16 @@
+"""cspr-gym: the 3-cable suspended parallel robot of Bettega et al. (2022) as Gymnasium environments."""
+
+from gymnasium.envs.registration import register, registry
+
+from cspr_gym.params import RobotParams, Workspace
+
+__version__ = "0.1.0"
+__all__ = ["RobotParams", "Workspace", "__version__"]
+
+if "CSPR-v0" not in registry:
+    register(
+        id="CSPR-v0",
+        entry_point="cspr_gym.envs:CSPREnv",
+        # One episode per reference; the env truncates at the reference's end itself.
+        max_episode_steps=None,
+    )

@@ -1,0 +1,40 @@
+"""The ``cspr`` console script: one subcommand per module, each with ``register(subparsers)``.
+
+Each module's ``register`` adds its parser and sets ``func`` to the function that runs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: Modules that provide subcommands, in the order of ``cspr --help``.
+SUBCOMMAND_MODULES = (
+    "train.demo",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``cspr`` argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(prog="cspr", description="cspr-gym: simulate, evaluate, train, compare.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for module in SUBCOMMAND_MODULES:
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``cspr`` with ``argv`` (default: the command line); returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except ValueError as exc:  # bad input: a clear message, no traceback
+        print(f"cspr {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""The single-robot Gymnasium environment ``CSPR-v0``."""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from cspr_gym.envs.core import RewardWeights, Simulation, SimulationConfig
+from cspr_gym.params import RobotParams
+from cspr_gym.references import Reference, make_reference, random_reference
+
+INFO_BOUNDS = ("tension_min", "tension_max")
+
+
+class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+    r"""
+    ## Description
+
+    A point mass of 2.94 kg hangs from three cables wound on motor-driven drums at the anchors
+    A1 = (-0.89, 0.85, 0), A2 = (0.89, 0.85, 0), A3 = (0, -0.85, 0) m (Bettega, Richiedei,
+    Trevisani, *Machines* 2022, 10, 453, Table 1). The agent commands the three **motor
+    torques**; the cable tensions are an output of the coupled mass-and-motors dynamics
+    (Eq. 1 and Eq. 15), never the action. The task is to track a reference path while the
+    tensions stay in [T_min, T_max] = [5, 200] N. Rigid, massless cables by default; a cable
+    that would need a negative tension goes slack and re-tautens with an inelastic impulse.
+
+    ## Action Space
+
+    `Box(-C_max, C_max, (3,), float32)`, the motor torques in N·m; positive winds the cable in.
+    C_max is `params.motor_torque_limit` (8.0 N·m by default: r·T_max = 7.2 N·m plus headroom
+    for the drums' inertia). Torques beyond it are saturated and flagged in `info["torque_saturated"]`;
+    NaN, inf or a wrong shape raise `ValueError`. For SB3, rescale to [-1, 1] with
+    `gymnasium.wrappers.RescaleAction`.
+
+    | Num | Action              | Min    | Max   | Unit |
+    |-----|---------------------|--------|-------|------|
+    | 0   | torque of motor 1   | -C_max | C_max | N·m  |
+    | 1   | torque of motor 2   | -C_max | C_max | N·m  |
+    | 2   | torque of motor 3   | -C_max | C_max | N·m  |
+
+    ## Observation Space
+
+    A flat float32 `Box`; `env.unwrapped.observation_structure` maps names to slices. The bounds
+    (±10 m, ±100 m/s, ±1e4 rad, ±1e5 rad/s, ±1e4 m/s²) lie far beyond anything physical.
+    Position and velocity are what the encoders give through forward kinematics (exact by
+    default); there is no tension measurement (the paper uses none).
+
+    | Slice   | Name                     | Unit   |
+    |---------|--------------------------|--------|
+    | 0:3     | position (x, y, z)       | m      |
+    | 3:6     | velocity                 | m/s    |
+    | 6:9     | motor_angles θ           | rad    |
+    | 9:12    | motor_speeds θ̇           | rad/s  |
+    | 12:15   | reference_position       | m      |
+    | 15:18   | reference_velocity       | m/s    |
+    | 18:21   | reference_acceleration   | m/s²   |
+    | 21:21+3n| preview: the next n reference positions, every `preview_stride` agent steps | m |
+
+    ## Rewards
+
+    r = -(w_tracking·|p - p_ref| + w_tension·Σ_i violation_i + w_torque_change·|C_k - C_{k-1}|²)
+    with the weights of `reward_weights` (defaults 10 per m, 0.01 per N, 1 per (N·m)²). Each term
+    is echoed in `info` as `reward_tracking`, `reward_tension`, `reward_torque_change`.
+
+    ## Info
+
+    Every step: `tensions` (N), `tension_min`/`tension_max` (N), `tension_violation` (N outside
+    the bounds, >= 0, worst over the agent step), `slack` (bool per cable), `cost` (> 0 exactly
+    when a bound is violated: the safe-RL convention), `tracking_error` and `contour_error` (m),
+    `reference_position` (m), `time` (s), `applied_torque` (N·m), `torque_saturated`, the reward
+    terms, and `termination_reason` (None, "left_workspace" or "non_finite_state").
+
+    ## Starting State
+
+    The mass at rest at the reference's start, cables taut at the static tensions, motors
+    exerting the holding torques.
+
+    ## Episode End
+
+    Truncation at the end of the reference (duration / agent period steps). Termination when
+    the mass leaves `params.workspace` or the state stops being finite.
+
+    ## Arguments
+
+    - `reference`: a name (`"step"`, `"circle"`, `"lemniscate"`, `"line"`, `"hold"`,
+      `"random-<seed>"`), a `Reference`, or `"random"` for a new seeded random feasible path at
+      every reset. `reset(options={"reference": ...})` overrides it for one episode.
+    - `params`: the true robot (`RobotParams`, Table 1 by default).
+    - `nominal_params`: the robot as controllers know it (defaults to `params`); exposed as
+      `env.unwrapped.nominal_params`.
+    - `preview_steps`, `preview_stride`: future reference positions in the observation.
+    - `frame_skip`: control periods (2 ms each) per agent step.
+    - `substeps`: RK4 sub-steps per control period (default 1 rigid, 20 elastic cables).
+    - `reward_weights`: a `RewardWeights`.
+    - `render_mode`: `"rgb_array"` or `"human"` (matplotlib 3-D view).
+
+    ## Version History
+
+    - v0: initial version.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 25}  # noqa: RUF012 (an instance variable in gym.Env)
+
+    def __init__(
+        self,
+        reference: str | Reference = "circle",
+        params: RobotParams | None = None,
+        nominal_params: RobotParams | None = None,
+        preview_steps: int = 0,
+        preview_stride: int = 1,
+        frame_skip: int = 1,
+        substeps: int | None = None,
+        reward_weights: RewardWeights | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        self.config = SimulationConfig(
+            params=params or RobotParams(),
+            nominal_params=nominal_params,
+            preview_steps=preview_steps,
+            preview_stride=preview_stride,
+            frame_skip=frame_skip,
+            substeps=substeps,
+            reward_weights=reward_weights or RewardWeights(),
+        )
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.default_reference = self._check_reference(reference)
+        self._sim = Simulation(self.config, 1)
+        limit = np.full(3, self.params.motor_torque_limit, dtype=np.float32)
+        self.action_space = spaces.Box(-limit, limit, dtype=np.float32)
+        high = self.config.observation_high
+        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self._renderer: Any = None
+        self._trace: list[NDArray[np.float64]] = []
+
+    # --- what users and controllers may read -----------------------------------------------
+    @property
+    def params(self) -> RobotParams:
+        """The true robot."""
+        return self.config.params
+
+    @property
+    def nominal_params(self) -> RobotParams:
+        """The robot as controllers know it."""
+        return self.config.nominal
+
+    @property
+    def observation_structure(self) -> dict[str, slice]:
+        """Name → slice of the flat observation."""
+        return self.config.observation_structure
+
+    @property
+    def reference(self) -> Reference | None:
+        """The reference of the current episode."""
+        return self._sim.references[0]
+
+    @property
+    def dt(self) -> float:
+        """Agent period (s)."""
+        return self.config.agent_period
+
+    # --- Gymnasium API ---------------------------------------------------------------------
+    def _check_reference(self, reference: object) -> str | Reference:
+        if reference == "random":
+            return "random"
+        if isinstance(reference, (str, Reference)):
+            return make_reference(reference, self.params)
+        raise ValueError(f"reference must be a name or a Reference, got {type(reference).__name__}")
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Start an episode (Gymnasium API)."""
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"reference"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; expected only 'reference'")
+        chosen = self._check_reference(options["reference"]) if "reference" in options else self.default_reference
+        if chosen == "random":
+            chosen = random_reference(int(self.np_random.integers(2**31 - 1)), self.params)
+        assert isinstance(chosen, Reference)
+        self._sim.reset_robot(0, chosen)
+        self._trace = [self._sim.state[0, :3].copy()]
+        obs = self._sim.observe()[0]
+        info = {
+            "reference_name": chosen.name,
+            "tensions": self._sim.tensions[0].copy(),
+            "tension_min": self.params.tension_min,
+            "tension_max": self.params.tension_max,
+            "time": 0.0,
+        }
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def step(
+        self, action: NDArray[np.float32]
+    ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
+        """Advance one agent step (Gymnasium API)."""
+        if self._sim.references[0] is None:
+            raise RuntimeError("call reset() before step()")
+        out = self._sim.step(self._sim.validate_actions(action))
+        obs = self._sim.observe()[0]
+        terminated = bool(out["terminated"][0])
+        reason = None
+        if out["non_finite"][0]:
+            reason = "non_finite_state"
+            obs = np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
+        elif out["left_workspace"][0]:
+            reason = "left_workspace"
+        info: dict[str, Any] = {
+            key: (val[0].copy() if np.ndim(val) > 1 else val[0].item())
+            for key, val in out.items()
+            if key not in ("reward", "terminated", "truncated", "left_workspace", "non_finite")
+        }
+        info["tension_min"] = self.params.tension_min
+        info["tension_max"] = self.params.tension_max
+        info["termination_reason"] = reason
+        self._trace.append(self._sim.state[0, :3].copy())
+        if self.render_mode == "human":
+            self.render()
+        return obs, float(out["reward"][0]), terminated, bool(out["truncated"][0]), info
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """Render the current frame (Gymnasium API)."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        from cspr_gym.render import Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.params, human=self.render_mode == "human")
+        ref = self.reference
+        frame = self._renderer.draw(
+            position=self._sim.state[0, :3],
+            tensions=self._sim.tensions[0],
+            path=None if ref is None else ref.path.vertices,
+            reference_position=self._sim.reference_now()[0, :3],
+            trace=np.asarray(self._trace),
+        )
+        return frame if self.render_mode == "rgb_array" else None
+
+    def close(self) -> None:
+        """Release the renderer."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # a matplotlib figure is not picklable; it is rebuilt on demand
+        return state

@@ -1,0 +1,477 @@
+"""Reference paths: ``sample(t) -> (position, velocity, acceleration)`` with analytic derivatives.
+
+The paper's four tests (Section 4.2) with the gaps it leaves filled as stated in each class,
+a fixed ``hold`` point, and a seeded generator of random smooth feasible paths. Every reference
+also carries its geometric path (a fine polyline) for the contour error, and is checked
+against the robot's workspace when it is built.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.interpolate import CubicSpline
+
+from cspr_gym.params import RobotParams, Workspace
+from cspr_gym.physics import inverse_dynamics_tensions, njit
+
+FloatArray = NDArray[np.float64]
+
+#: Vertices of the geometric-path polyline; the chord error on the paper's circle is ~3e-8 m.
+PATH_RESOLUTION = 8001
+_CHUNK = 32
+
+
+# --- geometric path and the exact distance to it ------------------------------------------
+
+
+@njit
+def _polyline_distance(
+    points: FloatArray, vertices: FloatArray, centres: FloatArray, radii: FloatArray, chunk: int
+) -> FloatArray:
+    """Exact distance of each point to a polyline; chunks whose bounding sphere is farther than the
+    best distance so far are skipped (same answer as the brute force, much faster)."""
+    n_seg = vertices.shape[0] - 1
+    out = np.empty(points.shape[0])
+    for k in range(points.shape[0]):
+        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+        best = np.inf
+        if n_seg == 0:
+            best = math.sqrt((px - vertices[0, 0]) ** 2 + (py - vertices[0, 1]) ** 2 + (pz - vertices[0, 2]) ** 2)
+        # visit chunks nearest-centre first so that pruning bites early
+        dc = np.empty(centres.shape[0])
+        for c in range(centres.shape[0]):
+            dc[c] = math.sqrt((px - centres[c, 0]) ** 2 + (py - centres[c, 1]) ** 2 + (pz - centres[c, 2]) ** 2)
+        order = np.argsort(dc)
+        for oc in range(order.shape[0]):
+            c = order[oc]
+            if dc[c] - radii[c] >= best:
+                continue
+            start = c * chunk
+            stop = min(start + chunk, n_seg)
+            for s in range(start, stop):
+                ax, ay, az = vertices[s, 0], vertices[s, 1], vertices[s, 2]
+                bx, by, bz = vertices[s + 1, 0] - ax, vertices[s + 1, 1] - ay, vertices[s + 1, 2] - az
+                wx, wy, wz = px - ax, py - ay, pz - az
+                bb = bx * bx + by * by + bz * bz
+                tt = (wx * bx + wy * by + wz * bz) / bb if bb > 0.0 else 0.0
+                tt = min(max(tt, 0.0), 1.0)
+                ex, ey, ez = wx - tt * bx, wy - tt * by, wz - tt * bz
+                d = math.sqrt(ex * ex + ey * ey + ez * ez)
+                if d < best:
+                    best = d
+        out[k] = best
+    return out
+
+
+class Polyline:
+    """A geometric path as a fine polyline, with the exact point-to-path distance."""
+
+    def __init__(self, vertices: ArrayLike) -> None:
+        v = np.ascontiguousarray(vertices, dtype=float)
+        if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 1:
+            raise ValueError(f"vertices must be an (M, 3) array with M >= 1, got shape {v.shape}")
+        self.vertices = v
+        n_seg = max(v.shape[0] - 1, 1)
+        n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
+        centres = np.empty((n_chunks, 3))
+        radii = np.empty(n_chunks)
+        for c in range(n_chunks):
+            pts = v[c * _CHUNK : min((c + 1) * _CHUNK + 1, v.shape[0])]
+            centres[c] = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+            radii[c] = float(np.max(np.linalg.norm(pts - centres[c], axis=1)))
+        self._centres = centres
+        self._radii = radii
+
+    def distance(self, points: ArrayLike) -> FloatArray:
+        """Distance (m) from each point (``(3,)`` or ``(N, 3)``) to the nearest point of the path."""
+        pts = np.asarray(points, dtype=float)
+        flat = np.ascontiguousarray(pts.reshape(-1, 3))
+        d = _polyline_distance(flat, self.vertices, self._centres, self._radii, _CHUNK)
+        return d.reshape(pts.shape[:-1])
+
+
+# --- timing law ---------------------------------------------------------------------------
+
+
+def quintic_timing(tau: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """5th-degree timing law s(τ) = 10τ³ - 15τ⁴ + 6τ⁵ on τ ∈ [0, 1] and its τ-derivatives.
+
+    Rest to rest: s' and s'' vanish at both ends.
+    """
+    t = np.clip(tau, 0.0, 1.0)
+    s = t**3 * (10.0 - 15.0 * t + 6.0 * t**2)
+    ds = 30.0 * t**2 * (1.0 - t) ** 2
+    dds = 60.0 * t * (1.0 - t) * (1.0 - 2.0 * t)
+    return s, ds, dds
+
+
+# --- references ---------------------------------------------------------------------------
+
+
+class Reference(ABC):
+    """A reference motion of the mass. Times in s, positions in m.
+
+    ``sample(t)`` accepts a scalar or an array of times; before 0 and after ``duration`` the
+    reference holds its end points.
+    """
+
+    name: str
+    #: Length of the episode that tracks this reference (s).
+    duration: float
+    #: Where the mass starts, at rest (m).
+    initial_position: FloatArray
+    #: The geometric path, for the contour error.
+    path: Polyline
+    #: Time at which the motion starts and ends (s); the rest of the episode is rest.
+    motion_start: float = 0.0
+    motion_end: float = 0.0
+    #: For a step: its initial and final value, else None.
+    step_from: FloatArray | None = None
+    step_to: FloatArray | None = None
+    #: For a straight line: (point, unit direction) of the infinite line, else None.
+    line: tuple[FloatArray, FloatArray] | None = None
+
+    @abstractmethod
+    def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position, velocity, acceleration at time(s) t, each ``(..., 3)``."""
+
+    def check_inside(self, workspace: Workspace) -> None:
+        """Raise ValueError if the reference ever leaves ``workspace``."""
+        times = np.linspace(0.0, self.duration, max(int(self.duration / 1e-3), 2))
+        pts = np.concatenate([self.sample(times)[0], self.path.vertices, self.initial_position[None]])
+        inside = workspace.contains(pts)
+        if not np.all(inside):
+            bad = pts[int(np.argmin(inside))]
+            raise ValueError(
+                f"reference {self.name!r} leaves the workspace at {np.round(bad, 4).tolist()} m; "
+                f"the workspace is x in [{workspace.x_min}, {workspace.x_max}], "
+                f"y in [{workspace.y_min}, {workspace.y_max}], z in [{workspace.z_min}, {workspace.z_max}]"
+            )
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r}, duration={self.duration})"
+
+
+def _point(value: ArrayLike, name: str) -> FloatArray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be a finite 3-D point (m), got {value!r}")
+    return arr
+
+
+def _positive_time(value: float, name: str, allow_zero: bool = False) -> float:
+    v = float(value)
+    if not math.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
+        raise ValueError(f"{name} must be a {'non-negative' if allow_zero else 'positive'} time (s), got {value!r}")
+    return v
+
+
+class Hold(Reference):
+    """Hold a fixed point for ``duration`` s."""
+
+    def __init__(
+        self,
+        point: ArrayLike = (0.0, 0.0, -0.5),
+        duration: float = 3.0,
+        workspace: Workspace | None = None,
+        name: str = "hold",
+    ) -> None:
+        self.name = name
+        self.point = _point(point, "point")
+        self.duration = _positive_time(duration, "duration")
+        self.initial_position = self.point.copy()
+        self.path = Polyline(self.point[None])
+        self.check_inside(workspace or RobotParams().workspace)
+
+    def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position, velocity, acceleration at time(s) t, each ``(..., 3)``."""
+        shape = np.shape(t) + (3,)
+        return np.broadcast_to(self.point, shape).copy(), np.zeros(shape), np.zeros(shape)
+
+
+class Step(Reference):
+    """Position step: the mass rests at ``start``; at t = 0 the reference jumps to ``target``.
+
+    Paper, Test 1: a descending step along z; the size is not stated. The default 1 m descent
+    from (0, 0, -0.5) to (0, 0, -1.5) fits the reported rise and settling times; 3 s long.
+    The reference's velocity and acceleration are zero (the step is not a feasible motion).
+    """
+
+    def __init__(
+        self,
+        start: ArrayLike = (0.0, 0.0, -0.5),
+        target: ArrayLike = (0.0, 0.0, -1.5),
+        duration: float = 3.0,
+        workspace: Workspace | None = None,
+        name: str = "step",
+    ) -> None:
+        self.name = name
+        self.step_from = _point(start, "start")
+        self.step_to = _point(target, "target")
+        self.duration = _positive_time(duration, "duration")
+        self.initial_position = self.step_from.copy()
+        self.path = Polyline(np.linspace(self.step_from, self.step_to, 2))
+        self.motion_start, self.motion_end = 0.0, self.duration
+        self.check_inside(workspace or RobotParams().workspace)
+
+    def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position, velocity, acceleration at time(s) t, each ``(..., 3)``."""
+        assert self.step_to is not None
+        shape = np.shape(t) + (3,)
+        return np.broadcast_to(self.step_to, shape).copy(), np.zeros(shape), np.zeros(shape)
+
+
+CurveFn = Callable[[FloatArray], tuple[FloatArray, FloatArray, FloatArray]]
+
+
+class TimedPath(Reference):
+    """A geometric curve c(s), s ∈ [0, 1], run with the 5th-degree timing law and rests.
+
+    ``curve(s)`` returns c(s), dc/ds and d²c/ds², each ``(..., 3)``. Then
+    p = c(s), ṗ = c'·ṡ, p̈ = c''·ṡ² + c'·s̈ with s = s(τ), τ = (t - rest_before)/motion_time.
+    """
+
+    def __init__(
+        self,
+        curve: CurveFn,
+        motion_time: float,
+        rest_before: float = 1.0,
+        rest_after: float = 1.0,
+        workspace: Workspace | None = None,
+        name: str = "path",
+    ) -> None:
+        self.name = name
+        self.curve = curve
+        self.motion_time = _positive_time(motion_time, "motion_time")
+        self.rest_before = _positive_time(rest_before, "rest_before", allow_zero=True)
+        self.rest_after = _positive_time(rest_after, "rest_after", allow_zero=True)
+        self.duration = self.rest_before + self.motion_time + self.rest_after
+        self.motion_start = self.rest_before
+        self.motion_end = self.rest_before + self.motion_time
+        s = np.linspace(0.0, 1.0, PATH_RESOLUTION)
+        self.path = Polyline(curve(s)[0])
+        self.initial_position = curve(np.zeros(1))[0][0]
+        self.check_inside(workspace or RobotParams().workspace)
+
+    def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position, velocity, acceleration at time(s) t, each ``(..., 3)``."""
+        tt = np.asarray(t, dtype=float)
+        tau = (tt - self.rest_before) / self.motion_time
+        s, ds, dds = quintic_timing(tau)
+        c, dc, ddc = self.curve(s)
+        sdot = (ds / self.motion_time)[..., None]
+        sddot = (dds / self.motion_time**2)[..., None]
+        return c, dc * sdot, ddc * sdot**2 + dc * sddot
+
+
+@dataclass(frozen=True)
+class CircleCurve:
+    """Horizontal circle, counter-clockwise seen from above (+z), from ``start_angle`` (rad)."""
+
+    centre: tuple[float, float, float]
+    radius: float
+    start_angle: float
+    turns: float = 1.0
+
+    def __post_init__(self) -> None:
+        _point(self.centre, "centre")
+        if not (math.isfinite(self.radius) and self.radius > 0.0):
+            raise ValueError(f"radius must be > 0 (m), got {self.radius!r}")
+
+    def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
+        span = 2.0 * math.pi * self.turns
+        phi = self.start_angle + span * np.asarray(s, dtype=float)
+        cos, sin, zero = np.cos(phi), np.sin(phi), np.zeros_like(phi)
+        p = np.asarray(self.centre) + self.radius * np.stack([cos, sin, zero], axis=-1)
+        dp = self.radius * span * np.stack([-sin, cos, zero], axis=-1)
+        ddp = -self.radius * span**2 * np.stack([cos, sin, zero], axis=-1)
+        return p, dp, ddp
+
+
+@dataclass(frozen=True)
+class GeronoCurve:
+    """Gerono lemniscate x = α·cos φ, y = α·sin φ·cos φ (so x⁴ = α²(x² - y²)), one loop."""
+
+    centre: tuple[float, float, float]
+    alpha: float
+    start_angle: float = math.pi / 2
+
+    def __post_init__(self) -> None:
+        _point(self.centre, "centre")
+        if not (math.isfinite(self.alpha) and self.alpha > 0.0):
+            raise ValueError(f"alpha must be > 0 (m), got {self.alpha!r}")
+
+    def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
+        span, a = 2.0 * math.pi, self.alpha
+        phi = self.start_angle + span * np.asarray(s, dtype=float)
+        cos, sin, zero = np.cos(phi), np.sin(phi), np.zeros_like(phi)
+        cos2, sin2 = np.cos(2 * phi), np.sin(2 * phi)
+        p = np.asarray(self.centre) + a * np.stack([cos, 0.5 * sin2, zero], axis=-1)
+        dp = a * span * np.stack([-sin, cos2, zero], axis=-1)
+        ddp = a * span**2 * np.stack([-cos, -2.0 * sin2, zero], axis=-1)
+        return p, dp, ddp
+
+
+@dataclass(frozen=True)
+class LineCurve:
+    """Straight segment from ``start`` to ``end`` (m)."""
+
+    start: tuple[float, float, float]
+    end: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        a, b = _point(self.start, "start"), _point(self.end, "end")
+        if np.linalg.norm(b - a) == 0.0:
+            raise ValueError("start and end of a line must differ")
+
+    def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
+        a, b = np.asarray(self.start, dtype=float), np.asarray(self.end, dtype=float)
+        s3 = np.asarray(s, dtype=float)[..., None]
+        shape = s3.shape[:-1] + (3,)
+        return a + s3 * (b - a), np.broadcast_to(b - a, shape).copy(), np.zeros(shape)
+
+
+class SplineCurve:
+    """C² cubic spline through waypoints (m), parametrized by normalized chord length."""
+
+    def __init__(self, waypoints: ArrayLike) -> None:
+        w = np.asarray(waypoints, dtype=float)
+        if w.ndim != 2 or w.shape[1] != 3 or w.shape[0] < 2 or not np.all(np.isfinite(w)):
+            raise ValueError(f"waypoints must be a finite (K >= 2, 3) array, got shape {w.shape}")
+        chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(w, axis=0), axis=1))])
+        if np.any(np.diff(chord) <= 0.0):
+            raise ValueError("consecutive waypoints must differ")
+        self.waypoints = w
+        self._spline = CubicSpline(chord / chord[-1], w, bc_type="natural")
+        self._d1 = self._spline.derivative(1)
+        self._d2 = self._spline.derivative(2)
+
+    def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
+        return self._spline(s), self._d1(s), self._d2(s)
+
+
+def circle(workspace: Workspace | None = None) -> TimedPath:
+    """Paper, Test 2: radius 0.4 m, 5 s, 5th-degree law. Gaps filled: horizontal, centre
+    (0, 0, -0.5), start (0, 0.4, -0.5), one counter-clockwise turn; 1 s rest before and after."""
+    return TimedPath(CircleCurve((0.0, 0.0, -0.5), 0.4, math.pi / 2), 5.0, 1.0, 1.0, workspace, "circle")
+
+
+def lemniscate(workspace: Workspace | None = None) -> TimedPath:
+    """Paper, Test 3: Gerono lemniscate at z = -0.5, α = 0.35 m (Δx = 2α, Δy = α; the paper's
+    Eq. 16 misses a square), from the crossing φ = π/2, one loop in 5 s, 1 s rests."""
+    return TimedPath(GeronoCurve((0.0, 0.0, -0.5), 0.35), 5.0, 1.0, 1.0, workspace, "lemniscate")
+
+
+def line(workspace: Workspace | None = None) -> TimedPath:
+    """Paper, Test 4: from [-0.1, -0.1, -1] to [0.4, 0.4, -0.5] m in 3 s, 5th-degree law, 1 s rests."""
+    a, b = np.array([-0.1, -0.1, -1.0]), np.array([0.4, 0.4, -0.5])
+    ref = TimedPath(LineCurve((-0.1, -0.1, -1.0), (0.4, 0.4, -0.5)), 3.0, 1.0, 1.0, workspace, "line")
+    ref.line = (a, (b - a) / np.linalg.norm(b - a))
+    return ref
+
+
+def step(workspace: Workspace | None = None) -> Step:
+    """Paper, Test 1 (see :class:`Step`)."""
+    return Step(workspace=workspace)
+
+
+def hold(workspace: Workspace | None = None) -> Hold:
+    """Hold (0, 0, -0.5) for 3 s."""
+    return Hold(workspace=workspace)
+
+
+#: The named references; ``make_reference`` looks names up here. Add new ones in one place.
+REFERENCES: dict[str, Callable[[Workspace | None], Reference]] = {
+    "step": step,
+    "circle": circle,
+    "lemniscate": lemniscate,
+    "line": line,
+    "hold": hold,
+}
+PAPER_REFERENCES = ("step", "circle", "lemniscate", "line")
+
+
+def make_reference(reference: str | Reference, params: RobotParams | None = None) -> Reference:
+    """A reference by name (see ``REFERENCES``) or the object itself, checked against the workspace."""
+    ws = (params or RobotParams()).workspace
+    if isinstance(reference, Reference):
+        reference.check_inside(ws)
+        return reference
+    if isinstance(reference, str):
+        if reference.startswith("random-"):
+            try:
+                seed = int(reference.removeprefix("random-"))
+            except ValueError:
+                raise ValueError(f"random reference name must be 'random-<seed>', got {reference!r}") from None
+            return random_reference(seed, params)
+        if reference in REFERENCES:
+            return REFERENCES[reference](ws)
+    raise ValueError(
+        f"unknown reference {reference!r}; expected a Reference or one of {sorted(REFERENCES)} or 'random-<seed>'"
+    )
+
+
+# --- random smooth feasible paths ------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RandomPathConfig:
+    """Ranges of the random paths (m, s). The box sits inside the static workspace's core."""
+
+    n_waypoints_min: int = 3
+    n_waypoints_max: int = 5
+    x_range: tuple[float, float] = (-0.35, 0.35)
+    y_range: tuple[float, float] = (-0.25, 0.45)
+    z_range: tuple[float, float] = (-1.2, -0.4)
+    motion_time_range: tuple[float, float] = (3.0, 6.0)
+    rest_before: float = 1.0
+    rest_after: float = 1.0
+    #: Inverse-dynamics tensions must stay this far inside [T_min, T_max] (N).
+    tension_margin: float = 2.0
+    max_attempts: int = 200
+
+
+def is_feasible(reference: Reference, params: RobotParams, margin: float = 0.0, dt: float = 5e-3) -> bool:
+    """True if the inverse-dynamics tensions of the reference stay within the bounds (± margin)."""
+    times = np.arange(0.0, reference.duration + dt, dt)
+    p, _, a = reference.sample(times)
+    try:
+        t = inverse_dynamics_tensions(p, a, params)
+    except np.linalg.LinAlgError:
+        return False
+    return bool(np.all(t >= params.tension_min + margin) and np.all(t <= params.tension_max - margin))
+
+
+def random_reference(seed: int, params: RobotParams | None = None, config: RandomPathConfig | None = None) -> TimedPath:
+    """A seeded random smooth path: a spline through random waypoints, 5th-degree timing law,
+    rests at both ends; redrawn until it is inside the workspace and feasible."""
+    prm = params or RobotParams()
+    cfg = config or RandomPathConfig()
+    rng = np.random.default_rng(seed)
+    lo = np.array([cfg.x_range[0], cfg.y_range[0], cfg.z_range[0]])
+    hi = np.array([cfg.x_range[1], cfg.y_range[1], cfg.z_range[1]])
+    for _ in range(cfg.max_attempts):
+        k = int(rng.integers(cfg.n_waypoints_min, cfg.n_waypoints_max + 1))
+        waypoints = rng.uniform(lo, hi, size=(k, 3))
+        if np.any(np.linalg.norm(np.diff(waypoints, axis=0), axis=1) < 0.05):
+            continue
+        motion_time = float(rng.uniform(*cfg.motion_time_range))
+        try:
+            ref = TimedPath(
+                SplineCurve(waypoints), motion_time, cfg.rest_before, cfg.rest_after, prm.workspace, f"random-{seed}"
+            )
+        except ValueError:
+            continue
+        if is_feasible(ref, prm, cfg.tension_margin):
+            return ref
+    raise ValueError(f"no feasible random path found in {cfg.max_attempts} attempts (seed {seed})")

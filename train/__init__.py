@@ -1,0 +1,1 @@
+"""Scripts: the demo, evaluation, benchmark, RL training and the leaderboard (``cspr`` subcommands)."""
