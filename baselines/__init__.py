@@ -4,5 +4,7 @@ from __future__ import annotations
 
 from baselines.base import Controller, PolicyPredictor
 from baselines.feedforward import FeedForward
+from baselines.mpc import MPC
+from baselines.pid import PID
 
-__all__ = ["Controller", "FeedForward", "PolicyPredictor"]
+__all__ = ["MPC", "PID", "Controller", "FeedForward", "PolicyPredictor"]

@@ -10,9 +10,8 @@ import importlib
 from collections.abc import Callable
 from typing import Any
 
-from cspr_gym.params import RobotParams
-
 from baselines.base import PolicyPredictor
+from cspr_gym.params import RobotParams
 
 Factory = Callable[[RobotParams, dict[str, slice]], PolicyPredictor]
 
@@ -23,9 +22,37 @@ def _feedforward(params: RobotParams, structure: dict[str, slice]) -> PolicyPred
     return FeedForward(params, structure)
 
 
+def _mpc(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from baselines.mpc import MPC
+
+    return MPC(params, structure)
+
+
+def _mpc_np80(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from baselines.mpc import MPC
+
+    return MPC(params, structure, prediction_horizon=80)  # Table 1's R_Y = I_240 = I_{3·80}
+
+
+def _pid(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from baselines.pid import PID
+
+    return PID(params, structure, anti_windup=False)
+
+
+def _pid_antiwindup(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from baselines.pid import PID
+
+    return PID(params, structure, anti_windup=True)
+
+
 #: name → factory(nominal params, observation_structure).
 CONTROLLERS: dict[str, Factory] = {
     "feedforward": _feedforward,
+    "mpc": _mpc,
+    "mpc-np80": _mpc_np80,
+    "pid": _pid,
+    "pid-antiwindup": _pid_antiwindup,
 }
 
 
@@ -43,4 +70,6 @@ def make_controller(name: str, params: RobotParams, observation_structure: dict[
         if not callable(getattr(controller, "predict", None)):
             raise ValueError(f"controller {name!r} has no predict(observation, state, episode_start, deterministic)")
         return controller
-    raise ValueError(f"unknown controller {name!r}; expected one of {sorted(CONTROLLERS)} or 'package.module:ClassName'")
+    raise ValueError(
+        f"unknown controller {name!r}; expected one of {sorted(CONTROLLERS)} or 'package.module:ClassName'"
+    )

@@ -12,6 +12,8 @@ import sys
 #: Modules that provide subcommands, in the order of ``cspr --help``.
 SUBCOMMAND_MODULES = (
     "train.demo",
+    "train.evaluate",
+    "train.train_rl",
 )
 
 

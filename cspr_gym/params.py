@@ -42,8 +42,9 @@ def _non_negative(name: str, value: float) -> None:
 
 
 def _per_motor(name: str, value: tuple[float, ...]) -> None:
-    if len(value) != 3:
-        raise ValueError(f"{name} must have one value per motor (3), got {len(value)}")
+    if not isinstance(value, (tuple, list, np.ndarray)) or len(value) != 3:
+        shown = len(value) if isinstance(value, (tuple, list, np.ndarray)) else repr(value)
+        raise ValueError(f"{name} must have one value per motor (3), got {shown}")
 
 
 @dataclass(frozen=True)

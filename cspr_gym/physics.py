@@ -40,7 +40,8 @@ try:  # numba is a dependency; the fallback keeps the package importable without
 
     def njit(fn: F) -> F:
         """Compile with numba (cached), or return the function unchanged without numba."""
-        return _njit(cache=True, fastmath=False)(fn)  # type: ignore[return-value]
+        # error_model="numpy": IEEE division (inf/nan, no zero checks in every division).
+        return _njit(cache=True, fastmath=False, error_model="numpy")(fn)  # type: ignore[return-value]
 
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
@@ -78,6 +79,8 @@ N_STATE = 12
 TAUT_TOLERANCE = 1e-10
 #: A taut rigid cable lengthening faster than this separates (m/s).
 SEPARATION_TOLERANCE = 1e-9
+#: All cables candidates (bit i set: cable i may carry tension).
+ALL_CABLES = 7
 
 
 def pack_params(params: RobotParams) -> FloatArray:
@@ -100,21 +103,26 @@ def pack_params(params: RobotParams) -> FloatArray:
 
 # =========================================================================================
 # Compiled kernels (scalar loops: numba compiles them, Python can also run them)
+#
+# They take whole scratch arrays and row offsets instead of slices: in numba every array view
+# costs two atomic reference-count updates, which dominated the step. ``w`` is a per-robot
+# scratch of rows of 3 floats, ``stages`` one of rows of N_STATE floats (RK4 stages).
 # =========================================================================================
 
 
 @njit
-def _geometry(p: FloatArray, prm: FloatArray, lengths: FloatArray, units: FloatArray) -> None:
-    """Cable lengths l_i and unit vectors u_i (rows of ``units``), anchor → mass."""
+def _geometry(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -> None:
+    """Cable lengths l_i into ``w[o, i]`` and unit vectors u_i (anchor → mass) into rows
+    ``w[o + 1 + i]``, for the mass at ``x[xr, 0:3]`` (m)."""
     for i in range(3):
-        dx = p[0] - prm[4 + 3 * i]
-        dy = p[1] - prm[5 + 3 * i]
-        dz = p[2] - prm[6 + 3 * i]
+        dx = x[xr, 0] - prm[4 + 3 * i]
+        dy = x[xr, 1] - prm[5 + 3 * i]
+        dz = x[xr, 2] - prm[6 + 3 * i]
         li = math.sqrt(dx * dx + dy * dy + dz * dz)
-        lengths[i] = li
-        units[i, 0] = dx / li
-        units[i, 1] = dy / li
-        units[i, 2] = dz / li
+        w[o, i] = li
+        w[o + 1 + i, 0] = dx / li
+        w[o + 1 + i, 1] = dy / li
+        w[o + 1 + i, 2] = dz / li
 
 
 @njit
@@ -124,53 +132,60 @@ def _friction(i: int, speed: float, prm: FloatArray) -> float:
 
 
 @njit
-def _solve_small(a: FloatArray, b: FloatArray, n: int, x: FloatArray) -> None:
-    """Solve the n×n (n <= 3) system a·x = b by Gaussian elimination with partial pivoting."""
-    m = a[:n, :n].copy()
-    rhs = b[:n].copy()
-    for col in range(n):
-        piv = col
-        for r in range(col + 1, n):
-            if abs(m[r, col]) > abs(m[piv, col]):
-                piv = r
-        if piv != col:
-            for c in range(n):
-                tmp = m[col, c]
-                m[col, c] = m[piv, c]
-                m[piv, c] = tmp
-            tmp = rhs[col]
-            rhs[col] = rhs[piv]
-            rhs[piv] = tmp
-        for r in range(col + 1, n):
-            f = m[r, col] / m[col, col]
-            for c in range(col, n):
-                m[r, c] -= f * m[col, c]
-            rhs[r] -= f * rhs[col]
-    for r in range(n - 1, -1, -1):
-        s = rhs[r]
-        for c in range(r + 1, n):
-            s -= m[r, c] * x[c]
-        x[r] = s / m[r, r]
+def _gap(x: FloatArray, xr: int, prm: FloatArray, i: int, length: float) -> float:
+    """Slack length of cable i, gap_i = (l_i0 - r_i·θ_i) - l_i (m); < 0 means stretched."""
+    return prm[26 + i] - prm[23 + i] * x[xr, 6 + i] - length
 
 
 @njit
-def _lcp3(k: FloatArray, b: FloatArray, candidate: NDArray[np.bool_], x: FloatArray) -> None:
-    """Solve the LCP  x >= 0, w = k·x - b >= 0, x·w = 0  over the candidate indices.
+def _solve_small(w: FloatArray, o: int, n: int, x: FloatArray, xr: int) -> None:
+    """Solve the n×n (n <= 3) system a·y = b by Gaussian elimination with partial pivoting.
 
-    Non-candidates get x = 0. ``k`` is symmetric positive definite, so the solution is unique;
-    subsets are tried from the largest, and the first that satisfies every condition is taken.
+    ``a`` is ``w[o:o + n, :n]``, ``b`` is ``w[o + 3, :n]`` (both overwritten); y goes to ``x[xr, :n]``.
+    """
+    rb = o + 3
+    for col in range(n):
+        piv = col
+        for r in range(col + 1, n):
+            if abs(w[o + r, col]) > abs(w[o + piv, col]):
+                piv = r
+        if piv != col:
+            for c in range(n):
+                tmp = w[o + col, c]
+                w[o + col, c] = w[o + piv, c]
+                w[o + piv, c] = tmp
+            tmp = w[rb, col]
+            w[rb, col] = w[rb, piv]
+            w[rb, piv] = tmp
+        for r in range(col + 1, n):
+            f = w[o + r, col] / w[o + col, col]
+            for c in range(col, n):
+                w[o + r, c] -= f * w[o + col, c]
+            w[rb, r] -= f * w[rb, col]
+    for r in range(n - 1, -1, -1):
+        s = w[rb, r]
+        for c in range(r + 1, n):
+            s -= w[o + r, c] * x[xr, c]
+        x[xr, r] = s / w[o + r, r]
+
+
+#: Scratch rows of :func:`_lcp3`: K and b (4 rows), then the reduced system (5 rows).
+LCP_ROWS = 9
+
+
+@njit
+def _lcp3(w: FloatArray, o: int, cand_mask: int, x: FloatArray, xr: int) -> None:
+    """Solve the LCP  y >= 0, v = K·y - b >= 0, y·v = 0  over the candidate indices.
+
+    ``K`` is ``w[o:o + 3]``, ``b`` is ``w[o + 3]``; rows ``o + 4 .. o + 8`` are scratch; y goes
+    to ``x[xr]``. Candidates are the bits of ``cand_mask`` (bit i: index i); non-candidates get
+    y = 0. ``K`` is symmetric positive definite, so the solution is unique; subsets are tried
+    from the largest, and the first that satisfies every condition is taken.
     """
     best_mask = -1
-    sub_k = np.empty((3, 3))
-    sub_b = np.empty(3)
-    sub_x = np.empty(3)
-    idx = np.empty(3, dtype=np.int64)
-    cand_mask = 0
-    for i in range(3):
-        if candidate[i]:
-            cand_mask |= 1 << i
-    # Masks ordered by decreasing popcount: full candidate set first (the common, all-taut case).
-    for pc in range(3, -1, -1):
+    rb = o + 3
+    sk = o + 4  # reduced K at rows sk..sk+2, its b at sk+3, its solution at sk+4
+    for pc in range(3, -1, -1):  # decreasing popcount: the full candidate set (all taut) first
         for mask in range(8):
             if (mask & cand_mask) != mask:
                 continue
@@ -178,32 +193,41 @@ def _lcp3(k: FloatArray, b: FloatArray, candidate: NDArray[np.bool_], x: FloatAr
             if cnt != pc:
                 continue
             n = 0
+            i0 = 0
+            i1 = 0
+            i2 = 0
             for i in range(3):
                 if mask & (1 << i):
-                    idx[n] = i
+                    if n == 0:
+                        i0 = i
+                    elif n == 1:
+                        i1 = i
+                    else:
+                        i2 = i
                     n += 1
+            idx = (i0, i1, i2)
             for a in range(n):
-                sub_b[a] = b[idx[a]]
+                w[sk + 3, a] = w[rb, idx[a]]
                 for c in range(n):
-                    sub_k[a, c] = k[idx[a], idx[c]]
+                    w[sk + a, c] = w[o + idx[a], idx[c]]
             if n > 0:
-                _solve_small(sub_k, sub_b, n, sub_x)
+                _solve_small(w, sk, n, w, sk + 4)
             ok = True
             for a in range(n):
-                if sub_x[a] < 0.0:
+                if w[sk + 4, a] < 0.0:
                     ok = False
             if not ok:
                 continue
             for i in range(3):
-                x[i] = 0.0
+                x[xr, i] = 0.0
             for a in range(n):
-                x[idx[a]] = sub_x[a]
+                x[xr, idx[a]] = w[sk + 4, a]
             for i in range(3):
-                if candidate[i] and not (mask & (1 << i)):
-                    w = -b[i]
+                if (cand_mask >> i) & 1 and not (mask & (1 << i)):
+                    v = -w[rb, i]
                     for c in range(3):
-                        w += k[i, c] * x[c]
-                    if w < -1e-9 * (1.0 + abs(b[i])):
+                        v += w[o + i, c] * x[xr, c]
+                    if v < -1e-9 * (1.0 + abs(w[rb, i])):
                         ok = False
             if ok:
                 best_mask = mask
@@ -212,27 +236,105 @@ def _lcp3(k: FloatArray, b: FloatArray, candidate: NDArray[np.bool_], x: FloatAr
             break
     if best_mask < 0:  # numerically degenerate: no cable pulls
         for i in range(3):
-            x[i] = 0.0
+            x[xr, i] = 0.0
 
 
 @njit
-def _gaps(state: FloatArray, prm: FloatArray, lengths: FloatArray, gap: FloatArray) -> None:
-    """Slack length of each cable, gap_i = (l_i0 - r_i·θ_i) - l_i (m); < 0 means stretched."""
+def _taut_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -> int:
+    """Rigid cables that are taut and not separating at state ``x[xr]``, as a bit mask: those
+    the LCP may put tension on. Scratch rows ``w[o:o + 4]``."""
+    _geometry(x, xr, prm, w, o)
+    mask = 0
     for i in range(3):
-        gap[i] = prm[26 + i] - prm[23 + i] * state[6 + i] - lengths[i]
+        gap = _gap(x, xr, prm, i, w[o, i])
+        u = o + 1 + i
+        rate = -prm[23 + i] * x[xr, 9 + i] - (w[u, 0] * x[xr, 3] + w[u, 1] * x[xr, 4] + w[u, 2] * x[xr, 5])
+        if gap <= TAUT_TOLERANCE and rate <= SEPARATION_TOLERANCE:
+            mask |= 1 << i
+    return mask
 
 
 @njit
-def _taut_candidates(state: FloatArray, prm: FloatArray, candidate: NDArray[np.bool_]) -> None:
-    """Rigid cables that are taut and not separating: those the LCP may put tension on."""
-    lengths = np.empty(3)
-    units = np.empty((3, 3))
-    gap = np.empty(3)
-    _geometry(state[0:3], prm, lengths, units)
-    _gaps(state, prm, lengths, gap)
+def _candidate_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -> int:
+    """Cables that may carry tension during a step: the taut set (rigid), all (elastic)."""
+    if prm[29] < 0.5:
+        return _taut_mask(x, xr, prm, w, o)
+    return ALL_CABLES
+
+
+#: Scratch rows of :func:`_derivative_rows`; its tensions are row ``o + DERIV_TENSIONS``.
+DERIV_ROWS = 6 + LCP_ROWS
+DERIV_TENSIONS = 4
+
+
+@njit
+def _derivative_rows(
+    x: FloatArray,
+    xr: int,
+    dr: int,
+    torque: FloatArray,
+    force: FloatArray,
+    prm: FloatArray,
+    cand_mask: int,
+    w: FloatArray,
+    o: int,
+) -> None:
+    """State derivative ``x[dr]`` at state ``x[xr]`` for motor torques ``torque`` (N·m) and an
+    external force ``force`` on the mass (N); the cables in ``cand_mask`` may pull.
+
+    Scratch rows ``w[o:o + DERIV_ROWS]``; the cable tensions (N) are left in ``w[o + 4]``.
+    """
+    _geometry(x, xr, prm, w, o)  # lengths w[o], u_i w[o + 1 + i]
+    t_row = o + DERIV_TENSIONS
+    tau_row = o + 5  # net motor torque before the cable: C_m - friction
+    mass = prm[0]
+    gx = prm[1] + force[0] / mass  # gravity plus external force per unit mass
+    gy = prm[2] + force[1] / mass
+    gz = prm[3] + force[2] / mass
+    vx, vy, vz = x[xr, 3], x[xr, 4], x[xr, 5]
     for i in range(3):
-        rate = -prm[23 + i] * state[9 + i] - (units[i, 0] * state[3] + units[i, 1] * state[4] + units[i, 2] * state[5])
-        candidate[i] = gap[i] <= TAUT_TOLERANCE and rate <= SEPARATION_TOLERANCE
+        w[tau_row, i] = torque[i] - _friction(i, x[xr, 9 + i], prm)
+    if prm[29] > 0.5:  # elastic cables
+        for i in range(3):
+            r = prm[23 + i]
+            u = o + 1 + i
+            stretch = w[o, i] - (prm[26 + i] - r * x[xr, 6 + i])
+            rate = w[u, 0] * vx + w[u, 1] * vy + w[u, 2] * vz + r * x[xr, 9 + i]
+            t = prm[30] * stretch + prm[31] * rate if stretch > 0.0 else 0.0
+            w[t_row, i] = t if t > 0.0 else 0.0
+    else:  # rigid cables: K·T = b over the taut set (see module docstring)
+        kr = o + 6  # K at rows kr..kr+2, b at kr+3, LCP scratch after
+        v2 = vx * vx + vy * vy + vz * vz
+        for i in range(3):
+            r = prm[23 + i]
+            j_m = prm[13 + i]
+            u = o + 1 + i
+            uv = w[u, 0] * vx + w[u, 1] * vy + w[u, 2] * vz
+            ug = w[u, 0] * gx + w[u, 1] * gy + w[u, 2] * gz
+            centripetal = (v2 - uv * uv) / w[o, i]  # l̈ = u·p̈ + (|ṗ|² - (u·ṗ)²)/l
+            w[kr + 3, i] = r * w[tau_row, i] / j_m + ug + centripetal
+            for c in range(3):
+                uc = o + 1 + c
+                dot = w[u, 0] * w[uc, 0] + w[u, 1] * w[uc, 1] + w[u, 2] * w[uc, 2]
+                w[kr + i, c] = dot / mass
+            w[kr + i, i] += r * r / j_m
+        _lcp3(w, kr, cand_mask, w, t_row)
+    # Eq. 1: m·p̈ = m·g - Σ T_i·u_i (+ external force)
+    for a in range(3):
+        x[dr, a] = x[xr, 3 + a]
+        acc = prm[1 + a] + force[a] / mass
+        for i in range(3):
+            acc -= w[t_row, i] * w[o + 1 + i, a] / mass
+        x[dr, 3 + a] = acc
+    # Eq. 15 as the plant: J·θ̈ = C_m - f_v·θ̇ - C_friction - r·T
+    for i in range(3):
+        x[dr, 6 + i] = x[xr, 9 + i]
+        x[dr, 9 + i] = (w[tau_row, i] - prm[23 + i] * w[t_row, i]) / prm[13 + i]
+
+
+#: Rows of the RK4 stage scratch: k1..k4, the probe state, the state being integrated.
+ST_K1, ST_K2, ST_K3, ST_K4, ST_PROBE, ST_STATE = 0, 1, 2, 3, 4, 5
+N_STAGES = 6
 
 
 @njit
@@ -246,125 +348,112 @@ def _derivative(
     tensions: FloatArray,
 ) -> None:
     """State derivative and cable tensions for motor torques ``torque`` (N·m) and an external
-    force ``force`` on the mass (N)."""
-    lengths = np.empty(3)
-    units = np.empty((3, 3))
-    _geometry(state[0:3], prm, lengths, units)
-    mass = prm[0]
-    gx = prm[1] + force[0] / mass  # gravity plus external force per unit mass
-    gy = prm[2] + force[1] / mass
-    gz = prm[3] + force[2] / mass
-    vx, vy, vz = state[3], state[4], state[5]
-    tau = np.empty(3)  # net motor torque before the cable: C_m - friction
+    force ``force`` on the mass (N); the cables flagged in ``candidate`` may pull."""
+    mask = 0
     for i in range(3):
-        tau[i] = torque[i] - _friction(i, state[9 + i], prm)
-    if prm[29] > 0.5:  # elastic cables
-        for i in range(3):
-            r = prm[23 + i]
-            stretch = lengths[i] - (prm[26 + i] - r * state[6 + i])
-            rate = units[i, 0] * vx + units[i, 1] * vy + units[i, 2] * vz + r * state[9 + i]
-            t = prm[30] * stretch + prm[31] * rate if stretch > 0.0 else 0.0
-            tensions[i] = t if t > 0.0 else 0.0
-    else:  # rigid cables: K·T = b over the taut set (see module docstring)
-        k = np.empty((3, 3))
-        b = np.empty(3)
-        v2 = vx * vx + vy * vy + vz * vz
-        for i in range(3):
-            r = prm[23 + i]
-            j_m = prm[13 + i]
-            uv = units[i, 0] * vx + units[i, 1] * vy + units[i, 2] * vz
-            ug = units[i, 0] * gx + units[i, 1] * gy + units[i, 2] * gz
-            centripetal = (v2 - uv * uv) / lengths[i]  # l̈ = u·p̈ + (|ṗ|² - (u·ṗ)²)/l
-            b[i] = r * tau[i] / j_m + ug + centripetal
-            for c in range(3):
-                dot = units[i, 0] * units[c, 0] + units[i, 1] * units[c, 1] + units[i, 2] * units[c, 2]
-                k[i, c] = dot / mass
-            k[i, i] += r * r / j_m
-        _lcp3(k, b, candidate, tensions)
-    # Eq. 1: m·p̈ = m·g - Σ T_i·u_i (+ external force)
-    for a in range(3):
-        deriv[a] = state[3 + a]
-        acc = prm[1 + a] + force[a] / mass
-        for i in range(3):
-            acc -= tensions[i] * units[i, a] / mass
-        deriv[3 + a] = acc
-    # Eq. 15 as the plant: J·θ̈ = C_m - f_v·θ̇ - C_friction - r·T
-    for i in range(3):
-        deriv[6 + i] = state[9 + i]
-        deriv[9 + i] = (tau[i] - prm[23 + i] * tensions[i]) / prm[13 + i]
+        if candidate[i]:
+            mask |= 1 << i
+    x = np.empty((2, N_STATE))
+    w = np.empty((DERIV_ROWS, 3))
+    x[0] = state
+    _derivative_rows(x, 0, 1, torque, force, prm, mask, w, 0)
+    deriv[:] = x[1]
+    tensions[:] = w[DERIV_TENSIONS]
 
 
 @njit
-def _enforce_cables(state: FloatArray, prm: FloatArray) -> None:
+def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray, w: FloatArray, o: int) -> None:
     """Rigid cables after a step: close the gap of taut cables and apply re-tautening impulses.
 
     A cable whose slack length is (numerically) zero or negative is put exactly at its free
-    length by correcting the motor angle; then an inelastic impulse P >= 0 (an LCP with the same
+    length by correcting the motor angle; then an inelastic impulse P (an LCP with the same
     matrix as the tensions) removes any closing speed, conserving momentum of mass and drums.
+    Complementarity holds for each cable's total impulse over the step, Q = carried + P >= 0
+    (``carried``: the tension impulse it transmitted during the step, N·s): a taut cable that
+    an impact elsewhere would jerk apart slower than its own pull re-closes it within the step
+    stays taut (P < 0, Q > 0) instead of chattering between taut sets from step to step.
+    The state is ``x[xr]`` (updated in place); scratch rows ``w[o:o + 5 + LCP_ROWS]``.
     """
-    lengths = np.empty(3)
-    units = np.empty((3, 3))
-    gap = np.empty(3)
-    _geometry(state[0:3], prm, lengths, units)
-    _gaps(state, prm, lengths, gap)
+    _geometry(x, xr, prm, w, o)  # lengths w[o], u_i w[o + 1 + i]
     mass = prm[0]
-    constrained = np.zeros(3, dtype=np.bool_)
-    any_constrained = False
+    constrained = 0
     for i in range(3):
-        if gap[i] <= TAUT_TOLERANCE:
-            state[6 + i] = (prm[26 + i] - lengths[i]) / prm[23 + i]
-            constrained[i] = True
-            any_constrained = True
-    if not any_constrained:
+        if _gap(x, xr, prm, i, w[o, i]) <= TAUT_TOLERANCE:
+            x[xr, 6 + i] = (prm[26 + i] - w[o, i]) / prm[23 + i]
+            constrained |= 1 << i
+    if constrained == 0:
         return
-    k = np.empty((3, 3))
-    rate = np.empty(3)
+    kr = o + 4  # K at rows kr..kr+2, b at kr+3, LCP scratch after, total impulse at kr+LCP_ROWS
     for i in range(3):
         r = prm[23 + i]
-        uv = units[i, 0] * state[3] + units[i, 1] * state[4] + units[i, 2] * state[5]
-        rate[i] = -r * state[9 + i] - uv  # d(gap)/dt
+        u = o + 1 + i
+        uv = w[u, 0] * x[xr, 3] + w[u, 1] * x[xr, 4] + w[u, 2] * x[xr, 5]
+        rate = -r * x[xr, 9 + i] - uv  # d(gap)/dt
+        w[kr + 3, i] = -rate
         for c in range(3):
-            dot = units[i, 0] * units[c, 0] + units[i, 1] * units[c, 1] + units[i, 2] * units[c, 2]
-            k[i, c] = dot / mass
-        k[i, i] += r * r / prm[13 + i]
-    b = np.empty(3)
+            uc = o + 1 + c
+            dot = w[u, 0] * w[uc, 0] + w[u, 1] * w[uc, 1] + w[u, 2] * w[uc, 2]
+            w[kr + i, c] = dot / mass
+        w[kr + i, i] += r * r / prm[13 + i]
+    # LCP in Q: v = K·(Q - carried) + rate >= 0, Q >= 0, Q·v = 0
     for i in range(3):
-        b[i] = -rate[i]
-    impulse = np.empty(3)
-    _lcp3(k, b, constrained, impulse)
+        for c in range(3):
+            if (constrained >> c) & 1:
+                w[kr + 3, i] += w[kr + i, c] * carried[c]
+    total = kr + LCP_ROWS
+    _lcp3(w, kr, constrained, w, total)
     for i in range(3):
-        if impulse[i] != 0.0:
+        impulse = w[total, i] - carried[i] if (constrained >> i) & 1 else 0.0
+        if impulse != 0.0:
             for a in range(3):
-                state[3 + a] -= impulse[i] * units[i, a] / mass
-            state[9 + i] -= prm[23 + i] * impulse[i] / prm[13 + i]
+                x[xr, 3 + a] -= impulse * w[o + 1 + i, a] / mass
+            x[xr, 9 + i] -= prm[23 + i] * impulse / prm[13 + i]
+
+
+#: Scratch rows of one robot step (``w`` of shape (WORK_ROWS, 3)): the carried impulse, then
+#: what the derivative or the cable enforcement needs. With ``stages`` (N_STAGES, N_STATE),
+#: the kernels allocate nothing per step.
+WORK_ROWS = 1 + max(DERIV_ROWS, 5 + LCP_ROWS)
 
 
 @njit
-def _rk4(state: FloatArray, torque: FloatArray, force: FloatArray, prm: FloatArray, h: float) -> None:
-    """One classical RK4 step of length h (s), in place; the taut set is fixed for the step."""
-    candidate = np.ones(3, dtype=np.bool_)
+def _rk4(
+    s: FloatArray,
+    torque: FloatArray,
+    force: FloatArray,
+    prm: FloatArray,
+    h: float,
+    w: FloatArray,
+) -> None:
+    """One classical RK4 step of length h (s) of the state ``s[ST_STATE]``, in place; the taut
+    set is fixed for the step. ``s``: (N_STAGES, N_STATE) stages; ``w``: (WORK_ROWS, 3) scratch."""
+    x = ST_STATE
+    carried = w[0]  # tension impulse of each cable over the step (RK4 weights), N·s
+    o = 1
+    t_row = o + DERIV_TENSIONS
+    candidate = _candidate_mask(s, x, prm, w, o)
+    _derivative_rows(s, x, ST_K1, torque, force, prm, candidate, w, o)
+    for i in range(3):
+        carried[i] = h / 6.0 * w[t_row, i]
+    for j in range(N_STATE):
+        s[ST_PROBE, j] = s[x, j] + 0.5 * h * s[ST_K1, j]
+    _derivative_rows(s, ST_PROBE, ST_K2, torque, force, prm, candidate, w, o)
+    for i in range(3):
+        carried[i] += h / 3.0 * w[t_row, i]
+    for j in range(N_STATE):
+        s[ST_PROBE, j] = s[x, j] + 0.5 * h * s[ST_K2, j]
+    _derivative_rows(s, ST_PROBE, ST_K3, torque, force, prm, candidate, w, o)
+    for i in range(3):
+        carried[i] += h / 3.0 * w[t_row, i]
+    for j in range(N_STATE):
+        s[ST_PROBE, j] = s[x, j] + h * s[ST_K3, j]
+    _derivative_rows(s, ST_PROBE, ST_K4, torque, force, prm, candidate, w, o)
+    for i in range(3):
+        carried[i] += h / 6.0 * w[t_row, i]
+    for j in range(N_STATE):
+        s[x, j] += h / 6.0 * (s[ST_K1, j] + 2.0 * s[ST_K2, j] + 2.0 * s[ST_K3, j] + s[ST_K4, j])
     if prm[29] < 0.5:
-        _taut_candidates(state, prm, candidate)
-    k1 = np.empty(N_STATE)
-    k2 = np.empty(N_STATE)
-    k3 = np.empty(N_STATE)
-    k4 = np.empty(N_STATE)
-    tmp = np.empty(N_STATE)
-    tens = np.empty(3)
-    _derivative(state, torque, force, prm, candidate, k1, tens)
-    for j in range(N_STATE):
-        tmp[j] = state[j] + 0.5 * h * k1[j]
-    _derivative(tmp, torque, force, prm, candidate, k2, tens)
-    for j in range(N_STATE):
-        tmp[j] = state[j] + 0.5 * h * k2[j]
-    _derivative(tmp, torque, force, prm, candidate, k3, tens)
-    for j in range(N_STATE):
-        tmp[j] = state[j] + h * k3[j]
-    _derivative(tmp, torque, force, prm, candidate, k4, tens)
-    for j in range(N_STATE):
-        state[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-    if prm[29] < 0.5:
-        _enforce_cables(state, prm)
+        _enforce_cables(s, x, prm, carried, w, o)
 
 
 @njit
@@ -377,13 +466,55 @@ def _outputs(
     slack: NDArray[np.bool_],
 ) -> None:
     """Instantaneous tensions (N) and slack flags of one robot at ``state`` under ``torque``."""
-    candidate = np.ones(3, dtype=np.bool_)
-    if prm[29] < 0.5:
-        _taut_candidates(state, prm, candidate)
-    deriv = np.empty(N_STATE)
-    _derivative(state, torque, force, prm, candidate, deriv, tensions)
+    s = np.empty((N_STAGES, N_STATE))
+    w = np.empty((WORK_ROWS, 3))
+    s[ST_STATE] = state
+    _outputs_rows(s, torque, force, prm, w)
     for i in range(3):
+        tensions[i] = w[1 + DERIV_TENSIONS, i]
         slack[i] = tensions[i] <= 0.0
+
+
+@njit
+def _outputs_rows(s: FloatArray, torque: FloatArray, force: FloatArray, prm: FloatArray, w: FloatArray) -> None:
+    """Instantaneous tensions of the robot at ``s[ST_STATE]``, left in ``w[1 + DERIV_TENSIONS]`` (N)."""
+    candidate = _candidate_mask(s, ST_STATE, prm, w, 1)
+    _derivative_rows(s, ST_STATE, ST_K1, torque, force, prm, candidate, w, 1)
+
+
+@njit
+def step_robot(
+    states: FloatArray,
+    n: int,
+    torque: FloatArray,
+    force: FloatArray,
+    prm: FloatArray,
+    dt: float,
+    substeps: int,
+    tensions: FloatArray,
+    slack: NDArray[np.bool_],
+    w: FloatArray,
+    s: FloatArray,
+) -> None:
+    """Advance robot n (``states[n]``, in place) by ``dt`` (s) with zero-order-hold torques.
+
+    ``torque`` (3,) in N·m, external ``force`` on the mass (3,) in N, ``prm`` from
+    :func:`pack_params`; ``w`` (WORK_ROWS, 3) and ``s`` (N_STAGES, N_STATE) are scratch. On
+    return ``tensions[n]`` and ``slack[n]`` hold the cable tensions (N) and slack flags at the
+    end of the step.
+    """
+    for j in range(N_STATE):
+        s[ST_STATE, j] = states[n, j]
+    h = dt / substeps
+    for _ in range(substeps):
+        _rk4(s, torque, force, prm, h, w)
+    _outputs_rows(s, torque, force, prm, w)
+    for j in range(N_STATE):
+        states[n, j] = s[ST_STATE, j]
+    for i in range(3):
+        t = w[1 + DERIV_TENSIONS, i]
+        tensions[n, i] = t
+        slack[n, i] = t <= 0.0
 
 
 @njit
@@ -404,11 +535,10 @@ def step_batch(
     :func:`pack_params`. On return ``tensions`` (N, 3) and ``slack`` (N, 3) hold the cable
     tensions and slack flags at the end of the step.
     """
-    h = dt / substeps
+    w = np.empty((WORK_ROWS, 3))
+    s = np.empty((N_STAGES, N_STATE))
     for n in range(states.shape[0]):
-        for _ in range(substeps):
-            _rk4(states[n], torques[n], forces[n], params[n], h)
-        _outputs(states[n], torques[n], forces[n], params[n], tensions[n], slack[n])
+        step_robot(states, n, torques[n], forces[n], params[n], dt, substeps, tensions, slack, w, s)
 
 
 @njit
@@ -416,11 +546,11 @@ def _derivative_free(
     state: FloatArray, torque: FloatArray, force: FloatArray, prm: FloatArray, deriv: FloatArray
 ) -> None:
     """Derivative with the taut set decided at this very state (for ODE solvers)."""
-    candidate = np.ones(3, dtype=np.bool_)
-    if prm[29] < 0.5:
-        _taut_candidates(state, prm, candidate)
-    tens = np.empty(3)
-    _derivative(state, torque, force, prm, candidate, deriv, tens)
+    x = np.empty((2, N_STATE))
+    w = np.empty((DERIV_ROWS, 3))
+    x[0] = state
+    _derivative_rows(x, 0, 1, torque, force, prm, _candidate_mask(x, 0, prm, w, 0), w, 0)
+    deriv[:] = x[1]
 
 
 @njit
@@ -429,45 +559,46 @@ def _forward_kinematics(angles: FloatArray, prm: FloatArray, out: FloatArray) ->
 
     Returns False when the three cable lengths cannot meet (the point is then the closest one).
     """
-    lengths = np.empty(3)
-    for i in range(3):
-        lengths[i] = prm[26 + i] - prm[23 + i] * angles[i]
-    a1 = prm[4:7]
-    a2 = prm[7:10]
-    a3 = prm[10:13]
-    ex = a2 - a1
-    d = math.sqrt(ex[0] ** 2 + ex[1] ** 2 + ex[2] ** 2)
-    ex = ex / d
-    w = a3 - a1
-    i_ = ex[0] * w[0] + ex[1] * w[1] + ex[2] * w[2]
-    ey = w - i_ * ex
-    ey = ey / math.sqrt(ey[0] ** 2 + ey[1] ** 2 + ey[2] ** 2)
-    j_ = ey[0] * w[0] + ey[1] * w[1] + ey[2] * w[2]
-    ez = np.empty(3)
-    ez[0] = ex[1] * ey[2] - ex[2] * ey[1]
-    ez[1] = ex[2] * ey[0] - ex[0] * ey[2]
-    ez[2] = ex[0] * ey[1] - ex[1] * ey[0]
-    x = (lengths[0] ** 2 - lengths[1] ** 2 + d * d) / (2.0 * d)
-    y = (lengths[0] ** 2 - lengths[2] ** 2 + i_ * i_ + j_ * j_) / (2.0 * j_) - (i_ / j_) * x
-    z2 = lengths[0] ** 2 - x * x - y * y
+    l0 = prm[26] - prm[23] * angles[0]
+    l1 = prm[27] - prm[24] * angles[1]
+    l2 = prm[28] - prm[25] * angles[2]
+    # anchors a1 = prm[4:7], a2 = prm[7:10], a3 = prm[10:13]; frame ex, ey, ez on a1
+    ex0, ex1, ex2 = prm[7] - prm[4], prm[8] - prm[5], prm[9] - prm[6]
+    d = math.sqrt(ex0**2 + ex1**2 + ex2**2)
+    ex0, ex1, ex2 = ex0 / d, ex1 / d, ex2 / d
+    w0, w1, w2 = prm[10] - prm[4], prm[11] - prm[5], prm[12] - prm[6]
+    i_ = ex0 * w0 + ex1 * w1 + ex2 * w2
+    ey0, ey1, ey2 = w0 - i_ * ex0, w1 - i_ * ex1, w2 - i_ * ex2
+    ny = math.sqrt(ey0**2 + ey1**2 + ey2**2)
+    ey0, ey1, ey2 = ey0 / ny, ey1 / ny, ey2 / ny
+    j_ = ey0 * w0 + ey1 * w1 + ey2 * w2
+    ez0 = ex1 * ey2 - ex2 * ey1
+    ez1 = ex2 * ey0 - ex0 * ey2
+    ez2 = ex0 * ey1 - ex1 * ey0
+    x = (l0**2 - l1**2 + d * d) / (2.0 * d)
+    y = (l0**2 - l2**2 + i_ * i_ + j_ * j_) / (2.0 * j_) - (i_ / j_) * x
+    z2 = l0**2 - x * x - y * y
     ok = z2 >= 0.0
     z = math.sqrt(z2) if ok else 0.0
-    sign = -1.0 if ez[2] > 0.0 else 1.0  # pick the solution below the anchors' plane
-    for a in range(3):
-        out[a] = a1[a] + x * ex[a] + y * ey[a] + sign * z * ez[a]
+    sz = (-1.0 if ez2 > 0.0 else 1.0) * z  # pick the solution below the anchors' plane
+    out[0] = prm[4] + x * ex0 + y * ey0 + sz * ez0
+    out[1] = prm[5] + x * ex1 + y * ey1 + sz * ez1
+    out[2] = prm[6] + x * ex2 + y * ey2 + sz * ez2
     return ok
 
 
 @njit
-def _encoder_velocity(p: FloatArray, speeds: FloatArray, prm: FloatArray, out: FloatArray) -> None:
-    """Mass velocity from motor speeds: V^T·ṗ = l̇ = -r·θ̇ (taut cables)."""
-    lengths = np.empty(3)
-    units = np.empty((3, 3))
-    _geometry(p, prm, lengths, units)
-    rhs = np.empty(3)
+def _encoder_velocity(
+    pos: FloatArray, n: int, speeds: FloatArray, prm: FloatArray, vel: FloatArray, w: FloatArray
+) -> None:
+    """Mass velocity ``vel[n]`` from motor speeds at ``pos[n]``: V^T·ṗ = l̇ = -r·θ̇ (taut cables).
+
+    ``w``: 5 scratch rows.
+    """
+    _geometry(pos, n, prm, w, 0)  # u_i in rows 1..3: the system's rows; rhs in row 4
     for i in range(3):
-        rhs[i] = -prm[23 + i] * speeds[i]
-    _solve_small(units, rhs, 3, out)
+        w[4, i] = -prm[23 + i] * speeds[i]
+    _solve_small(w, 1, 3, vel, n)
 
 
 @njit
@@ -475,9 +606,10 @@ def encoder_pose_batch(
     angles: FloatArray, speeds: FloatArray, params: FloatArray, pos: FloatArray, vel: FloatArray
 ) -> None:
     """Pose and velocity of N robots from encoder angles and speeds (forward kinematics)."""
+    w = np.empty((5, 3))
     for n in range(angles.shape[0]):
         _forward_kinematics(angles[n], params[n], pos[n])
-        _encoder_velocity(pos[n], speeds[n], params[n], vel[n])
+        _encoder_velocity(pos, n, speeds[n], params[n], vel, w)
 
 
 # =========================================================================================

@@ -45,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
             )
         if terminated or truncated:
             break
-    print(f"max contour error {1e3 * worst_contour:.4f} mm over {k} steps; end: {info['termination_reason'] or 'path done'}")
+    end = info["termination_reason"] or "path done"
+    print(f"max contour error {1e3 * worst_contour:.4f} mm over {k} steps; end: {end}")
     env.close()
     return 0

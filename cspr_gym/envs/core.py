@@ -14,8 +14,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cspr_gym import physics
+from cspr_gym.disturbances import DisturbanceConfig, ForceProfiles, RandomizationConfig, randomize_params
 from cspr_gym.params import RobotParams
 from cspr_gym.references import Reference
+from cspr_gym.sensors import DelayLine, EncoderSensors, SensorConfig, check_count
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -64,9 +66,15 @@ class RewardWeights:
 
 @dataclass(frozen=True)
 class SimulationConfig:
-    """Everything that defines the simulated world of an environment (typed, validated)."""
+    """Everything that defines the simulated world of an environment (typed, validated).
 
-    #: The true robot that is simulated.
+    The *true* robot (``params``, or a draw around it under ``randomization``) is what is
+    simulated; the *nominal* robot (``nominal``) is what controllers are built from and what the
+    encoders' forward kinematics uses. Controllers only ever get the nominal one. Every realism
+    option (``sensors``, ``torque_delay``, ``disturbances``, ``randomization``) is off by default.
+    """
+
+    #: The true robot that is simulated (the base of the draws under ``randomization``).
     params: RobotParams = field(default_factory=RobotParams)
     #: The robot as controllers know it (nominal model); defaults to ``params``.
     nominal_params: RobotParams | None = None
@@ -78,6 +86,14 @@ class SimulationConfig:
     #: RK4 sub-steps per control period; ``None``: 1 for rigid cables, 20 for elastic ones.
     substeps: int | None = None
     reward_weights: RewardWeights = field(default_factory=RewardWeights)
+    #: Encoders and speed estimate: quantization, noise, measurement delay (ideal by default).
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    #: Actuation delay: the torque commanded now is applied this many control periods later.
+    torque_delay: int = 0
+    #: External force on the mass, drawn at every reset (none by default).
+    disturbances: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    #: Domain randomization: ranges of the true robot drawn at every reset; ``None``: ``params``.
+    randomization: RandomizationConfig | None = None
 
     def __post_init__(self) -> None:
         for name, lo in (("preview_steps", 0), ("preview_stride", 1), ("frame_skip", 1)):
@@ -92,6 +108,12 @@ class SimulationConfig:
             raise ValueError(f"params must be a RobotParams, got {type(self.params).__name__}")
         if self.nominal_params is not None and not isinstance(self.nominal_params, RobotParams):
             raise ValueError(f"nominal_params must be a RobotParams, got {type(self.nominal_params).__name__}")
+        for name, kind in (("sensors", SensorConfig), ("disturbances", DisturbanceConfig)):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        if self.randomization is not None and not isinstance(self.randomization, RandomizationConfig):
+            raise ValueError(f"randomization must be a RandomizationConfig or None, got {self.randomization!r}")
+        check_count("torque_delay", self.torque_delay, 0)
 
     @property
     def nominal(self) -> RobotParams:
@@ -159,10 +181,23 @@ class Simulation:
         self._ws_low = p.workspace.low
         self._ws_high = p.workspace.high
         self._torque_limit = p.motor_torque_limit
+        #: The true robot of each robot's current episode (``params`` unless randomized).
+        self.true_params: list[RobotParams] = [p] * num_envs
+        #: The nominal robot, packed: the encoders' forward kinematics uses it, as a real controller would.
+        self.nominal_packed = np.tile(physics.pack_params(config.nominal), (num_envs, 1))
+        self.sensors = None if config.sensors.ideal else EncoderSensors(config.sensors, num_envs, p.control_period)
+        self._torque_line = DelayLine(num_envs, 3, config.torque_delay) if config.torque_delay > 0 else None
+        self.disturbance = (
+            ForceProfiles(config.disturbances, num_envs, p.control_period) if config.disturbances.active else None
+        )
 
     # --- episodes -------------------------------------------------------------------------
-    def reset_robot(self, i: int, reference: Reference) -> None:
-        """Put robot i at rest at the reference's start, the motors holding it."""
+    def reset_robot(self, i: int, reference: Reference, rng: np.random.Generator | None = None) -> None:
+        """Put robot i at rest at the reference's start, the motors holding it.
+
+        ``rng`` (the env's ``np_random``) is needed only by the random options (randomization,
+        disturbances, sensor noise); it is drawn from in that order, and not at all without them.
+        """
         cfg = self.config
         dt = cfg.agent_period
         n_steps = max(round(reference.duration / dt), 1)
@@ -181,11 +216,24 @@ class Simulation:
         self.n_steps[i] = n_steps
         self.step_index[i] = 0
         start = reference.initial_position
-        self.state[i] = physics.initial_state(start, cfg.params)
-        self.torque[i] = physics.holding_torques(start, cfg.params)
-        self.tensions[i] = physics.static_tensions(start, cfg.params)
+        true = cfg.params
+        if cfg.randomization is not None:
+            if rng is None:
+                raise ValueError("domain randomization needs a random generator: pass rng (the env's np_random)")
+            true = randomize_params(cfg.params, cfg.randomization, rng)
+            self.packed[i] = physics.pack_params(true)
+        self.true_params[i] = true
+        self.state[i] = physics.initial_state(start, true)
+        self.torque[i] = physics.holding_torques(start, true)
+        self.tensions[i] = physics.static_tensions(start, true)
         self.slack[i] = False
         self.force[i] = 0.0
+        if self._torque_line is not None:
+            self._torque_line.fill(i, self.torque[i])  # the motors held the mass before the episode
+        if self.disturbance is not None:
+            self.disturbance.reset_robot(i, n_steps * cfg.frame_skip, rng)
+        if self.sensors is not None:
+            self.sensors.reset_robot(i, self.state[i, physics.S_ANGLE], self.state[i, physics.S_SPEED], rng)
 
     # --- what the controller sees ---------------------------------------------------------
     def reference_now(self) -> FloatArray:
@@ -195,11 +243,15 @@ class Simulation:
     def observe(self) -> NDArray[np.float32]:
         """The flat observation of every robot (see ``observation_structure``)."""
         cfg = self.config
-        angles = self.state[:, physics.S_ANGLE]
-        speeds = self.state[:, physics.S_SPEED]
+        if self.sensors is None:
+            angles = self.state[:, physics.S_ANGLE]
+            speeds = self.state[:, physics.S_SPEED]
+        else:  # quantized, noisy, estimated, delayed readings
+            angles = self.sensors.angles
+            speeds = self.sensors.speeds
         pos = np.empty((self.num_envs, 3))
         vel = np.empty((self.num_envs, 3))
-        physics.encoder_pose_batch(angles, speeds, self.packed, pos, vel)
+        physics.encoder_pose_batch(angles, speeds, self.nominal_packed, pos, vel)
         parts = [pos, vel, angles, speeds, self.reference_now()]
         if cfg.preview_steps > 0:
             k = self.step_index[:, None] + cfg.preview_stride * np.arange(1, cfg.preview_steps + 1)
@@ -233,10 +285,15 @@ class Simulation:
         self.torque = applied
         violation = np.zeros((self.num_envs, 3))
         slack_any = np.zeros((self.num_envs, 3), dtype=bool)
-        for _ in range(cfg.frame_skip):
+        acting = applied
+        for j in range(cfg.frame_skip):
+            if self._torque_line is not None:
+                acting = self._torque_line.push(applied)
+            if self.disturbance is not None:
+                self.force[:] = self.disturbance.at(self.step_index * cfg.frame_skip + j)
             physics.step_batch(
                 self.state,
-                applied,
+                acting,
                 self.force,
                 self.packed,
                 p.control_period,
@@ -246,6 +303,8 @@ class Simulation:
             )
             violation = np.maximum(violation, _violation(self.tensions, p.tension_min, p.tension_max))
             slack_any |= self.slack
+            if self.sensors is not None:
+                self.sensors.measure(self.state[:, physics.S_ANGLE], self.state[:, physics.S_SPEED])
         self.step_index = np.minimum(self.step_index + 1, self.n_steps)
         ref = self.reference_now()
         pos = self.state[:, physics.S_POS]
@@ -277,8 +336,14 @@ class Simulation:
             "tracking_error": tracking_error,
             "contour_error": contour_error,
             "reference_position": ref[:, :3].copy(),
+            # the true state (not the encoders' view), for metrics and plots
+            "position": pos.copy(),
+            "motor_angles": self.state[:, physics.S_ANGLE].copy(),
+            "motor_speeds": self.state[:, physics.S_SPEED].copy(),
             "time": self.step_index * cfg.agent_period,
-            "applied_torque": applied.copy(),
+            "applied_torque": acting.copy(),
+            "commanded_torque": applied.copy(),
+            "disturbance_force": self.force.copy(),
             "torque_saturated": saturated,
             "reward_tracking": r_track,
             "reward_tension": r_tension,

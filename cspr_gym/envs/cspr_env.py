@@ -9,9 +9,11 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from cspr_gym.disturbances import DisturbanceConfig, RandomizationConfig
 from cspr_gym.envs.core import RewardWeights, Simulation, SimulationConfig
 from cspr_gym.params import RobotParams
 from cspr_gym.references import Reference, make_reference, random_reference
+from cspr_gym.sensors import SensorConfig
 
 INFO_BOUNDS = ("tension_min", "tension_max")
 
@@ -71,8 +73,13 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     Every step: `tensions` (N), `tension_min`/`tension_max` (N), `tension_violation` (N outside
     the bounds, >= 0, worst over the agent step), `slack` (bool per cable), `cost` (> 0 exactly
     when a bound is violated: the safe-RL convention), `tracking_error` and `contour_error` (m),
-    `reference_position` (m), `time` (s), `applied_torque` (N·m), `torque_saturated`, the reward
-    terms, and `termination_reason` (None, "left_workspace" or "non_finite_state").
+    `reference_position` (m), the true `position` (m), `motor_angles` (rad) and `motor_speeds`
+    (rad/s) (not the encoders' view), `time` (s), `applied_torque` (N·m, acting on the motors in
+    the last control period: after saturation and `torque_delay`), `commanded_torque` (N·m, the
+    saturated action), `torque_saturated`, `disturbance_force` (N, the external force on the mass
+    in the last control period), the reward terms, and `termination_reason` (None,
+    "left_workspace" or "non_finite_state"). `reset` returns `true_params`: the `RobotParams` of
+    this episode's true robot (for logging; controllers must use `nominal_params` only).
 
     ## Starting State
 
@@ -89,9 +96,21 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     - `reference`: a name (`"step"`, `"circle"`, `"lemniscate"`, `"line"`, `"hold"`,
       `"random-<seed>"`), a `Reference`, or `"random"` for a new seeded random feasible path at
       every reset. `reset(options={"reference": ...})` overrides it for one episode.
-    - `params`: the true robot (`RobotParams`, Table 1 by default).
+    - `params`: the true robot (`RobotParams`, Table 1 by default); the base of the draws
+      under `randomization`.
     - `nominal_params`: the robot as controllers know it (defaults to `params`); exposed as
-      `env.unwrapped.nominal_params`.
+      `env.unwrapped.nominal_params`. The observation's position and velocity are the forward
+      kinematics of the encoder readings on this nominal robot, as a real controller computes them.
+    - `sensors`: a `SensorConfig` (`cspr_gym.sensors`): encoder counts per revolution, the
+      drive's speed estimate (filtered finite differences, cutoff in Hz), Gaussian angle (rad) and
+      speed (rad/s) noise, measurement delay in control periods. Ideal by default.
+    - `torque_delay`: control periods between a command and its action on the motors (default 0).
+    - `disturbances`: a `DisturbanceConfig` (`cspr_gym.disturbances`): an impulse (N for s at a
+      random time) and/or a gust (Ornstein-Uhlenbeck force, N and s) on the mass, drawn at every
+      reset from `np_random`. None by default.
+    - `randomization`: a `RandomizationConfig`: ranges of the true robot's mass, motor inertias,
+      frictions, drum radii, anchors and cable stiffness, drawn at every reset from `np_random`.
+    - Named sets of these options: `cspr_gym.scenarios` (`nominal`, `realistic`, `randomized`).
     - `preview_steps`, `preview_stride`: future reference positions in the observation.
     - `frame_skip`: control periods (2 ms each) per agent step.
     - `substeps`: RK4 sub-steps per control period (default 1 rigid, 20 elastic cables).
@@ -116,6 +135,10 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         substeps: int | None = None,
         reward_weights: RewardWeights | None = None,
         render_mode: str | None = None,
+        sensors: SensorConfig | None = None,
+        torque_delay: int = 0,
+        disturbances: DisturbanceConfig | None = None,
+        randomization: RandomizationConfig | None = None,
     ) -> None:
         self.config = SimulationConfig(
             params=params or RobotParams(),
@@ -125,6 +148,10 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             frame_skip=frame_skip,
             substeps=substeps,
             reward_weights=reward_weights or RewardWeights(),
+            sensors=sensors or SensorConfig(),
+            torque_delay=torque_delay,
+            disturbances=disturbances or DisturbanceConfig(),
+            randomization=randomization,
         )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
@@ -141,7 +168,7 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     # --- what users and controllers may read -----------------------------------------------
     @property
     def params(self) -> RobotParams:
-        """The true robot."""
+        """The true robot (the base of the draws under randomization; the episode's is ``true_params``)."""
         return self.config.params
 
     @property
@@ -185,7 +212,7 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if chosen == "random":
             chosen = random_reference(int(self.np_random.integers(2**31 - 1)), self.params)
         assert isinstance(chosen, Reference)
-        self._sim.reset_robot(0, chosen)
+        self._sim.reset_robot(0, chosen, self.np_random)
         self._trace = [self._sim.state[0, :3].copy()]
         obs = self._sim.observe()[0]
         info = {
@@ -194,6 +221,7 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "tension_min": self.params.tension_min,
             "tension_max": self.params.tension_max,
             "time": 0.0,
+            "true_params": self._sim.true_params[0],
         }
         if self.render_mode == "human":
             self.render()

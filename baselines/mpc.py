@@ -1,0 +1,328 @@
+"""The paper's pose-dependent MPC with embedded integrator (Bettega et al. 2022, Sections 3.2–3.4).
+
+Per control step (period T_s):
+
+1. Augmented state ``χ(k) = [Δχ_c(k); y_c(k)]`` with ``χ_c = [ṗ; p]`` from the measured
+   velocity and position (Eq. 6, 8); the previous measured state is kept for the difference.
+2. ``B_d(p)`` from the measured pose, held over the horizon; prediction ``Y = F·χ + Φ(p)·ΔT``
+   (Eq. 11–12); the reference held constant over the horizon (Eq. 14).
+3. The QP of Eq. 13 with ``T_min <= T(k+j) <= T_max``, ``T(k+j) = T(k-1) + Σ_{i<=j} ΔT(k+i)``,
+   for ``j < N_c``, solved by a named qpsolvers backend; the first move is applied.
+4. Motor torques by Eq. 15 from the optimal tensions and the reference motor speeds and
+   accelerations (inverse kinematics of the reference); no tension measurement.
+
+Everything that does not depend on the pose is computed once. The continuous input matrix
+factors as ``B_c(p) = Ḡ_c·V(p)`` with ``Ḡ_c = [-I/m; 0]`` constant, so ``B(p) = B̄·V(p)`` and
+``Φ(p) = Φ̄·blockdiag(V(p), …, V(p))``: the Hessian ``Φᵀ R_Y Φ + R_ΔT`` and the linear term come
+from the precomputed ``Φ̄ᵀ R_Y Φ̄``, ``Φ̄ᵀ R_Y F`` and ``Φ̄ᵀ R_Y F_des`` with a few 3×3 products.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import qpsolvers
+import scipy.linalg
+import scipy.sparse
+from numpy.typing import ArrayLike
+
+from baselines.base import Controller, FloatArray
+from cspr_gym import physics
+from cspr_gym.params import RobotParams
+
+__all__ = [
+    "MPC",
+    "augmented_model",
+    "continuous_model",
+    "prediction_matrices",
+    "zoh_discretize",
+    "zoh_double_integrator",
+]
+
+#: Backends that take the QP's matrices as dense arrays; the others get CSC matrices.
+_DENSE_SOLVERS = frozenset(qpsolvers.dense_solvers)
+#: What a backend may raise on a bad or numerically hard problem: a failed solve, not a crash.
+_SOLVE_ERRORS = (qpsolvers.QPError, ValueError, ArithmeticError, np.linalg.LinAlgError)
+#: A solution may leave the bounds by this much (N) before it counts as a failed solve.
+_BOUND_TOLERANCE = 1e-3
+
+
+# =========================================================================================
+# The model (Section 3.2) and the prediction matrices (Eq. 11–12)
+# =========================================================================================
+
+
+def continuous_model(mass: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Eq. 2–4 with the structure matrix factored out: ``(A_c, Ḡ_c, B_gc, C_c)``.
+
+    State ``χ_c = [ṗ; p]`` (m/s, m); ``B_c(p) = Ḡ_c·V(p)`` with ``Ḡ_c = [-I/m; 0]`` (1/kg).
+    """
+    eye, zero = np.eye(3), np.zeros((3, 3))
+    a_c = np.block([[zero, zero], [eye, zero]])
+    g_c = np.vstack([-eye / mass, zero])
+    b_gc = np.vstack([eye, zero])
+    c_c = np.hstack([zero, eye])
+    return a_c, g_c, b_gc, c_c
+
+
+def zoh_discretize(a_c: ArrayLike, b_c: ArrayLike, dt: float) -> tuple[FloatArray, FloatArray]:
+    """Zero-order-hold discretization by the matrix exponential: ``A_d = e^{A_c·dt}``,
+    ``B_d = ∫_0^dt e^{A_c·s} ds·B_c``, from ``expm([[A_c, B_c], [0, 0]]·dt)``."""
+    a = np.asarray(a_c, dtype=float)
+    b = np.asarray(b_c, dtype=float)
+    n, m = b.shape
+    block = np.zeros((n + m, n + m))
+    block[:n, :n] = a
+    block[:n, n:] = b
+    phi = scipy.linalg.expm(block * dt)
+    return phi[:n, :n], phi[:n, n:]
+
+
+def zoh_double_integrator(mass: float, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Exact ZOH of Eq. 2 in closed form (``A_c² = 0``): ``(A_d, Ḡ_d, B_gd)``.
+
+    ``A_d = I + A_c·dt``, ``∫e^{A_c s}ds = I·dt + A_c·dt²/2``; so ``B_d(p) = Ḡ_d·V(p)`` with
+    ``Ḡ_d = [-dt/m·I; -dt²/(2m)·I]`` and ``B_gd = [dt·I; dt²/2·I]``.
+    """
+    a_c, g_c, b_gc, _ = continuous_model(mass)
+    integral = np.eye(6) * dt + a_c * dt**2 / 2.0
+    return np.eye(6) + a_c * dt, integral @ g_c, integral @ b_gc
+
+
+def augmented_model(a_d: ArrayLike, b_d: ArrayLike, c_d: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Eq. 10: the model with embedded integrator, state ``χ = [Δχ_c; y_c]``, input ``ΔT``.
+
+    ``A = [[A_d, 0], [C_d·A_d, I]]``, ``B = [B_d; C_d·B_d]``, ``C = [0, I]``.
+    """
+    a = np.asarray(a_d, dtype=float)
+    b = np.asarray(b_d, dtype=float)
+    c = np.asarray(c_d, dtype=float)
+    n, q = a.shape[0], c.shape[0]
+    big_a = np.block([[a, np.zeros((n, q))], [c @ a, np.eye(q)]])
+    big_b = np.vstack([b, c @ b])
+    big_c = np.hstack([np.zeros((q, n)), np.eye(q)])
+    return big_a, big_b, big_c
+
+
+def prediction_matrices(
+    a: ArrayLike, b: ArrayLike, c: ArrayLike, prediction_horizon: int, control_horizon: int
+) -> tuple[FloatArray, FloatArray]:
+    """Eq. 12: ``F = [CA; CA²; …; CA^{N_p}]`` and the block lower-triangular Toeplitz
+    ``Φ`` with block (i, j) = ``C·A^{i-j}·B`` for ``i >= j`` (0-based), ``j < N_c``."""
+    a_ = np.asarray(a, dtype=float)
+    b_ = np.asarray(b, dtype=float)
+    c_ = np.asarray(c, dtype=float)
+    q, m = c_.shape[0], b_.shape[1]
+    n_p, n_c = prediction_horizon, control_horizon
+    f = np.empty((q * n_p, a_.shape[0]))
+    markov = np.empty((n_p, q, m))  # C·A^i·B, i = 0 … N_p-1
+    power = np.eye(a_.shape[0])
+    for i in range(n_p):
+        markov[i] = c_ @ power @ b_
+        power = power @ a_
+        f[q * i : q * (i + 1)] = c_ @ power
+    phi = np.zeros((q * n_p, m * n_c))
+    for j in range(n_c):
+        for i in range(j, n_p):
+            phi[q * i : q * (i + 1), m * j : m * (j + 1)] = markov[i - j]
+    return f, phi
+
+
+def _weights(value: float | Sequence[float], name: str, size: int, allow_zero: bool) -> FloatArray:
+    """A scalar or per-axis/per-cable weight as a length-``size`` array, validated."""
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.shape not in ((1,), (size,)):
+        raise ValueError(f"{name} must be a number or {size} numbers, got shape {arr.shape}")
+    bad = ~np.isfinite(arr) | (arr < 0.0) | ((arr == 0.0) & (not allow_zero))
+    if np.any(bad):
+        expected = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be finite and {expected}, got {value!r}")
+    return np.broadcast_to(arr, (size,)).astype(float)
+
+
+def _horizon(value: int, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1 (samples), got {value!r}")
+    return int(value)
+
+
+# =========================================================================================
+# The controller (Sections 3.3–3.4)
+# =========================================================================================
+
+
+class MPC(Controller):
+    """Pose-dependent MPC with embedded integrator, tension bounds in the QP (paper, Sec. 3).
+
+    Args:
+        params: the nominal robot (mass, anchors, motors, tension bounds, control period).
+        observation_structure: the env's ``observation_structure``.
+        prediction_horizon: N_p (samples); the paper's text says 90, its Table 1's
+            ``R_Y = I_240`` implies 80.
+        control_horizon: N_c (samples), 1 <= N_c <= N_p.
+        output_weight: R_Y = diag(w) over the horizon; a number or one per axis (1/m²).
+        tension_change_weight: R_ΔT = diag(w) over the control horizon; a number or one per
+            cable (1/N²).
+        solver: a qpsolvers backend in ``qpsolvers.available_solvers``; ``"daqp"`` (dual
+            active set, dense, exact) by default.
+
+    The QP's scale is irrelevant to its minimizer, so it is normalized to unit-size Hessian
+    entries (solver tolerances then mean the same for every backend). A failed solve keeps the
+    last tensions, sets ``last_solve_failed`` and counts in ``qp_failures`` (per episode).
+    """
+
+    name = "mpc"
+
+    def __init__(
+        self,
+        params: RobotParams,
+        observation_structure: dict[str, slice],
+        *,
+        prediction_horizon: int = 90,
+        control_horizon: int = 1,
+        output_weight: float | Sequence[float] = 1.0,
+        tension_change_weight: float | Sequence[float] = 1e-3,
+        solver: str = "daqp",
+    ) -> None:
+        super().__init__(params, observation_structure)
+        n_p = _horizon(prediction_horizon, "prediction_horizon")
+        n_c = _horizon(control_horizon, "control_horizon")
+        if n_c > n_p:
+            raise ValueError(f"control_horizon ({n_c}) must be <= prediction_horizon ({n_p})")
+        if solver not in qpsolvers.available_solvers:
+            raise ValueError(f"unknown QP solver {solver!r}; installed: {sorted(qpsolvers.available_solvers)}")
+        self.prediction_horizon = n_p
+        self.control_horizon = n_c
+        self.solver = solver
+        self.output_weight = _weights(output_weight, "output_weight", 3, allow_zero=False)
+        self.tension_change_weight = _weights(tension_change_weight, "tension_change_weight", 3, allow_zero=True)
+
+        # --- pose-independent precomputation (Eq. 5–14) -------------------------------------
+        a_d, g_d, _ = zoh_double_integrator(params.mass, params.control_period)
+        _, _, _, c_d = continuous_model(params.mass)
+        #: Eq. 10 with B(p) = B̄·V(p).
+        self.A, self.B_bar, self.C = augmented_model(a_d, g_d, c_d)
+        self.A_d, self.G_d, self.C_d = a_d, g_d, c_d
+        #: Eq. 12 with Φ(p) = Φ̄·blockdiag(V(p)).
+        self.F, self.Phi_bar = prediction_matrices(self.A, self.B_bar, self.C, n_p, n_c)
+        r_y = np.tile(self.output_weight, n_p)
+        self._phi_r = self.Phi_bar.T * r_y  # Φ̄ᵀ R_Y, (3N_c, 3N_p)
+        phi_r_phi = self._phi_r @ self.Phi_bar
+        r_dt = np.diag(np.tile(self.tension_change_weight, n_c))
+        # Normalization of the QP (same minimizer): Hessian entries of order one.
+        self._scale = 1.0 / float(np.mean(np.diag(phi_r_phi + r_dt)))
+        self._phi_r_phi = phi_r_phi * self._scale
+        self._r_dt = r_dt * self._scale
+        self._phi_r_f = (self._phi_r @ self.F) * self._scale  # Φ̄ᵀ R_Y F
+        self._phi_r_fdes = (self._phi_r @ np.tile(np.eye(3), (n_p, 1))) * self._scale  # Φ̄ᵀ R_Y F_des (Eq. 14)
+        # Absolute tensions over the control horizon: T(k+j) = T(k-1) + Σ_{i<=j} ΔT(k+i) = 1·T(k-1) + L·ΔT.
+        self._cumulative = np.kron(np.tril(np.ones((n_c, n_c))), np.eye(3))
+        self._g_ineq = np.vstack([self._cumulative, -self._cumulative])
+        self._sparse = solver not in _DENSE_SOLVERS
+        self._g_ineq_csc = scipy.sparse.csc_matrix(self._g_ineq)
+        self._t_min, self._t_max = params.tension_min, params.tension_max
+        self.reset()
+
+    # --- episode state ----------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the episode: previous state, last tensions, failure count, timings."""
+        super().reset()
+        self._previous_state: FloatArray | None = None
+        self.last_tensions: FloatArray | None = None
+        self.qp_failures = 0
+        self.last_solve_failed = False
+        #: How far the last solution's tensions lay outside the bounds before projection (N).
+        self.last_bound_violation = 0.0
+        self._steps = 0
+
+    def stats(self) -> dict[str, Any]:
+        """Counts of this episode: control steps, failed QP solves, and the solver's name."""
+        return {"steps": self._steps, "qp_failures": self.qp_failures, "solver": self.solver}
+
+    # --- the QP (Section 3.3) ---------------------------------------------------------------
+    def augmented_state(self, position: FloatArray, velocity: FloatArray) -> FloatArray:
+        """χ(k) = [Δχ_c(k); y_c(k)] (Eq. 6, 8) from the measured pose; Δ = 0 at the first step."""
+        chi_c = np.concatenate([velocity, position])
+        previous = chi_c if self._previous_state is None else self._previous_state
+        return np.concatenate([chi_c - previous, position])
+
+    def qp(
+        self,
+        state: FloatArray,
+        position: FloatArray,
+        reference: FloatArray,
+        previous_tensions: FloatArray,
+    ) -> qpsolvers.Problem:
+        """The QP of Eq. 13 in ΔT_{N_c} (N), as ``½xᵀPx + qᵀx`` with the tension bounds.
+
+        ``state`` is χ(k) (9,), ``position`` the pose for B_d(p) (m), ``reference`` r(k) (3,) held
+        over the horizon (Eq. 14) or one reference per predicted sample ``(N_p, 3)``, and
+        ``previous_tensions`` T(k-1) (N).
+        """
+        structure = physics.structure_matrix(position, self.params)
+        n_c = self.control_horizon
+        d = structure if n_c == 1 else np.kron(np.eye(n_c), structure)  # Φ(p) = Φ̄·D
+        hessian = d.T @ self._phi_r_phi @ d + self._r_dt
+        hessian = 0.5 * (hessian + hessian.T)
+        ref = np.asarray(reference, dtype=float)
+        if ref.shape == (3,):
+            target = self._phi_r_fdes @ ref
+        elif ref.shape == (self.prediction_horizon, 3):
+            target = (self._phi_r @ ref.reshape(-1)) * self._scale
+        else:
+            raise ValueError(f"reference must have shape (3,) or ({self.prediction_horizon}, 3) (m), got {ref.shape}")
+        linear = -d.T @ (target - self._phi_r_f @ state)
+        low = self._t_min - previous_tensions
+        high = self._t_max - previous_tensions
+        p_mat: Any = scipy.sparse.csc_matrix(hessian) if self._sparse else hessian
+        if n_c == 1:  # the constraints are bounds on ΔT(k) itself
+            return qpsolvers.Problem(p_mat, linear, lb=low, ub=high)
+        h = np.concatenate([np.tile(high, n_c), -np.tile(low, n_c)])
+        g_mat = self._g_ineq_csc if self._sparse else self._g_ineq
+        return qpsolvers.Problem(p_mat, linear, G=g_mat, h=h)
+
+    def solve(self, problem: qpsolvers.Problem) -> FloatArray | None:
+        """The optimal ΔT_{N_c} (N), or None when the backend finds no finite solution."""
+        try:
+            solution = qpsolvers.solve_problem(problem, solver=self.solver)
+        except _SOLVE_ERRORS:
+            return None
+        if solution is None or not solution.found or solution.x is None:
+            return None
+        x = np.asarray(solution.x, dtype=float)
+        if x.shape != (3 * self.control_horizon,) or not np.all(np.isfinite(x)):
+            return None
+        return x
+
+    def optimal_tensions(self, position: FloatArray, velocity: FloatArray, reference: FloatArray) -> FloatArray:
+        """T^MPC(k) (N): the first move of the QP's optimum added to T(k-1); updates the memory."""
+        state = self.augmented_state(position, velocity)
+        previous = self.last_tensions
+        if previous is None:  # first step: the mass at rest, held by the static tensions (nominal model)
+            previous = np.minimum(np.maximum(physics.static_tensions(position, self.params), self._t_min), self._t_max)
+        moves = self.solve(self.qp(state, position, reference, previous))
+        lo, hi = self._t_min, self._t_max
+        tensions = None if moves is None else previous + moves[:3]
+        if tensions is None or tensions.min() < lo - _BOUND_TOLERANCE or tensions.max() > hi + _BOUND_TOLERANCE:
+            self.qp_failures += 1
+            self.last_solve_failed = True
+            tensions = previous  # the last feasible tensions
+        else:
+            self.last_solve_failed = False
+            self.last_bound_violation = max(lo - float(tensions.min()), float(tensions.max()) - hi, 0.0)
+            tensions = np.minimum(np.maximum(tensions, lo), hi)  # removes the solver's tolerance only
+        self._previous_state = np.concatenate([velocity, position])
+        self.last_tensions = tensions
+        self._steps += 1
+        return tensions
+
+    # --- the control law --------------------------------------------------------------------
+    def control(self, obs: dict[str, FloatArray]) -> FloatArray:
+        """Motor torques (N·m): optimal tensions (Sec. 3.3), then Eq. 15 with reference motor motion."""
+        tensions = self.optimal_tensions(obs["position"], obs["velocity"], obs["reference_position"])
+        _, speeds, accels = physics.inverse_kinematics(
+            obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], self.params
+        )
+        return physics.motor_torques(tensions, speeds, accels, self.params)  # Eq. 15

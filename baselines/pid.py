@@ -1,0 +1,188 @@
+"""Task-space PID with gravity feed-forward and tension saturation after the fact.
+
+The classical competitor of the paper's MPC (its introduction: "standard industrial controllers
+… are not able to embed the positiveness constraints on the cable tensions … leading to the
+inclusion of a posteriori saturations"). Per control step (period T_s):
+
+1. Feedback force (N) on the position error ``e = p_ref - p``:
+   ``f = K_p·e + K_i·ξ + K_d·(ṗ_ref - ṗ)``, ``ξ`` the integral of ``e``.
+2. Desired acceleration ``p̈_des = p̈_ref + f/m`` (the reference acceleration term is optional).
+3. Tensions from Eq. 1, ``m·p̈ = m·g - V(p)·T``: ``V(p)·T = m·(g - p̈_des)``, at the measured
+   pose (gravity feed-forward included).
+4. Saturation to [T_min, T_max], element-wise, after the fact.
+5. Motor torques by Eq. 15 from these tensions and the reference motor speeds and
+   accelerations (inverse kinematics of the reference), as in the MPC.
+
+Gains by default from pole placement (:func:`pole_placement_gains`). Two variants: plain
+saturation (the integral keeps integrating while the tensions are clipped: windup) and
+back-calculation anti-windup (``anti_windup=True``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from baselines.base import Controller, FloatArray
+from cspr_gym import physics
+from cspr_gym.params import RobotParams
+
+__all__ = ["DEFAULT_BANDWIDTH", "PID", "pole_placement_gains", "sampled_axis_loop"]
+
+#: Default closed-loop bandwidth ω_n (rad/s). The unconstrained MPC of the paper (N_p = 90,
+#: R_Y = I, R_ΔT = 1e-3·I), linearized at the home pose, has its dominant poles at
+#: |s| ≈ 10.7 rad/s (-7.2 ± 7.7j), so 10 rad/s asks the PID for the same speed. It is far below
+#: the 2 ms sampling (ω_n·T_s = 0.02: the hold adds ω_n·T_s/2 = 0.6° of phase lag), so the
+#: continuous-time design holds; on the paper's 1 m step the tensions saturate either way.
+DEFAULT_BANDWIDTH = 10.0
+
+
+def pole_placement_gains(mass: float, bandwidth: float) -> tuple[float, float, float]:
+    """``(K_p, K_i, K_d)`` placing the per-axis loop's three poles at ``s = -ω_n``.
+
+    Per axis, with the gravity feed-forward, the mass is a double integrator ``m·ẍ = f`` and
+    the closed loop's characteristic polynomial is ``m·s³ + K_d·s² + K_p·s + K_i``; matching
+    ``m·(s + ω_n)³`` gives ``K_p = 3mω_n²`` (N/m), ``K_i = mω_n³`` (N/(m·s)), ``K_d = 3mω_n`` (N·s/m).
+    """
+    if not (np.isfinite(mass) and mass > 0.0):
+        raise ValueError(f"mass must be a finite number > 0 (kg), got {mass!r}")
+    if not (np.isfinite(bandwidth) and bandwidth > 0.0):
+        raise ValueError(f"bandwidth must be a finite number > 0 (rad/s), got {bandwidth!r}")
+    w = float(bandwidth)
+    return 3.0 * mass * w**2, mass * w**3, 3.0 * mass * w
+
+
+def sampled_axis_loop(mass: float, dt: float, kp: float, ki: float, kd: float) -> NDArray[np.float64]:
+    """State matrix of one axis's sampled closed loop, state ``[x, ẋ, ξ]``, reference 0.
+
+    Exact ZOH of ``m·ẍ = f`` over ``dt`` (s), ``f(k) = -K_p·x - K_d·ẋ + K_i·ξ`` held over the
+    period, ``ξ(k+1) = ξ(k) - dt·x(k)`` (the unsaturated controller of :class:`PID`).
+    """
+    row_f = np.array([-kp, -kd, ki])
+    plant = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [-dt, 0.0, 1.0]])
+    gain = np.array([dt**2 / (2.0 * mass), dt / mass, 0.0])
+    return plant + np.outer(gain, row_f)
+
+
+def _axis_gains(value: float | Sequence[float], name: str) -> FloatArray:
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.shape not in ((1,), (3,)):
+        raise ValueError(f"{name} must be a number or one per axis (3 numbers), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0.0):
+        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+    return np.broadcast_to(arr, (3,)).astype(float)
+
+
+class PID(Controller):
+    """Task-space PID → tensions through the structure matrix → saturation → Eq. 15.
+
+    Args:
+        params: the nominal robot.
+        observation_structure: the env's ``observation_structure``.
+        bandwidth: ω_n (rad/s) of the pole placement used for the gains not given explicitly.
+        proportional_gain, integral_gain, derivative_gain: K_p (N/m), K_i (N/(m·s)),
+            K_d (N·s/m), a number or one per axis; ``None`` takes the pole-placement value.
+        acceleration_feedforward: add the reference acceleration to the desired acceleration
+            (default on: the model-based feed-forward the paper's introduction ascribes to
+            industrial PID schemes; it leaves the feedback only the model errors). Eq. 15 always
+            uses the reference motor speeds and accelerations.
+        anti_windup: back-calculation (``True``) or plain saturation (``False``).
+        tracking_time: back-calculation time constant T_t (s); ``None``: ``sqrt(T_i·T_d)``
+            (Åström–Hägglund), ``√3/ω_n`` for the pole-placement gains.
+
+    Back-calculation rather than conditional integration: the saturation acts on the three
+    cable tensions while the integral lives on the three axes, coupled through V(p); the force
+    the clipped tensions actually give, ``-V·T_sat``, tells each axis exactly how much of its
+    demand was lost, ``ξ̇ = e + (f_achieved - f_desired)/(K_i·T_t)``, with no rule for which axis
+    to freeze when one cable saturates.
+    """
+
+    name = "pid"
+
+    def __init__(
+        self,
+        params: RobotParams,
+        observation_structure: dict[str, slice],
+        *,
+        bandwidth: float = DEFAULT_BANDWIDTH,
+        proportional_gain: float | Sequence[float] | None = None,
+        integral_gain: float | Sequence[float] | None = None,
+        derivative_gain: float | Sequence[float] | None = None,
+        acceleration_feedforward: bool = True,
+        anti_windup: bool = False,
+        tracking_time: float | None = None,
+    ) -> None:
+        super().__init__(params, observation_structure)
+        kp0, ki0, kd0 = pole_placement_gains(params.mass, bandwidth)
+        self.bandwidth = float(bandwidth)
+        self.kp = _axis_gains(kp0 if proportional_gain is None else proportional_gain, "proportional_gain")
+        self.ki = _axis_gains(ki0 if integral_gain is None else integral_gain, "integral_gain")
+        self.kd = _axis_gains(kd0 if derivative_gain is None else derivative_gain, "derivative_gain")
+        m, dt = params.mass, params.control_period
+        for axis in range(3):
+            kp, ki, kd = self.kp[axis], self.ki[axis], self.kd[axis]
+            # Routh–Hurwitz for m·s³ + K_d·s² + K_p·s + K_i: all > 0 and K_d·K_p > m·K_i.
+            if kp <= 0.0 or kd <= 0.0 or kd * kp <= m * ki:
+                raise ValueError(
+                    f"gains of axis {'xyz'[axis]} (K_p={kp}, K_i={ki}, K_d={kd}) give an unstable loop: "
+                    f"need K_p > 0, K_d > 0 and K_d·K_p > m·K_i = {m * ki}"
+                )
+            radius = float(np.max(np.abs(np.linalg.eigvals(sampled_axis_loop(m, dt, kp, ki, kd)))))
+            if radius >= 1.0:
+                raise ValueError(
+                    f"gains of axis {'xyz'[axis]} (K_p={kp}, K_i={ki}, K_d={kd}) are too high for the "
+                    f"{dt} s control period: the sampled loop is unstable (spectral radius {radius:.3f})"
+                )
+        if not isinstance(acceleration_feedforward, bool) or not isinstance(anti_windup, bool):
+            raise ValueError("acceleration_feedforward and anti_windup must be True or False")
+        self.acceleration_feedforward = acceleration_feedforward
+        self.anti_windup = anti_windup
+        if tracking_time is None:
+            # T_t = sqrt(T_i·T_d) = sqrt(K_d/K_i) with T_i = K_p/K_i, T_d = K_d/K_p; unused where K_i = 0.
+            self.tracking_time = np.sqrt(self.kd / np.where(self.ki > 0.0, self.ki, self.kd))
+        elif not (np.isfinite(tracking_time) and tracking_time > 0.0):
+            raise ValueError(f"tracking_time must be a finite number > 0 (s), got {tracking_time!r}")
+        else:
+            self.tracking_time = np.full(3, float(tracking_time))
+        self.name = "pid-antiwindup" if anti_windup else "pid"
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode: integral of the error, saturation record, timings."""
+        super().reset()
+        #: Integral ξ of the position error (m·s).
+        self.integral = np.zeros(3)
+        #: Tensions before and after the saturation at the last step (N).
+        self.last_desired_tensions: FloatArray | None = None
+        self.last_tensions: FloatArray | None = None
+        #: Control steps of this episode with at least one tension clipped.
+        self.saturated_steps = 0
+
+    def control(self, obs: dict[str, FloatArray]) -> FloatArray:
+        """Motor torques (N·m) for one observation."""
+        prm = self.params
+        p, v = obs["position"], obs["velocity"]
+        error = obs["reference_position"] - p
+        force = self.kp * error + self.ki * self.integral + self.kd * (obs["reference_velocity"] - v)
+        acc = force / prm.mass
+        if self.acceleration_feedforward:
+            acc = acc + obs["reference_acceleration"]
+        desired = physics.inverse_dynamics_tensions(p, acc, prm)  # Eq. 1: V·T = m(g - p̈_des)
+        tensions = np.minimum(np.maximum(desired, prm.tension_min), prm.tension_max)
+        clipped = bool(np.any(tensions != desired))
+        rate = error
+        if self.anti_windup and clipped:
+            # f_achieved - f_desired = -V·(T_sat - T_des): the force the saturation took away (N).
+            lost = -physics.structure_matrix(p, prm) @ (tensions - desired)
+            gain = np.where(self.ki > 0.0, self.ki, np.inf)  # no integral, nothing to unwind
+            rate = error + lost / (gain * self.tracking_time)
+        self.integral = self.integral + prm.control_period * rate
+        self.saturated_steps += clipped
+        self.last_desired_tensions = desired
+        self.last_tensions = tensions
+        _, speeds, accels = physics.inverse_kinematics(
+            obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], prm
+        )
+        return physics.motor_torques(tensions, speeds, accels, prm)  # Eq. 15

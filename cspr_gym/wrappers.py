@@ -1,0 +1,353 @@
+"""Gymnasium wrappers that help an RL agent learn on ``CSPR-v0``; each is documented and optional.
+
+The transforms live in small plain classes (:class:`TrackingFeatures`, :class:`Residual`) that
+both the wrappers (during training) and :class:`baselines.rl.RLController` (at deployment, on
+raw observations) call, so an agent sees exactly the same inputs and outputs in both places.
+
+- :class:`ResidualFeedForward`: the agent's action in [-1, 1]³ is a *correction* added to the
+  nominal model's full inverse-dynamics feed-forward torques of the reference
+  (:func:`cspr_gym.physics.feedforward_torques`: tensions by Eq. 1, torques by Eq. 15). The
+  correction is either a task-space force on the mass (N, mapped to tensions through the
+  structure matrix at the reference pose) or motor torques (N·m).
+- :class:`TrackingErrorObservation`: replaces the observation by the tracking error p_ref - p,
+  the velocity error, the integral of the tracking error (clamped: anti-windup), and chosen raw
+  blocks (by default the measured position and the reference acceleration).
+- :class:`AliveBonus`: a constant reward per step while the episode lasts, and an early end when
+  the tracking error is hopeless, so that leaving the workspace is never the best the agent can
+  do under the env's all-negative reward.
+
+For plain torque actions use ``gymnasium.wrappers.RescaleAction(env, -1.0, 1.0)``; for
+observation normalization use SB3's ``VecNormalize`` (saved with the model).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from cspr_gym import physics
+from cspr_gym.params import RobotParams
+
+FloatArray = NDArray[np.float64]
+
+#: Bound of the raw blocks kept in the features (their SI units); far beyond anything physical.
+_KEEP_LIMIT = 1e4
+#: Action modes of :class:`Residual`: a task-space force on the mass (N) or motor torques (N·m).
+RESIDUAL_MODES = ("force", "torque")
+
+
+def _positive(value: float, name: str, unit: str) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"{name} must be a positive finite number ({unit}), got {value!r}")
+    return v
+
+
+def _structure_of(env: gym.Env[Any, Any]) -> dict[str, slice]:
+    structure = getattr(env.unwrapped, "observation_structure", None)
+    if not isinstance(structure, dict):
+        raise ValueError("the wrapped env must provide observation_structure (a CSPR-v0 env)")
+    return dict(structure)
+
+
+def _nominal_of(env: gym.Env[Any, Any]) -> RobotParams:
+    params = getattr(env.unwrapped, "nominal_params", None)
+    if not isinstance(params, RobotParams):
+        raise ValueError("the wrapped env must provide nominal_params (a CSPR-v0 env)")
+    return params
+
+
+# --- residual action ------------------------------------------------------------------------
+
+
+class Residual:
+    """Action in [-1, 1]³ → motor torques (N·m): nominal feed-forward plus a bounded correction.
+
+    ``mode="force"``: the action times ``limit`` (N) is an extra force ΔF on the mass; the extra
+    tensions solve -V(p)·ΔT = ΔF (Eq. 1, V the nominal structure matrix at the reference pose)
+    and the extra torques are r·ΔT (Eq. 15's tension term). ``mode="torque"``: the action times
+    ``limit`` (N·m) is added to the torques directly. Uses only the observation and the nominal
+    robot, so a controller can apply it outside an env.
+    """
+
+    def __init__(
+        self, params: RobotParams, observation_structure: dict[str, slice], mode: str = "force", limit: float = 10.0
+    ) -> None:
+        if mode not in RESIDUAL_MODES:
+            raise ValueError(f"residual mode must be one of {RESIDUAL_MODES}, got {mode!r}")
+        unit = "N" if mode == "force" else "N·m"
+        self.limit = _positive(limit, "residual limit", unit)
+        self.mode = mode
+        self.params = params
+        self.structure = observation_structure
+        self.radius = np.asarray(params.drum_radius, dtype=float)
+
+    def torques(self, observation: NDArray[Any], action: NDArray[Any]) -> tuple[FloatArray, FloatArray]:
+        """(feed-forward, correction) motor torques (N·m) for one raw observation and one action in
+        [-1, 1]³; the command is their sum."""
+        obs = np.asarray(observation, dtype=np.float64)
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(3), -1.0, 1.0)
+        s = self.structure
+        torque = physics.feedforward_torques(
+            obs[s["reference_position"]], obs[s["reference_velocity"]], obs[s["reference_acceleration"]], self.params
+        )
+        if self.mode == "torque":
+            return torque, self.limit * a
+        # the structure matrix at the reference pose: always inside the workspace and well
+        # conditioned, unlike the measured pose of a robot that went astray
+        v = physics.structure_matrix(obs[s["reference_position"]], self.params)
+        extra_tensions = np.linalg.solve(v, -self.limit * a)  # -V·ΔT = ΔF (Eq. 1)
+        return torque, self.radius * extra_tensions  # r·ΔT (Eq. 15)
+
+
+class ResidualFeedForward(gym.Wrapper[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], Any]):
+    """The agent corrects the nominal inverse-dynamics feed-forward instead of commanding raw torques.
+
+    Action: `Box(-1, 1, (3,), float32)`, scaled by ``limit`` (N for ``mode="force"``, N·m for
+    ``mode="torque"``) and added to :func:`cspr_gym.physics.feedforward_torques` of the reference
+    in the observation (see :class:`Residual`). The env saturates the sum at its torque limit.
+    Observations, rewards and ``info`` pass through unchanged; ``info["residual_torque"]`` is the
+    correction actually added (N·m). With a zero action the agent *is* the feed-forward controller,
+    so it starts from a working controller and learns the feedback that the model misses.
+    Wrap it directly around the env (it needs the raw observation).
+    """
+
+    def __init__(self, env: gym.Env[NDArray[np.float32], NDArray[np.float32]], mode: str = "force", limit: float = 10.0):
+        super().__init__(env)
+        self.residual = Residual(_nominal_of(env), _structure_of(env), mode, limit)
+        self.action_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+        self._last_obs: NDArray[np.float32] | None = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset the env and remember the observation the next action is based on."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._last_obs = obs
+        return obs, info
+
+    def step(
+        self, action: NDArray[np.float32]
+    ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
+        """Apply feed-forward + correction; ValueError for a non-finite or misshapen action."""
+        if self._last_obs is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.size != 3 or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 3 finite numbers in [-1, 1], got {a.tolist()}")
+        feedforward, correction = self.residual.torques(self._last_obs, a)
+        obs, reward, terminated, truncated, info = self.env.step((feedforward + correction).astype(np.float32))
+        info["residual_torque"] = correction
+        self._last_obs = obs
+        return obs, reward, terminated, truncated, info
+
+
+# --- tracking-error observation -------------------------------------------------------------
+
+
+class TrackingFeatures:
+    """Raw ``CSPR-v0`` observations → the agent's features, with the integral's state.
+
+    Features, in order (see :attr:`structure`): ``error`` p_ref - p (m), ``velocity_error``
+    v_ref - v (m/s), ``integral_error`` ∫(p_ref - p) dt (m·s) if ``integral``, then each block of
+    ``keep`` from the raw observation. The errors are clipped to ±``error_limit`` and
+    ±``velocity_error_limit``, the integral to ±``integral_limit`` (anti-windup), so a far-off
+    state (e.g. a step of the reference) looks like a large but familiar one. ``dt`` is the
+    agent period (s), the time between two calls.
+    """
+
+    def __init__(
+        self,
+        observation_structure: dict[str, slice],
+        dt: float,
+        integral: bool = True,
+        keep: Sequence[str] = ("position", "reference_acceleration"),
+        error_limit: float = 0.05,
+        velocity_error_limit: float = 0.5,
+        integral_limit: float = 0.01,
+    ) -> None:
+        self.dt = _positive(dt, "dt", "s")
+        self.error_limit = _positive(error_limit, "error_limit", "m")
+        self.velocity_error_limit = _positive(velocity_error_limit, "velocity_error_limit", "m/s")
+        self.integral_limit = _positive(integral_limit, "integral_limit", "m·s")
+        unknown = [k for k in keep if k not in observation_structure]
+        if unknown:
+            raise ValueError(f"keep lists unknown observation blocks {unknown}; available: {sorted(observation_structure)}")
+        self.source = dict(observation_structure)
+        self.integral = bool(integral)
+        self.keep = tuple(keep)
+        blocks = [("error", 3), ("velocity_error", 3)] + ([("integral_error", 3)] if self.integral else [])
+        blocks += [(k, observation_structure[k].stop - observation_structure[k].start) for k in self.keep]
+        self.structure: dict[str, slice] = {}
+        start = 0
+        for name, size in blocks:
+            self.structure[name] = slice(start, start + size)
+            start += size
+        self.size = start
+        self._integral = np.zeros(3)
+
+    def reset(self) -> None:
+        """Zero the integral (start of an episode)."""
+        self._integral = np.zeros(3)
+
+    def __call__(self, observation: NDArray[Any]) -> NDArray[np.float32]:
+        """Features of one raw observation; advances the integral by one agent period."""
+        # a reading that forward kinematics could not resolve (e.g. a slack cable) is not finite:
+        # it becomes 0 here, and the clipping below bounds the rest
+        obs = np.nan_to_num(np.asarray(observation, dtype=np.float64), nan=0.0)
+        s = self.source
+        error = obs[s["reference_position"]] - obs[s["position"]]
+        velocity_error = obs[s["reference_velocity"]] - obs[s["velocity"]]
+        parts = [np.clip(error, -self.error_limit, self.error_limit)]
+        parts.append(np.clip(velocity_error, -self.velocity_error_limit, self.velocity_error_limit))
+        if self.integral:
+            self._integral = np.clip(self._integral + error * self.dt, -self.integral_limit, self.integral_limit)
+            parts.append(self._integral.copy())
+        parts += [np.clip(obs[s[k]], -_KEEP_LIMIT, _KEEP_LIMIT) for k in self.keep]
+        return np.concatenate(parts).astype(np.float32)
+
+
+class TrackingErrorObservation(gym.Wrapper[NDArray[np.float32], Any, NDArray[np.float32], Any]):
+    """Observe the tracking error, its rate and its integral instead of raw positions.
+
+    Observation: `Box(-inf, inf, (9 + kept,), float32)` with the blocks of
+    :class:`TrackingFeatures` (``self.observation_structure`` maps names to slices). Units:
+    m, m/s, m·s, then the kept raw blocks in their own units. The integral is reset with the env.
+    Place it outside :class:`ResidualFeedForward` (which needs the raw observation).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[NDArray[np.float32], Any],
+        integral: bool = True,
+        keep: Sequence[str] = ("position", "reference_acceleration"),
+        error_limit: float = 0.05,
+        velocity_error_limit: float = 0.5,
+        integral_limit: float = 0.01,
+    ) -> None:
+        super().__init__(env)
+        dt = getattr(env.unwrapped, "dt", None)
+        if not isinstance(dt, float):
+            raise ValueError("the wrapped env must provide dt, the agent period in s (a CSPR-v0 env)")
+        self.features = TrackingFeatures(
+            _structure_of(env), dt, integral, keep, error_limit, velocity_error_limit, integral_limit
+        )
+        self.observation_structure = dict(self.features.structure)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (self.features.size,), dtype=np.float32)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset the env and the integral."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.features.reset()
+        return self.features(obs), info
+
+    def step(self, action: Any) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step the env and turn its observation into features."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self.features(obs), reward, terminated, truncated, info
+
+
+# --- fixed evaluation references ------------------------------------------------------------
+
+
+class FixedReferences(gym.Wrapper[Any, Any, Any, Any]):
+    """Cycle through a fixed list of references, one per episode (e.g. held-out ``random-<seed>``).
+
+    Each ``reset`` passes the next name as ``options["reference"]``, so an evaluation callback
+    compares checkpoints on the same paths every time.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], references: Sequence[str]) -> None:
+        super().__init__(env)
+        if len(references) == 0 or not all(isinstance(r, str) for r in references):
+            raise ValueError(f"references must be a non-empty list of reference names, got {references!r}")
+        self.references = list(references)
+        self._next = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset the env on the next reference of the list."""
+        chosen = self.references[self._next % len(self.references)]
+        self._next += 1
+        return self.env.reset(seed=seed, options={**(options or {}), "reference": chosen})
+
+
+# --- reward shaping -------------------------------------------------------------------------
+
+
+class AliveBonus(gym.Wrapper[Any, Any, Any, Any]):
+    """Add ``bonus`` to the reward of every step, and end hopeless episodes early.
+
+    The env's reward is never positive, so without a bonus ending the episode (leaving the
+    workspace) would look attractive to the agent. With the bonus the agent gains by staying
+    alive. If ``max_tracking_error`` (m) is set, the episode terminates once
+    ``info["tracking_error"]`` exceeds it (``info["termination_reason"] = "tracking_error_limit"``),
+    which saves samples on states the agent cannot recover from. For training only: it changes
+    no observation and no action, so a deployed agent does not need it.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], bonus: float = 1.0, max_tracking_error: float | None = None) -> None:
+        super().__init__(env)
+        b = float(bonus)
+        if not (math.isfinite(b) and b >= 0.0):
+            raise ValueError(f"bonus must be a finite number >= 0 (reward per step), got {bonus!r}")
+        self.bonus = b
+        self.max_tracking_error = (
+            None if max_tracking_error is None else _positive(max_tracking_error, "max_tracking_error", "m")
+        )
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step the env; add the bonus unless the episode terminated."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if (
+            not terminated
+            and self.max_tracking_error is not None
+            and float(info.get("tracking_error", 0.0)) > self.max_tracking_error
+        ):
+            terminated = True
+            info["termination_reason"] = "tracking_error_limit"
+        return obs, float(reward) + (0.0 if terminated else self.bonus), terminated, truncated, info
+
+
+# --- rl-zoo's ``env_wrapper`` specification ---------------------------------------------------
+
+
+def wrapper_specs(spec: object) -> list[tuple[str, dict[str, Any]]]:
+    """rl-zoo's ``env_wrapper`` hyperparameter (a name, a ``{name: kwargs}`` or a list of them)
+    as ``[(dotted class name, kwargs), ...]``, innermost first."""
+    if spec is None:
+        return []
+    items = spec if isinstance(spec, list) else [spec]
+    out: list[tuple[str, dict[str, Any]]] = []
+    for item in items:
+        if isinstance(item, str):
+            out.append((item, {}))
+        elif isinstance(item, dict) and len(item) == 1:
+            name, kwargs = next(iter(item.items()))
+            if not isinstance(name, str) or not isinstance(kwargs or {}, dict):
+                raise ValueError(f"env_wrapper entry must be 'module.Class' or {{'module.Class': kwargs}}, got {item!r}")
+            out.append((name, dict(kwargs or {})))
+        else:
+            raise ValueError(f"env_wrapper entry must be 'module.Class' or {{'module.Class': kwargs}}, got {item!r}")
+    return out
+
+
+def apply_wrappers(env: gym.Env[Any, Any], spec: object) -> gym.Env[Any, Any]:
+    """Wrap ``env`` with rl-zoo's ``env_wrapper`` specification (see :func:`wrapper_specs`)."""
+    import importlib
+
+    for name, kwargs in wrapper_specs(spec):
+        module_name, _, class_name = name.rpartition(".")
+        try:
+            cls = getattr(importlib.import_module(module_name), class_name)
+        except (ImportError, AttributeError, ValueError) as exc:
+            raise ValueError(f"cannot import env_wrapper {name!r}: {exc}") from exc
+        env = cls(env, **kwargs)
+    return env

@@ -1,0 +1,463 @@
+"""The simulator checked against physics: statics, energy, an independent high-accuracy integrator,
+Eq. 1 and Eq. 15, kinematics by finite differences, slack and re-tautening, elastic cables.
+
+Geometry, energy and momentum are recomputed here from first principles (anchors, drum radii,
+inertias) rather than through the helpers under test.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from cspr_gym import physics
+from cspr_gym.params import RobotParams
+from cspr_gym.references import make_reference, random_reference
+
+PARAMS = RobotParams()
+FRICTIONLESS = PARAMS.replace(viscous_friction=(0.0, 0.0, 0.0))
+#: Statically feasible poses (all static tensions > 0) spread over the workspace (m).
+POSES = [(0.0, 0.0, -0.5), (0.3, 0.2, -1.0), (-0.35, 0.3, -0.7), (0.1, -0.4, -1.6), (0.6, 0.6, -0.2)]
+
+
+# --- first-principles helpers -------------------------------------------------------------
+
+
+def _units(p: np.ndarray, params: RobotParams) -> tuple[np.ndarray, np.ndarray]:
+    """Cable lengths (3,) and unit vectors (rows, anchor → mass) at p."""
+    diff = np.asarray(p, dtype=float) - np.asarray(params.anchors, dtype=float)
+    lengths = np.linalg.norm(diff, axis=1)
+    return lengths, diff / lengths[:, None]
+
+
+def _gap(state: np.ndarray, params: RobotParams) -> np.ndarray:
+    """Free cable length minus anchor-to-mass distance (m): >= 0 for a rigid cable."""
+    l0 = np.linalg.norm(np.asarray(params.home_position) - np.asarray(params.anchors), axis=1)
+    lengths, _ = _units(state[:3], params)
+    return l0 - np.asarray(params.drum_radius) * state[6:9] - lengths
+
+
+def _gap_rate(state: np.ndarray, params: RobotParams) -> np.ndarray:
+    """d(gap)/dt (m/s): > 0 separating, < 0 closing."""
+    _, u = _units(state[:3], params)
+    return -np.asarray(params.drum_radius) * state[9:12] - u @ state[3:6]
+
+
+def _energy(state: np.ndarray, params: RobotParams) -> float:
+    """Kinetic energy of mass and drums plus gravity's potential energy (J)."""
+    kinetic = 0.5 * params.mass * state[3:6] @ state[3:6] + 0.5 * np.asarray(params.motor_inertia) @ state[9:12] ** 2
+    return float(kinetic + params.mass * params.gravity * state[2])
+
+
+def _moving_state(p: np.ndarray, v: np.ndarray, params: RobotParams) -> np.ndarray:
+    """Taut-cable state at p with mass velocity v: θ̇ = -u·v / r."""
+    state = physics.initial_state(p, params)
+    _, u = _units(p, params)
+    state[3:6] = v
+    state[9:12] = -(u @ v) / np.asarray(params.drum_radius)
+    return state
+
+
+def _run(state: np.ndarray, torques: np.ndarray, params: RobotParams, substeps: int = 1) -> dict[str, np.ndarray]:
+    """Step through a (K, 3) torque sequence; returns states (K+1, 12), tensions and slack (K, 3)."""
+    states, tensions, slack = [state.copy()], [], []
+    for tq in torques:
+        state, t, s = physics.step(state, tq, params, substeps=substeps)
+        states.append(state.copy())
+        tensions.append(t.copy())
+        slack.append(s.copy())
+    return {"states": np.array(states), "tensions": np.array(tensions), "slack": np.array(slack)}
+
+
+# --- statics ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("pose", POSES)
+def test_static_tensions_balance_gravity(pose: tuple[float, float, float]) -> None:
+    p = np.array(pose)
+    t = physics.static_tensions(p, PARAMS)
+    _, u = _units(p, PARAMS)
+    # the cables pull the mass with -Σ T_i·u_i; at rest that cancels gravity m·g (Eq. 1 with p̈ = 0)
+    np.testing.assert_allclose(u.T @ t, PARAMS.mass * PARAMS.gravity_vector, atol=1e-12)
+    assert t.min() > 0.0
+    np.testing.assert_allclose(physics.holding_torques(p, PARAMS), np.asarray(PARAMS.drum_radius) * t, rtol=1e-15)
+
+
+def test_static_tensions_broadcast_and_symmetry() -> None:
+    pts = np.array(POSES)
+    np.testing.assert_allclose(physics.static_tensions(pts, PARAMS), [physics.static_tensions(q, PARAMS) for q in pts])
+    v = physics.structure_matrix(pts, PARAMS)
+    assert v.shape == (len(POSES), 3, 3)
+    np.testing.assert_allclose(v[1][:, 2], _units(pts[1], PARAMS)[1][2])  # column i is u_i
+    t = physics.static_tensions((0.0, 0.0, -0.5), PARAMS)  # mirror symmetric about x = 0
+    assert t[0] == pytest.approx(t[1], rel=1e-14)
+
+
+@pytest.mark.parametrize("pose", POSES)
+def test_holding_torques_keep_the_mass_still(pose: tuple[float, float, float]) -> None:
+    p = np.array(pose)
+    run = _run(physics.initial_state(p, PARAMS), np.tile(physics.holding_torques(p, PARAMS), (1000, 1)), PARAMS)
+    drift = np.abs(run["states"][:, :3] - p).max()
+    assert drift < 1e-9  # over 2 s (measured: below 1e-16 m)
+    assert np.abs(run["states"][:, 3:6]).max() < 1e-9
+    assert not run["slack"].any()
+    np.testing.assert_allclose(run["tensions"], np.tile(physics.static_tensions(p, PARAMS), (1000, 1)), atol=1e-9)
+
+
+def test_holding_torques_with_coulomb_friction() -> None:
+    """At rest the smooth Coulomb term is zero, so the same holding torques hold."""
+    params = PARAMS.replace(coulomb_friction=(0.05, 0.05, 0.05))
+    p = np.array(POSES[1])
+    run = _run(physics.initial_state(p, params), np.tile(physics.holding_torques(p, params), (500, 1)), params)
+    assert np.abs(run["states"][:, :3] - p).max() < 1e-9
+
+
+def test_zero_torque_moves_the_mass() -> None:
+    """The hold test has teeth: 1 % less torque and the mass drifts by far more than 1e-9 m."""
+    p = np.array(POSES[0])
+    run = _run(physics.initial_state(p, PARAMS), np.tile(0.99 * physics.holding_torques(p, PARAMS), (200, 1)), PARAMS)
+    assert np.abs(run["states"][-1, :3] - p).max() > 1e-4
+
+
+# --- energy -------------------------------------------------------------------------------
+
+
+def test_mechanical_energy_matches_first_principles() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        s = rng.normal(size=12)
+        assert physics.mechanical_energy(s, PARAMS) == pytest.approx(_energy(s, PARAMS), rel=1e-14)
+
+
+def test_energy_conserved_without_friction_and_torque() -> None:
+    """Table 1, no friction, no torque: the mass falls and spins the drums; cables stay taut."""
+    state = physics.initial_state((0.1, 0.1, -0.8), FRICTIONLESS)
+    run = _run(state, np.zeros((1000, 3)), FRICTIONLESS)
+    energy = np.array([_energy(s, FRICTIONLESS) for s in run["states"]])
+    rel = np.abs(energy - energy[0]).max() / abs(energy[0])
+    assert rel < 1e-6  # over 2 s (measured: ~1e-12)
+    assert not run["slack"].any() and run["tensions"].min() > 0.0
+    assert np.abs(_gap(run["states"][-1], FRICTIONLESS)).max() < 1e-9
+    final = run["states"][-1]
+    drums = 0.5 * np.asarray(FRICTIONLESS.motor_inertia) @ final[9:12] ** 2
+    assert final[2] < -10.0  # it really fell
+    assert drums > 1e-3 * abs(energy[0])  # the drums' share is far above the tolerance
+
+
+def test_energy_conserved_heavy_drums_swinging() -> None:
+    """Heavy drums and a sideways start: a 3-D motion where the drums hold a large part of the energy."""
+    params = FRICTIONLESS.replace(motor_inertia=(4e-3, 6e-3, 5e-3))
+    state = _moving_state(np.array([0.2, -0.1, -0.9]), np.array([0.6, 0.4, 0.1]), params)
+    run = _run(state, np.zeros((1000, 3)), params)
+    energy = np.array([_energy(s, params) for s in run["states"]])
+    assert np.abs(energy - energy[0]).max() / abs(energy[0]) < 1e-6
+    assert not run["slack"].any()
+    assert np.abs(_gap_rate(run["states"][-1], params)).max() < 1e-9
+
+
+def test_work_of_held_torques_equals_energy_change() -> None:
+    """No friction, piecewise-constant torques: ΔE over a step = Σ C_m,i·Δθ_i exactly (up to RK4 error)."""
+    ref = make_reference("circle", FRICTIONLESS)
+    t = np.arange(round(ref.duration / FRICTIONLESS.control_period)) * FRICTIONLESS.control_period
+    tq = physics.feedforward_torques(*ref.sample(t), FRICTIONLESS)
+    run = _run(physics.initial_state(ref.initial_position, FRICTIONLESS), tq, FRICTIONLESS)
+    states = run["states"]
+    energy = np.array([_energy(s, FRICTIONLESS) for s in states])
+    work = np.sum(tq * np.diff(states[:, 6:9], axis=0), axis=1)
+    np.testing.assert_allclose(np.diff(energy), work, atol=1e-9)
+    assert np.abs(work).max() > 1e-3
+
+
+def test_friction_dissipates() -> None:
+    state = physics.initial_state((0.1, 0.1, -0.8), PARAMS.replace(viscous_friction=(1e-3, 1e-3, 1e-3)))
+    params = PARAMS.replace(viscous_friction=(1e-3, 1e-3, 1e-3))
+    run = _run(state, np.zeros((300, 3)), params)
+    energy = np.array([_energy(s, params) for s in run["states"]])
+    assert np.all(np.diff(energy) < 0.0)
+
+
+# --- integrator accuracy ------------------------------------------------------------------
+
+
+def test_rk4_agrees_with_solve_ivp() -> None:
+    """RK4 at 2 ms vs DOP853 (rtol = atol = 1e-12) over 5 s of the circle's motion, same ZOH torques."""
+    ref = make_reference("circle", PARAMS)
+    dt = PARAMS.control_period
+    t = ref.motion_start + np.arange(round(5.0 / dt)) * dt
+    torques = physics.feedforward_torques(*ref.sample(t), PARAMS)
+    rk4 = physics.initial_state(ref.initial_position, PARAMS)
+    exact = rk4.copy()
+    deviation = 0.0
+    for tq in torques:
+        rk4, _, slack = physics.step(rk4, tq, PARAMS)
+        sol = solve_ivp(
+            lambda _t, y, tq=tq: physics.derivative(y, tq, PARAMS),
+            (0.0, dt),
+            exact,
+            method="DOP853",
+            rtol=1e-12,
+            atol=1e-12,
+        )
+        assert sol.success
+        exact = sol.y[:, -1]
+        deviation = max(deviation, float(np.abs(rk4[:3] - exact[:3]).max()))
+        assert not slack.any()
+    assert deviation < 1e-6  # measured: ~3e-11 m
+    # both follow the reference (feed-forward of the exact inverse dynamics, open loop)
+    assert np.linalg.norm(exact[:3] - ref.sample(t[-1] + dt)[0]) < 1e-3
+    assert np.abs(_gap(exact, PARAMS)).max() < 1e-9  # the taut constraint holds without projection
+
+
+def test_substeps_converge() -> None:
+    """Error against a fine reference falls like h⁴ with more sub-steps (seen over 0.2 s of a fast motion)."""
+    ref = random_reference(3, PARAMS)
+    dt = PARAMS.control_period
+    t = ref.motion_start + 0.5 + np.arange(100) * dt
+    p, v, a = ref.sample(t)
+    torques = physics.feedforward_torques(p, v, a, PARAMS) + 0.05 * np.sin(np.arange(100) / 7.0)[:, None]
+    start = _moving_state(p[0], v[0], PARAMS)
+    finals = {}
+    for n in (1, 2, 16):
+        finals[n] = _run(start, torques, PARAMS, substeps=n)["states"][-1]
+    e1 = np.abs(finals[1][:3] - finals[16][:3]).max()
+    e2 = np.abs(finals[2][:3] - finals[16][:3]).max()
+    assert e2 < e1 / 8.0
+
+
+# --- Eq. 1 and Eq. 15 ---------------------------------------------------------------------
+
+
+def test_tensions_satisfy_eq1_and_eq15() -> None:
+    """At random taut states under random torques: m·p̈ = m·g - V·T (Eq. 1) to 1e-9 N, the motor law
+    J·θ̈ + f_v·θ̇ + C_friction + r·T = C_m (Eq. 15), and the complementarity of tension and slack."""
+    params = PARAMS.replace(coulomb_friction=(0.02, 0.03, 0.01))
+    rng = np.random.default_rng(1)
+    ws = params.workspace
+    j, r, fv = (np.asarray(x) for x in (params.motor_inertia, params.drum_radius, params.viscous_friction))
+    n_slack = 0
+    for _ in range(300):
+        p = rng.uniform([-0.4, -0.4, -1.8], [0.4, 0.4, ws.z_max - 0.1])
+        state = _moving_state(p, rng.normal(scale=0.5, size=3), params)
+        tq = rng.uniform(-1.5, 1.5, size=3)
+        tensions, slack = physics.outputs(state, tq, params)
+        deriv = physics.derivative(state, tq, params)
+        acc, theta_dd = deriv[3:6], deriv[9:12]
+        np.testing.assert_array_equal(deriv[:3], state[3:6])
+        np.testing.assert_array_equal(deriv[6:9], state[9:12])
+        _, u = _units(p, params)
+        np.testing.assert_allclose(params.mass * acc, params.mass * params.gravity_vector - u.T @ tensions, atol=1e-9)
+        coulomb = np.asarray(params.coulomb_friction) * np.tanh(state[9:12] / params.coulomb_velocity_scale)
+        np.testing.assert_allclose(j * theta_dd + fv * state[9:12] + coulomb + r * tensions, tq, atol=1e-12)
+        # gap'' = r·(θ̈_taut - θ̈) where θ̈_taut keeps the cable at its length (inverse kinematics)
+        _, _, theta_dd_taut = physics.inverse_kinematics(p, state[3:6], acc, params)
+        gap_acc = r * (theta_dd_taut - theta_dd)
+        assert tensions.min() >= 0.0 and gap_acc.min() > -1e-9
+        np.testing.assert_allclose(tensions * gap_acc, 0.0, atol=1e-8)
+        np.testing.assert_array_equal(slack, tensions <= 0.0)
+        n_slack += int(slack.any())
+    assert 0 < n_slack < 300  # both regimes were exercised
+
+
+def test_motor_torques_eq15() -> None:
+    params = PARAMS.replace(coulomb_friction=(0.1, 0.2, 0.3), coulomb_velocity_scale=2.0)
+    rng = np.random.default_rng(2)
+    t, w, wd = rng.uniform(0, 200, (5, 3)), rng.normal(scale=50, size=(5, 3)), rng.normal(scale=1e3, size=(5, 3))
+    expected = np.array([2.6e-5] * 3) * wd + 0.036 * t + 3e-5 * w + np.array([0.1, 0.2, 0.3]) * np.tanh(w / 2.0)
+    np.testing.assert_allclose(physics.motor_torques(t, w, wd, params), expected, rtol=1e-14)
+
+
+@pytest.mark.parametrize("name", ["circle", "lemniscate", "line", "random-4"])
+def test_feedforward_reproduces_the_reference_acceleration(name: str) -> None:
+    """Inverse dynamics (Eq. 1 then Eq. 15) fed to the forward dynamics gives back p̈ and θ̈."""
+    params = PARAMS.replace(coulomb_friction=(0.02, 0.02, 0.02))
+    ref = make_reference(name, params)
+    for time in np.linspace(ref.motion_start, ref.motion_end, 23):
+        p, v, a = ref.sample(time)
+        tq = physics.feedforward_torques(p, v, a, params)
+        deriv = physics.derivative(_moving_state(p, v, params), tq, params)
+        np.testing.assert_allclose(deriv[3:6], a, atol=1e-9)
+        np.testing.assert_allclose(deriv[9:12], physics.inverse_kinematics(p, v, a, params)[2], atol=1e-6)
+
+
+# --- kinematics ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["circle", "lemniscate", "line", "random-9"])
+def test_inverse_kinematics_finite_differences(name: str) -> None:
+    ref = make_reference(name, PARAMS)
+    h = 1e-5
+    t = np.linspace(ref.motion_start + 0.01, ref.motion_end - 0.01, 400)
+    theta, theta_d, theta_dd = physics.inverse_kinematics(*ref.sample(t), PARAMS)
+    plus = physics.inverse_kinematics(*ref.sample(t + h), PARAMS)
+    minus = physics.inverse_kinematics(*ref.sample(t - h), PARAMS)
+    np.testing.assert_allclose((plus[0] - minus[0]) / (2 * h), theta_d, atol=1e-6)
+    np.testing.assert_allclose((plus[1] - minus[1]) / (2 * h), theta_dd, atol=1e-4)
+    assert np.abs(theta_dd).max() > 1.0
+    # θ = (l0 - l)/r, independently
+    l0 = np.linalg.norm(np.asarray(PARAMS.home_position) - np.asarray(PARAMS.anchors), axis=1)
+    lengths = np.linalg.norm(ref.sample(t)[0][:, None, :] - np.asarray(PARAMS.anchors), axis=-1)
+    np.testing.assert_allclose(theta, (l0 - lengths) / 0.036, atol=1e-12)
+
+
+def test_forward_kinematics_inverts_inverse_kinematics() -> None:
+    rng = np.random.default_rng(4)
+    ws = PARAMS.workspace
+    pts = rng.uniform(ws.low + [0.0, 0.0, 0.0], ws.high, size=(500, 3))
+    zeros = np.zeros(3)
+    for p in pts:
+        theta = physics.inverse_kinematics(p, zeros, zeros, PARAMS)[0]
+        np.testing.assert_allclose(physics.forward_kinematics(theta, PARAMS), p, atol=1e-12)
+    np.testing.assert_allclose(physics.forward_kinematics(np.zeros(3), PARAMS), PARAMS.home_position, atol=1e-14)
+
+
+def test_encoder_pose_matches_the_true_pose() -> None:
+    rng = np.random.default_rng(5)
+    n = 50
+    pos = rng.uniform([-0.5, -0.5, -2.0], [0.5, 0.5, -0.2], size=(n, 3))
+    states = np.array([_moving_state(p, rng.normal(size=3), PARAMS) for p in pos])
+    out_p, out_v = np.empty((n, 3)), np.empty((n, 3))
+    packed = np.tile(physics.pack_params(PARAMS), (n, 1))
+    physics.encoder_pose_batch(states[:, 6:9].copy(), states[:, 9:12].copy(), packed, out_p, out_v)
+    np.testing.assert_allclose(out_p, pos, atol=1e-12)
+    np.testing.assert_allclose(out_v, states[:, 3:6], atol=1e-10)
+
+
+def test_kinematics_errors() -> None:
+    with pytest.raises(ValueError, match=r"^angles must be 3 finite motor angles \(rad\)"):
+        physics.forward_kinematics([0.0, 0.0], PARAMS)
+    with pytest.raises(ValueError, match=r"^angles must be 3 finite motor angles"):
+        physics.forward_kinematics([0.0, np.nan, 0.0], PARAMS)
+    with pytest.raises(ValueError, match=r"give cable lengths that cannot meet at one point"):
+        physics.forward_kinematics([30.0, 30.0, 30.0], PARAMS)
+    with pytest.raises(ValueError, match=r"^p must have a last dimension of 3 \(x, y, z\), got shape \(2,\)"):
+        physics.static_tensions([0.0, -1.0], PARAMS)
+    with pytest.raises(ValueError, match=r"^p must be finite"):
+        physics.cable_geometry([0.0, np.inf, -1.0], PARAMS)
+    with pytest.raises(ValueError, match=r"^velocity must have a last dimension of 3"):
+        physics.inverse_kinematics([0.0, 0.0, -1.0], [0.0, 0.0], [0.0, 0.0, 0.0], PARAMS)
+    with pytest.raises(ValueError, match=r"^acceleration must be finite"):
+        physics.inverse_dynamics_tensions([0.0, 0.0, -1.0], [0.0, np.nan, 0.0], PARAMS)
+
+
+# --- slack and re-tautening -----------------------------------------------------------------
+
+
+def test_slack_event_with_holding_torques() -> None:
+    """Unwinding torques pay the cables out faster than the mass can fall; then the holding torques
+    wind them back in: slack is reported, the state stays finite and physical, the cables re-tauten
+    and stay taut (no chattering between taut sets)."""
+    p = np.array([0.1, 0.05, -0.8])
+    hold = physics.holding_torques(p, PARAMS)
+    unwind = 5
+    torques = np.vstack([np.full((unwind, 3), -0.5), np.tile(hold, (1000, 1))])
+    run = _run(physics.initial_state(p, PARAMS), torques, PARAMS)
+    states, tensions, slack = run["states"], run["tensions"], run["slack"]
+    assert np.all(np.isfinite(states))
+    assert slack[:unwind].all() and np.all(tensions[:unwind] == 0.0)  # reported, not clipped
+    assert tensions.min() >= 0.0
+    gaps = np.array([_gap(s, PARAMS) for s in states])
+    assert gaps.min() >= -1e-9  # a rigid cable is never longer than its free length
+    assert gaps[1 : unwind + 1].min() > 0.0  # really slack
+    taut = np.flatnonzero(~slack.any(axis=1))
+    assert taut.size > 0, "the cables never re-tautened"
+    first = taut[0]
+    assert first < 100
+    assert not slack[first:].any(), "cables chatter between slack and taut after re-tautening"
+    # once taut, the cables hold: near-static tensions, no closing or separating speed
+    rates = np.array([_gap_rate(s, PARAMS) for s in states[first + 1 :]])
+    assert np.abs(rates).max() < 1e-8
+    assert np.abs(tensions[-1] - physics.static_tensions(states[-1, :3], PARAMS)).max() < 1.0
+    assert np.abs(states[:, :3] - p).max() < 0.2
+
+
+def test_retautening_is_inelastic_and_conserves_momentum() -> None:
+    """No friction: pay out briefly, then zero torque. The mass free-falls until it catches the cables;
+    each re-tautening loses energy (never gains), and the impulse transfers momentum between the mass
+    and the drums: m·Δv - m·g·h = Σ_i (J_i·Δθ̇_i / r_i)·u_i when no cable pulled before the catch."""
+    params = FRICTIONLESS
+    torques = np.vstack([np.full((10, 3), -0.05), np.zeros((500, 3))])
+    run = _run(physics.initial_state((0.1, 0.05, -0.8), params), torques, params)
+    states, slack = run["states"], run["slack"]
+    energy = np.array([_energy(s, params) for s in states])
+    d_energy = np.diff(energy)[10:]  # zero-torque phase: nothing does work
+    assert d_energy.max() < 1e-9 * abs(energy).max()
+    catches = 10 + np.flatnonzero(d_energy < -1e-6)
+    assert catches.size >= 1
+    assert slack[:10].all() and not slack[-1].any()
+    # the first catch: every cable slack before it, so only gravity and the impulse act in that step
+    k = int(catches[0])
+    assert slack[k - 1].all() and not slack[k].all()
+    before, after = states[k], states[k + 1]
+    j, r = np.asarray(params.motor_inertia), np.asarray(params.drum_radius)
+    _, u = _units(after[:3], params)
+    lhs = params.mass * (after[3:6] - before[3:6] - params.gravity_vector * params.control_period)
+    np.testing.assert_allclose(lhs, (j * (after[9:12] - before[9:12]) / r) @ u, atol=1e-9)
+    assert np.linalg.norm(lhs) > 1e-4
+    caught = ~slack[k]
+    assert np.all(_gap_rate(after, params)[caught] >= -1e-9)  # no closing speed left: inelastic
+    assert np.all(np.array([_gap(s, params) for s in states]) >= -1e-9)
+    first_taut = int(np.flatnonzero(~slack.any(axis=1))[0])
+    assert not slack[first_taut:].any(), "cables chatter between slack and taut after re-tautening"
+
+
+# --- elastic cables -------------------------------------------------------------------------
+
+
+ELASTIC = PARAMS.replace(cable_model="elastic", cable_stiffness=2e4, cable_damping=30.0)
+
+
+@pytest.mark.parametrize("pose", POSES[:3])
+def test_elastic_static_hold_with_prestretch(pose: tuple[float, float, float]) -> None:
+    p = np.array(pose)
+    state = physics.initial_state(p, ELASTIC)
+    lengths, _ = _units(p, ELASTIC)
+    stretch = -_gap(state, ELASTIC)  # free length shorter than the distance by T/k
+    np.testing.assert_allclose(stretch, physics.static_tensions(p, ELASTIC) / 2e4, rtol=1e-9)
+    run = _run(state, np.tile(physics.holding_torques(p, ELASTIC), (1000, 1)), ELASTIC, substeps=20)
+    assert np.abs(run["states"][:, :3] - p).max() < 1e-9
+    np.testing.assert_allclose(run["tensions"][-1], physics.static_tensions(p, ELASTIC), atol=1e-6)
+    assert lengths.min() > 0.0
+
+
+def test_elastic_tensions_never_negative_through_slack() -> None:
+    p = np.array([0.1, 0.05, -0.8])
+    torques = np.vstack([np.full((5, 3), -0.5), np.tile(physics.holding_torques(p, ELASTIC), (500, 1))])
+    run = _run(physics.initial_state(p, ELASTIC), torques, ELASTIC, substeps=20)
+    assert np.all(np.isfinite(run["states"]))
+    assert run["tensions"].min() >= 0.0
+    assert run["slack"][:5].any() and not run["slack"][-1].any()
+    np.testing.assert_array_equal(run["slack"], run["tensions"] <= 0.0)
+
+
+# --- batch kernel -------------------------------------------------------------------------
+
+
+def test_step_batch_equals_single_steps() -> None:
+    params = [PARAMS, FRICTIONLESS, PARAMS.replace(mass=4.0, drum_radius=(0.03, 0.04, 0.05))]
+    rng = np.random.default_rng(6)
+    states = np.array([physics.initial_state(q, prm) for q, prm in zip(POSES[:3], params, strict=True)])
+    torques = rng.uniform(-0.2, 1.0, size=(3, 3))
+    forces = rng.normal(size=(3, 3))
+    singles = [physics.step(states[i], torques[i], params[i], force=forces[i]) for i in range(3)]
+    tens, slack = np.empty((3, 3)), np.empty((3, 3), dtype=bool)
+    batch = states.copy()
+    packed = np.array([physics.pack_params(prm) for prm in params])
+    physics.step_batch(batch, torques, forces, packed, PARAMS.control_period, 1, tens, slack)
+    for i in range(3):
+        np.testing.assert_array_equal(batch[i], singles[i][0])
+        np.testing.assert_array_equal(tens[i], singles[i][1])
+        np.testing.assert_array_equal(slack[i], singles[i][2])
+
+
+def test_external_force_enters_eq1() -> None:
+    p = np.array(POSES[1])
+    state = physics.initial_state(p, PARAMS)
+    force = np.array([1.0, -2.0, 3.0])
+    tq = physics.holding_torques(p, PARAMS)
+    tensions, _ = physics.outputs(state, tq, PARAMS, force=force)
+    acc = physics.derivative(state, tq, PARAMS, force=force)[3:6]
+    _, u = _units(p, PARAMS)
+    expected = PARAMS.mass * PARAMS.gravity_vector + force - u.T @ tensions
+    np.testing.assert_allclose(PARAMS.mass * acc, expected, atol=1e-9)
+    assert np.linalg.norm(acc) > 0.1

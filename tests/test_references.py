@@ -1,0 +1,316 @@
+"""Reference paths: analytic derivatives, the paper's four tests as issue 2 fills them, workspace
+checks at construction, seeded random paths, exact contour distance, pickling."""
+
+from __future__ import annotations
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+
+from cspr_gym import references as R
+from cspr_gym.params import RobotParams
+from cspr_gym.physics import inverse_dynamics_tensions
+
+PARAMS = RobotParams()
+ALL_NAMES = [*R.REFERENCES, "random-0", "random-11", "random-2024"]
+
+
+def _finite_difference_errors(ref: R.Reference, h: float = 1e-5) -> tuple[float, float, float]:
+    """Max |ṗ - Δp/Δt| everywhere, max |p̈ - Δṗ/Δt| everywhere and away from the timing law's
+    jerk kinks (at the motion's start and end)."""
+    t = np.linspace(-0.5, ref.duration + 0.5, 3001)
+    _, v, a = ref.sample(t)
+    p_plus, v_plus, _ = ref.sample(t + h)
+    p_minus, v_minus, _ = ref.sample(t - h)
+    err_v = np.abs((p_plus - p_minus) / (2 * h) - v).max(axis=-1)
+    err_a = np.abs((v_plus - v_minus) / (2 * h) - a).max(axis=-1)
+    smooth = (np.abs(t - ref.motion_start) > 2 * h) & (np.abs(t - ref.motion_end) > 2 * h)
+    return float(err_v.max()), float(err_a.max()), float(err_a[smooth].max())
+
+
+@pytest.mark.parametrize("name", ALL_NAMES)
+def test_analytic_derivatives_match_finite_differences(name: str) -> None:
+    ref = R.make_reference(name, PARAMS)
+    err_v, err_a, err_a_smooth = _finite_difference_errors(ref)
+    assert err_v < 1e-8
+    assert err_a_smooth < 1e-7
+    # Across a jerk discontinuity the central difference itself is only O(h·|Δjerk|).
+    assert err_a < 2e-5
+
+
+def test_wrong_derivative_would_be_caught() -> None:
+    """The finite-difference check has teeth: drop the c'·s̈ term of the circle's acceleration."""
+    circle = R.circle()
+
+    class Broken(R.TimedPath):
+        def sample(self, t: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            p, v, _ = super().sample(t)  # type: ignore[arg-type]
+            tau = (np.asarray(t) - self.rest_before) / self.motion_time
+            _, ds, _ = R.quintic_timing(tau)
+            ddc = self.curve(R.quintic_timing(tau)[0])[2]
+            return p, v, ddc * (ds / self.motion_time)[..., None] ** 2
+
+    broken = Broken(circle.curve, 5.0, 1.0, 1.0, name="broken")
+    assert _finite_difference_errors(broken)[2] > 1e-2
+
+
+def test_quintic_timing_is_rest_to_rest() -> None:
+    tau = np.array([-0.5, 0.0, 0.5, 1.0, 1.5])
+    s, ds, dds = R.quintic_timing(tau)
+    np.testing.assert_allclose(s, [0.0, 0.0, 0.5, 1.0, 1.0], atol=1e-15)
+    np.testing.assert_allclose(ds[[0, 1, 3, 4]], 0.0, atol=1e-15)
+    np.testing.assert_allclose(dds[[0, 1, 3, 4]], 0.0, atol=1e-15)
+    assert ds[2] == pytest.approx(30.0 / 16.0)
+
+
+@pytest.mark.parametrize("name", ["circle", "lemniscate", "line"])
+def test_timed_paths_rest_before_and_after(name: str) -> None:
+    ref = R.make_reference(name)
+    assert (ref.motion_start, ref.duration - ref.motion_end) == (1.0, 1.0)
+    rest = np.concatenate([np.linspace(-1.0, 1.0, 50), np.linspace(ref.motion_end, ref.duration + 1.0, 50)])
+    p, v, a = ref.sample(rest)
+    assert np.abs(v).max() == 0.0 and np.abs(a).max() == 0.0
+    before = rest < ref.motion_start
+    np.testing.assert_array_equal(p[before], np.broadcast_to(ref.initial_position, p[before].shape))
+    # during the motion the mass moves
+    _, v_mid, _ = ref.sample(0.5 * (ref.motion_start + ref.motion_end))
+    assert np.linalg.norm(v_mid) > 0.1
+
+
+def test_step() -> None:
+    ref = R.make_reference("step")
+    assert ref.duration == 3.0
+    np.testing.assert_array_equal(ref.initial_position, [0.0, 0.0, -0.5])
+    assert ref.step_from is not None and ref.step_to is not None
+    np.testing.assert_array_equal(ref.step_from, [0.0, 0.0, -0.5])
+    np.testing.assert_array_equal(ref.step_to, [0.0, 0.0, -1.5])
+    assert np.linalg.norm(ref.step_to - ref.step_from) == pytest.approx(1.0)  # a 1 m descent
+    p, v, a = ref.sample(np.array([0.0, 1e-3, 1.5, 3.0]))
+    np.testing.assert_array_equal(p, np.tile([0.0, 0.0, -1.5], (4, 1)))
+    assert not v.any() and not a.any()
+    # the geometric path is the segment from start to target
+    assert ref.path.distance(np.array([0.0, 0.0, -1.0]))[()] == 0.0
+    assert ref.path.distance(np.array([0.3, 0.0, -2.0]))[()] == pytest.approx(math.hypot(0.3, 0.5))
+
+
+def test_circle() -> None:
+    ref = R.make_reference("circle")
+    assert ref.duration == 7.0
+    np.testing.assert_allclose(ref.initial_position, [0.0, 0.4, -0.5], atol=1e-15)
+    t = np.linspace(0.0, ref.duration, 7001)
+    p, v, _ = ref.sample(t)
+    centre = np.array([0.0, 0.0, -0.5])
+    np.testing.assert_allclose(np.linalg.norm(p - centre, axis=1), 0.4, rtol=1e-14)
+    np.testing.assert_allclose(p[:, 2], -0.5, atol=1e-15)
+    # counter-clockwise seen from above: angular momentum about +z is >= 0, one full turn
+    rel = p - centre
+    lz = rel[:, 0] * v[:, 1] - rel[:, 1] * v[:, 0]
+    assert lz.min() >= 0.0 and lz.max() > 0.1
+    angle = np.unwrap(np.arctan2(rel[:, 1], rel[:, 0]))
+    assert angle[-1] - angle[0] == pytest.approx(2 * math.pi, abs=1e-12)
+    assert np.all(np.diff(angle) >= -1e-15)
+    np.testing.assert_allclose(p[-1], p[0], atol=1e-14)
+    # first quarter of the way goes towards -x (CCW from (0, 0.4))
+    assert p[np.searchsorted(t, 2.0), 0] < 0.0
+
+
+def test_lemniscate() -> None:
+    ref = R.make_reference("lemniscate")
+    alpha = 0.35
+    assert ref.duration == 7.0
+    np.testing.assert_allclose(ref.initial_position, [0.0, 0.0, -0.5], atol=1e-15)  # the crossing
+    p = ref.sample(np.linspace(0.0, ref.duration, 7001))[0]
+    x, y = p[:, 0], p[:, 1]
+    np.testing.assert_allclose(x**4, alpha**2 * (x**2 - y**2), atol=1e-15)
+    np.testing.assert_allclose(p[:, 2], -0.5, atol=1e-15)
+    verts = ref.path.vertices
+    assert np.ptp(verts[:, 0]) == pytest.approx(2 * alpha, abs=1e-7)
+    assert np.ptp(verts[:, 1]) == pytest.approx(alpha, abs=1e-7)
+    np.testing.assert_allclose(p[-1], p[0], atol=1e-14)
+
+
+def test_line() -> None:
+    ref = R.make_reference("line")
+    a, b = np.array([-0.1, -0.1, -1.0]), np.array([0.4, 0.4, -0.5])
+    assert ref.duration == 5.0 and ref.motion_end - ref.motion_start == 3.0
+    np.testing.assert_array_equal(ref.initial_position, a)
+    np.testing.assert_allclose(ref.sample(0.0)[0], a, atol=1e-15)
+    np.testing.assert_allclose(ref.sample(ref.motion_end)[0], b, atol=1e-15)
+    np.testing.assert_allclose(ref.sample(ref.duration)[0], b, atol=1e-15)
+    assert ref.line is not None
+    point, direction = ref.line
+    np.testing.assert_allclose(direction, (b - a) / np.linalg.norm(b - a), rtol=1e-15)
+    p = ref.sample(np.linspace(0.0, ref.duration, 501))[0]
+    off_line = (p - point) - np.outer((p - point) @ direction, direction)
+    assert np.abs(off_line).max() < 1e-15
+
+
+def test_hold() -> None:
+    ref = R.Hold((0.1, -0.2, -0.9), duration=2.0)
+    p, v, a = ref.sample(np.array([[0.0, 1.0], [2.0, 5.0]]))
+    assert p.shape == (2, 2, 3)
+    np.testing.assert_array_equal(p, np.broadcast_to([0.1, -0.2, -0.9], (2, 2, 3)))
+    assert not v.any() and not a.any()
+    assert ref.path.distance(np.array([0.1, -0.2, -0.5]))[()] == pytest.approx(0.4)
+
+
+def test_paper_references_are_feasible() -> None:
+    for name in R.PAPER_REFERENCES:
+        ref = R.make_reference(name)
+        if name != "step":  # a step is not a feasible motion; its reference has no acceleration
+            assert R.is_feasible(ref, PARAMS)
+
+
+def test_is_feasible_rejects_a_too_fast_circle() -> None:
+    fast = R.TimedPath(R.CircleCurve((0.0, 0.0, -0.5), 0.4, math.pi / 2), 0.4, name="fast")
+    assert not R.is_feasible(fast, PARAMS)
+
+
+@pytest.mark.parametrize(
+    ("build", "message"),
+    [
+        (lambda: R.Hold((0.0, 0.0, 0.5)), r"reference 'hold' leaves the workspace at \[0\.0, 0\.0, 0\.5\] m"),
+        (lambda: R.Hold((1.5, 0.0, -1.0)), r"leaves the workspace"),
+        (lambda: R.Step(target=(0.0, 0.0, -3.0)), r"reference 'step' leaves the workspace"),
+        (
+            lambda: R.TimedPath(R.CircleCurve((0.0, 0.0, -0.5), 1.2, 0.0), 5.0, name="big"),
+            r"reference 'big' leaves the workspace .* the workspace is x in \[-0\.89, 0\.89\]",
+        ),
+        (
+            lambda: R.TimedPath(R.LineCurve((0.0, 0.0, -1.0), (0.0, 0.0, -2.6)), 3.0, name="deep"),
+            r"reference 'deep' leaves the workspace",
+        ),
+    ],
+)
+def test_path_outside_workspace_raises_at_construction(build: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        build()  # type: ignore[operator]
+
+
+def test_make_reference_checks_the_robot_workspace() -> None:
+    low = RobotParams(home_position=(0.0, 0.0, -1.0), workspace_z_max=-0.6)
+    with pytest.raises(ValueError, match=r"reference 'circle' leaves the workspace"):
+        R.make_reference("circle", low)
+    with pytest.raises(ValueError, match=r"reference 'circle' leaves the workspace"):
+        R.make_reference(R.circle(), low)
+    line_outside = r"reference 'line' leaves the workspace at \[0\.3\d*, 0\.3\d*, -0\.5\d*\] m; .* z in \[-2\.5, -0\.6]"
+    with pytest.raises(ValueError, match=line_outside):
+        R.make_reference("line", low)
+    deep = R.Hold((0.0, 0.0, -1.0))
+    assert R.make_reference(deep, low) is deep
+
+
+@pytest.mark.parametrize(
+    ("build", "message"),
+    [
+        (lambda: R.make_reference("square"), r"^unknown reference 'square'; expected a Reference or one of"),
+        (lambda: R.make_reference("random-x"), r"^random reference name must be 'random-<seed>', got 'random-x'"),
+        (lambda: R.Hold((0.0, 0.0)), r"^point must be a finite 3-D point \(m\)"),
+        (lambda: R.Hold((0.0, math.nan, -1.0)), r"^point must be a finite 3-D point"),
+        (lambda: R.Hold(duration=0.0), r"^duration must be a positive time \(s\), got 0\.0"),
+        (lambda: R.Step(duration=-1.0), r"^duration must be a positive time"),
+        (lambda: R.Step(target=(0.0, 0.0, math.inf)), r"^target must be a finite 3-D point"),
+        (lambda: R.CircleCurve((0.0, 0.0, -0.5), 0.0, 0.0), r"^radius must be > 0 \(m\), got 0\.0"),
+        (lambda: R.GeronoCurve((0.0, 0.0, -0.5), -0.35), r"^alpha must be > 0 \(m\)"),
+        (lambda: R.LineCurve((0.0, 0.0, -1.0), (0.0, 0.0, -1.0)), r"^start and end of a line must differ"),
+        (lambda: R.SplineCurve([[0.0, 0.0, -1.0]]), r"^waypoints must be a finite \(K >= 2, 3\) array"),
+        (lambda: R.SplineCurve([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]]), r"^consecutive waypoints must differ"),
+        (lambda: R.Polyline(np.zeros((4, 2))), r"^vertices must be an \(M, 3\) array with M >= 1"),
+        (
+            lambda: R.TimedPath(R.LineCurve((0.0, 0.0, -1.0), (0.1, 0.0, -1.0)), 0.0),
+            r"^motion_time must be a positive time",
+        ),
+        (
+            lambda: R.TimedPath(R.LineCurve((0.0, 0.0, -1.0), (0.1, 0.0, -1.0)), 1.0, rest_before=-1.0),
+            r"^rest_before must be a non-negative time",
+        ),
+    ],
+)
+def test_invalid_references_raise(build: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        build()  # type: ignore[operator]
+
+
+# --- random references --------------------------------------------------------------------
+
+
+def test_random_reference_is_seeded() -> None:
+    t = np.linspace(0.0, 10.0, 1001)
+    a, b, c = R.random_reference(5), R.random_reference(5), R.random_reference(6)
+    assert a.duration == b.duration
+    for x, y in zip(a.sample(t), b.sample(t), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(a.sample(t)[0], c.sample(t)[0])
+    named = R.make_reference("random-5")
+    np.testing.assert_array_equal(named.sample(t)[0], a.sample(t)[0])
+    assert named.name == "random-5"
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_random_reference_inside_and_feasible(seed: int) -> None:
+    ref = R.random_reference(seed, PARAMS)
+    ws = PARAMS.workspace
+    t = np.arange(0.0, ref.duration + 1e-3, 1e-3)
+    p, v, a = ref.sample(t)
+    assert np.all(ws.contains(p)) and np.all(ws.contains(ref.path.vertices))
+    # independent of is_feasible: the inverse-dynamics tensions along the whole path
+    tensions = inverse_dynamics_tensions(p, a, PARAMS)
+    assert tensions.min() >= PARAMS.tension_min and tensions.max() <= PARAMS.tension_max
+    assert R.is_feasible(ref, PARAMS, margin=R.RandomPathConfig().tension_margin)
+    # starts and ends at rest, starts where the episode starts
+    np.testing.assert_array_equal(p[0], ref.initial_position)
+    assert np.abs(v[[0, -1]]).max() == 0.0 and np.abs(a[[0, -1]]).max() == 0.0
+    assert np.linalg.norm(p[-1] - p[0]) > 0.05  # it goes somewhere
+
+
+# --- contour distance ---------------------------------------------------------------------
+
+
+def _brute_force_distance(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    a, b = vertices[:-1], vertices[1:]
+    ab = b - a
+    w = points[:, None, :] - a[None]
+    tt = np.clip(np.sum(w * ab, axis=-1) / np.sum(ab * ab, axis=-1), 0.0, 1.0)
+    closest = a[None] + tt[..., None] * ab[None]
+    return np.linalg.norm(points[:, None, :] - closest, axis=-1).min(axis=1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_polyline_distance_equals_brute_force(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    vertices = np.cumsum(rng.normal(scale=0.05, size=(700, 3)), axis=0)
+    points = np.concatenate([rng.uniform(-1.5, 1.5, size=(300, 3)), vertices[::7] + 1e-3 * rng.normal(size=(100, 3))])
+    poly = R.Polyline(vertices)
+    np.testing.assert_allclose(poly.distance(points), _brute_force_distance(points, vertices), rtol=0, atol=1e-14)
+    assert poly.distance(points[0]).shape == ()
+    assert poly.distance(points.reshape(20, 20, 3)).shape == (20, 20)
+    np.testing.assert_allclose(poly.distance(vertices[::50]), 0.0, atol=1e-15)
+
+
+def test_contour_distance_of_the_circle_is_radial() -> None:
+    ref = R.make_reference("circle")
+    rng = np.random.default_rng(3)
+    angle = rng.uniform(0, 2 * np.pi, 200)
+    rad = rng.uniform(0.0, 0.8, 200)
+    dz = rng.uniform(-0.2, 0.2, 200)
+    pts = np.stack([rad * np.cos(angle), rad * np.sin(angle), -0.5 + dz], axis=1)
+    exact = np.hypot(rad - 0.4, dz)
+    # the polyline's chord error on this circle is below 4e-8 m
+    np.testing.assert_allclose(ref.path.distance(pts), exact, atol=4e-8)
+
+
+# --- pickling -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ALL_NAMES)
+def test_references_pickle(name: str) -> None:
+    ref = R.make_reference(name)
+    clone = pickle.loads(pickle.dumps(ref))
+    assert type(clone) is type(ref) and clone.name == ref.name and clone.duration == ref.duration
+    t = np.linspace(-1.0, ref.duration + 1.0, 333)
+    for x, y in zip(ref.sample(t), clone.sample(t), strict=True):
+        np.testing.assert_array_equal(x, y)
+    pts = np.random.default_rng(0).uniform(-0.5, 0.5, size=(50, 3)) + [0.0, 0.0, -1.0]
+    np.testing.assert_array_equal(ref.path.distance(pts), clone.path.distance(pts))

@@ -1,0 +1,439 @@
+"""``cspr train``: train an SB3 agent (SAC, TD3 or PPO) on CSPR-v0, read top to bottom.
+
+    cspr train --algo sac --seed 0 --scenario randomized --out runs/sac-seed0
+
+1. Arguments: one dataclass, :class:`Args` (field docstrings are the ``--help``).
+2. Hyperparameters: rl-zoo's YAML layout keyed by env id (``train/hyperparams/<algo>.yml``), so
+   ``python -m rl_zoo3.train --algo sac --env CSPR-v0 --gym-packages cspr_gym --conf-file
+   train/hyperparams/sac.yml`` trains the same agent. ``env_kwargs`` go to ``gym.make``,
+   ``env_wrapper`` lists the wrappers of :mod:`cspr_gym.wrappers`, ``normalize`` configures
+   ``VecNormalize``; every other key is an argument of the algorithm.
+3. Envs: seeded random reference paths (``reference="random"``), the scenario's world
+   (``--scenario``), Monitor, the wrappers, ``VecNormalize``. Evaluation envs run held-out random
+   paths (``random-<eval_seed + k>``), never the paper's four.
+4. Callbacks: EvalCallback keeping the best model (with its VecNormalize statistics), periodic
+   checkpoints (model + VecNormalize), SB3's progress bar; TensorBoard logs in ``<out>/tb``.
+5. Provenance beside the model: ``config.yml`` (resolved), ``command.txt``, ``versions.json``
+   (packages, git commit), and ``learning_curve.png`` (Monitor and evaluation logs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+ENV_ID = "CSPR-v0"
+ALGOS = ("sac", "td3", "ppo")
+HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
+#: Keys of the YAML that configure the pipeline rather than the algorithm (rl-zoo's meaning).
+PIPELINE_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "env_kwargs", "noise_type", "noise_std")
+#: The held-out evaluation paths are ``random-<eval_seed + k>``; training draws its own seeds.
+DEFAULT_EVAL_SEED = 1_000_000
+
+
+@dataclass
+class Args:
+    """Train an SB3 agent on CSPR-v0 (random reference paths; evaluation on held-out random paths)."""
+
+    algo: str = "sac"
+    """algorithm: sac, td3 or ppo"""
+    seed: int = 0
+    """seed of everything: torch, numpy, the envs' random paths and randomized robots"""
+    total_timesteps: int | None = None
+    """agent steps to train (default: n_timesteps of the hyperparameter file)"""
+    hyperparams: str | None = None
+    """rl-zoo-style YAML file keyed by env id (default: train/hyperparams/<algo>.yml)"""
+    out: str | None = None
+    """output directory (default: runs/<algo>-<scenario>-seed<seed>)"""
+    scenario: str = "nominal"
+    """named scenario of the training world (nominal, realistic, randomized; see cspr_gym.scenarios)"""
+    resume: str | None = None
+    """continue training from this model .zip (its VecNormalize .pkl is looked up beside it)"""
+    n_envs: int | None = None
+    """number of training envs (default: n_envs of the hyperparameter file)"""
+    eval_freq: int = 20_000
+    """evaluate every this many agent steps (summed over the training envs)"""
+    eval_episodes: int = 6
+    """held-out random paths per evaluation"""
+    eval_seed: int = DEFAULT_EVAL_SEED
+    """first seed of the held-out evaluation paths random-<eval_seed + k>"""
+    checkpoint_freq: int = 100_000
+    """save a checkpoint every this many agent steps"""
+    progress_bar: bool = True
+    """show SB3's progress bar"""
+    threads: int = 1
+    """torch CPU threads (1 is fastest for small networks and deterministic)"""
+    device: str = "cpu"
+    """torch device"""
+
+
+# --- arguments ------------------------------------------------------------------------------
+
+
+def _field_docs(cls: type) -> dict[str, str]:
+    """The string literal after each field of a dataclass (CleanRL/tyro-style help)."""
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for prev, node in zip(body, body[1:], strict=False):
+        if (
+            isinstance(prev, ast.AnnAssign)
+            and isinstance(prev.target, ast.Name)
+            and isinstance(node, ast.Expr)
+            and isinstance(node.value, ast.Constant)
+        ):
+            docs[prev.target.id] = str(node.value.value)
+    return docs
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """One option per field of :class:`Args`, its docstring as help."""
+    docs = _field_docs(Args)
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        doc = docs.get(f.name, "")
+        help_text = doc if "default" in doc else f"{doc} (default: {default})"
+        if isinstance(default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
+        elif f.name == "algo":
+            parser.add_argument(flag, choices=ALGOS, default=default, help=help_text)
+        else:
+            kind = int if "int" in str(f.type) else str
+            parser.add_argument(flag, type=kind, default=default, help=help_text)
+
+
+def args_from_namespace(ns: argparse.Namespace) -> Args:
+    """The :class:`Args` of a parsed namespace, validated."""
+    args = Args(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(Args)})
+    if args.algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {args.algo!r}")
+    for name in ("eval_freq", "eval_episodes", "checkpoint_freq", "threads"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(args, name)}")
+    for name in ("total_timesteps", "n_envs"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    return args
+
+
+# --- hyperparameters and env -----------------------------------------------------------------
+
+
+def load_hyperparams(path: str | Path) -> dict[str, Any]:
+    """The ``CSPR-v0`` entry of an rl-zoo-style YAML file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"hyperparameter file {str(p)!r} does not exist")
+    with p.open() as fh:
+        data = yaml.safe_load(fh)
+    if not isinstance(data, dict) or ENV_ID not in data:
+        raise ValueError(f"hyperparameter file {str(p)!r} has no entry {ENV_ID!r} (rl-zoo layout: keyed by env id)")
+    return dict(data[ENV_ID])
+
+
+def scenario_env_kwargs(name: str) -> dict[str, Any]:
+    """``gym.make`` keyword arguments of a named scenario (``cspr_gym.scenarios``)."""
+    from cspr_gym.scenarios import scenario_env_kwargs as kwargs_of
+
+    return dict(kwargs_of(name))
+
+
+def _normalize_kwargs(hp: dict[str, Any]) -> dict[str, Any] | None:
+    spec = hp.get("normalize", False)
+    if isinstance(spec, str):
+        spec = ast.literal_eval(spec) if spec.strip().startswith("{") else spec.lower() == "true"
+    if spec is False or spec is None:
+        return None
+    kwargs = {"norm_obs": True, "norm_reward": True} if spec is True else dict(spec)
+    if "gamma" in hp:
+        kwargs.setdefault("gamma", hp["gamma"])
+    return kwargs
+
+
+def _algo_kwargs(hp: dict[str, Any]) -> dict[str, Any]:
+    """The algorithm's constructor arguments: rl-zoo's strings turned into objects."""
+    import torch
+    from stable_baselines3.common.utils import LinearSchedule
+
+    kwargs = {k: v for k, v in hp.items() if k not in PIPELINE_KEYS}
+    if isinstance(kwargs.get("policy_kwargs"), str):
+        kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"dict": dict, "nn": torch.nn})  # rl-zoo's format
+    for key in ("learning_rate", "clip_range"):
+        value = kwargs.get(key)
+        if isinstance(value, str) and value.startswith("lin_"):
+            kwargs[key] = LinearSchedule(float(value[4:]), 0.0, 1.0)
+    if isinstance(kwargs.get("train_freq"), list):
+        kwargs["train_freq"] = tuple(kwargs["train_freq"])
+    return kwargs
+
+
+def make_envs(
+    env_kwargs: dict[str, Any], wrappers: object, n_envs: int, seed: int, monitor_dir: str | None, references: list[str] | None
+) -> Any:
+    """A ``DummyVecEnv`` of ``n_envs`` CSPR-v0 envs: Monitor then the ``env_wrapper`` chain
+    (SB3's and rl-zoo's order), optionally cycling through fixed ``references``."""
+    import gymnasium as gym
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    import cspr_gym  # noqa: F401  (registers CSPR-v0)
+    from cspr_gym.wrappers import FixedReferences, apply_wrappers
+
+    def wrap(env: gym.Env[Any, Any]) -> gym.Env[Any, Any]:
+        return apply_wrappers(env, wrappers)
+
+    def make(**kwargs: Any) -> gym.Env[Any, Any]:
+        env = gym.make(ENV_ID, **kwargs)
+        return FixedReferences(env, references) if references else env
+
+    return make_vec_env(
+        make, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, monitor_dir=monitor_dir, wrapper_class=wrap,
+        vec_env_cls=DummyVecEnv,
+    )
+
+
+# --- provenance -------------------------------------------------------------------------------
+
+
+def git_commit() -> str:
+    """``git rev-parse HEAD`` of the repository, with ``-dirty`` if there are local changes."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of Python and of the packages that shape a run."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for name in ("cspr-gym", "stable-baselines3", "torch", "gymnasium", "numpy", "numba", "scipy"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def plot_learning_curve(out: Path, title: str) -> Path:
+    """``learning_curve.png``: training episode return (Monitor) and held-out evaluation return."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from stable_baselines3.common.monitor import load_results
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    monitor = out / "monitor"
+    if monitor.is_dir() and any(monitor.glob("*.monitor.csv")):
+        df = load_results(str(monitor)).sort_values("t")
+        steps = np.cumsum(df["l"].to_numpy())
+        ret = df["r"].to_numpy() / np.maximum(df["l"].to_numpy(), 1)
+        window = max(len(ret) // 50, 1)
+        smooth = np.convolve(ret, np.ones(window) / window, mode="valid")
+        ax.plot(steps[window - 1 :], smooth, label=f"training paths (mean over {window} episodes)")
+    evals = out / "evaluations.npz"
+    if evals.is_file():
+        data = np.load(evals)
+        per_step = data["results"] / np.maximum(data["ep_lengths"], 1)
+        ax.errorbar(data["timesteps"], per_step.mean(axis=1), yerr=per_step.std(axis=1), fmt="o-", label="held-out paths")
+    ax.set_xlabel("agent steps")
+    ax.set_ylabel("env reward per step (without bonus)")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = out / "learning_curve.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# --- training -----------------------------------------------------------------------------------
+
+
+def vecnormalize_beside(model_path: Path) -> Path | None:
+    """The VecNormalize statistics saved with a model: ``vecnormalize.pkl`` beside ``best_model.zip``
+    or a checkpoint's ``<prefix>_vecnormalize_<n>_steps.pkl``."""
+    name = model_path.name
+    candidates = [model_path.parent / "vecnormalize.pkl"]
+    if name.endswith("_steps.zip"):
+        prefix, _, rest = name.rpartition("_")[0].rpartition("_")
+        candidates.insert(0, model_path.parent / f"{prefix}_vecnormalize_{rest}_steps.pkl")
+    return next((c for c in candidates if c.is_file()), None)
+
+
+def train(args: Args, command: str) -> Path:
+    """Train one agent; returns the output directory."""
+    import torch
+    from stable_baselines3 import PPO, SAC, TD3
+    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+    from stable_baselines3.common.noise import NormalActionNoise
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    torch.set_num_threads(args.threads)
+    torch.use_deterministic_algorithms(True)
+    set_random_seed(args.seed)
+
+    hp_file = Path(args.hyperparams) if args.hyperparams else HYPERPARAMS_DIR / f"{args.algo}.yml"
+    hp = load_hyperparams(hp_file)
+    total = int(args.total_timesteps or float(hp.get("n_timesteps", 100_000)))
+    n_envs = int(args.n_envs or hp.get("n_envs", 1))
+    env_kwargs = {"reference": "random", **dict(hp.get("env_kwargs") or {})}
+    if env_kwargs["reference"] != "random":
+        raise ValueError(f"training must use reference='random' (never the paper's paths), got {env_kwargs['reference']!r}")
+    scenario_kwargs = scenario_env_kwargs(args.scenario)
+    eval_scenario = "nominal" if args.scenario == "randomized" else args.scenario
+    eval_kwargs = {**env_kwargs, **scenario_env_kwargs(eval_scenario)}
+    env_kwargs = {**env_kwargs, **scenario_kwargs}
+    wrappers = hp.get("env_wrapper")
+    normalize = _normalize_kwargs(hp)
+    out = Path(args.out or f"runs/{args.algo}-{args.scenario}-seed{args.seed}")
+    out.mkdir(parents=True, exist_ok=True)
+
+    # provenance first, so that even an interrupted run says what it was
+    config = {
+        "env_id": ENV_ID,
+        "args": dataclasses.asdict(args),
+        "hyperparams_file": str(hp_file),
+        "hyperparams": hp,
+        "total_timesteps": total,
+        "n_envs": n_envs,
+        "scenario": args.scenario,
+        "env_kwargs": {k: v for k, v in env_kwargs.items() if k not in scenario_kwargs},
+        "eval_references": [f"random-{args.eval_seed + k}" for k in range(args.eval_episodes)],
+        "eval_scenario": eval_scenario,
+        "env_wrapper": wrappers,
+        "normalize": normalize,
+    }
+    (out / "config.yml").write_text(yaml.safe_dump(config, sort_keys=False))
+    (out / "command.txt").write_text(command + "\n")
+    (out / "versions.json").write_text(
+        json.dumps({**package_versions(), "git_commit": git_commit(), "seed": args.seed}, indent=2) + "\n"
+    )
+
+    venv = make_envs(env_kwargs, wrappers, n_envs, args.seed, str(out / "monitor"), None)
+    eval_env = make_envs(eval_kwargs, wrappers, 1, args.eval_seed, None, config["eval_references"])
+    if args.resume:
+        resume = Path(args.resume)
+        if not resume.is_file():
+            raise ValueError(f"resume model {str(resume)!r} does not exist")
+        stats = vecnormalize_beside(resume)
+        if normalize is not None:
+            if stats is None:
+                raise ValueError(f"no VecNormalize statistics beside {str(resume)!r}")
+            venv = VecNormalize.load(str(stats), venv)
+    elif normalize is not None:
+        venv = VecNormalize(venv, **normalize)
+    if normalize is not None:
+        eval_env = VecNormalize(eval_env, training=False, norm_obs=normalize.get("norm_obs", True), norm_reward=False)
+
+    algo_cls = {"sac": SAC, "td3": TD3, "ppo": PPO}[args.algo]
+    kwargs = _algo_kwargs(hp)
+    if hp.get("noise_type") == "normal":
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(3), float(hp.get("noise_std", 0.1)) * np.ones(3))
+    if args.resume:
+        model = algo_cls.load(args.resume, env=venv, device=args.device, tensorboard_log=str(out / "tb"))
+    else:
+        model = algo_cls(
+            hp.get("policy", "MlpPolicy"), venv, seed=args.seed, device=args.device, tensorboard_log=str(out / "tb"),
+            verbose=0, **kwargs,
+        )
+
+    class SaveVecNormalize(BaseCallback):
+        """Save the VecNormalize statistics next to the new best model."""
+
+        def _on_step(self) -> bool:
+            vn = self.model.get_vec_normalize_env()
+            if vn is not None:
+                vn.save(str(out / "vecnormalize.pkl"))
+            return True
+
+    callbacks = [
+        EvalCallback(
+            eval_env,
+            callback_on_new_best=SaveVecNormalize(),
+            n_eval_episodes=args.eval_episodes,
+            eval_freq=max(args.eval_freq // n_envs, 1),
+            log_path=str(out),
+            best_model_save_path=str(out),
+            deterministic=True,
+        ),
+        CheckpointCallback(
+            save_freq=max(args.checkpoint_freq // n_envs, 1),
+            save_path=str(out / "checkpoints"),
+            save_vecnormalize=True,
+        ),
+    ]
+    t0 = time.time()
+    model.learn(
+        total_timesteps=total,
+        callback=callbacks,
+        progress_bar=args.progress_bar,
+        reset_num_timesteps=not args.resume,
+        tb_log_name=args.algo,
+    )
+    wall = time.time() - t0
+    model.save(str(out / "final_model"))
+    if normalize is not None:
+        vn = model.get_vec_normalize_env()
+        assert vn is not None
+        vn.save(str(out / "final_vecnormalize.pkl"))
+    summary = {"total_timesteps": int(model.num_timesteps), "wall_time_s": round(wall, 1), "threads": args.threads}
+    (out / "training.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plot_learning_curve(out, f"{args.algo.upper()} on {ENV_ID} ({args.scenario}), seed {args.seed}")
+    print(f"trained {model.num_timesteps} steps in {wall:.0f} s; best model and logs in {out}")
+    return out
+
+
+# --- cspr subcommand ------------------------------------------------------------------------------
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add the ``train`` subcommand."""
+    p = sub.add_parser("train", help="train an SB3 agent (sac, td3, ppo) on random paths", description=Args.__doc__)
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(ns: argparse.Namespace) -> int:
+    """Run ``cspr train``."""
+    args = args_from_namespace(ns)
+    command = " ".join(shlex.quote(a) for a in sys.argv)
+    train(args, f"{command}\n# resolved: {_cmd(args)}")
+    return 0
+
+
+def _cmd(args: Args) -> str:
+    """The equivalent command line of ``args`` (when not called from the console)."""
+    parts = ["cspr", "train"]
+    for f in dataclasses.fields(Args):
+        value = getattr(args, f.name)
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(value, bool):
+            parts.append(flag if value else "--no-" + flag[2:])
+        elif value is not None:
+            parts += [flag, shlex.quote(str(value))]
+    return " ".join(parts)
+
