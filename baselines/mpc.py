@@ -326,3 +326,64 @@ class MPC(Controller):
             obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], self.params
         )
         return physics.motor_torques(tensions, speeds, accels, self.params)  # Eq. 15
+
+
+class PreviewMPC(MPC):
+    """The paper's MPC with the future reference over the horizon (beyond the paper).
+
+    Eq. 14 holds r(k) constant over the N_p predicted samples, so the prediction always asks the
+    mass to jump to where the reference is *now*, and a moving reference is tracked with a lag.
+    Here ``Y_des = [r(k+1); …; r(k+N_p)]`` comes from the observation's ``preview`` block, which
+    must hold the next N_p reference positions at the control period (an env built with
+    ``preview_steps=N_p, preview_stride=1, frame_skip=1``: see :meth:`env_requirements`).
+    Everything else (model, weights, constraints, Eq. 15) is the paper's, except the control
+    horizon: N_c = 5 by default. Chosen on random paths (seeds 100 and 101, never the paper's
+    paths nor the leaderboard's held-out set): contour RMS 0.59 → 0.51 mm and 0.95 → 0.79 mm
+    (nominal, realistic) on seed 100 against N_c = 1 with preview; N_c = 3 helps less. Smaller
+    R_ΔT (1e-5) tracks better on the nominal robot but loses the realistic one (slack, 0.27 m).
+    """
+
+    name = "mpc-preview"
+
+    def __init__(
+        self,
+        params: RobotParams,
+        observation_structure: dict[str, slice],
+        *,
+        prediction_horizon: int = 90,
+        control_horizon: int = 5,
+        output_weight: float | Sequence[float] = 1.0,
+        tension_change_weight: float | Sequence[float] = 1e-3,
+        solver: str = "daqp",
+    ) -> None:
+        super().__init__(
+            params,
+            observation_structure,
+            prediction_horizon=prediction_horizon,
+            control_horizon=control_horizon,
+            output_weight=output_weight,
+            tension_change_weight=tension_change_weight,
+            solver=solver,
+        )
+        preview = observation_structure.get("preview")
+        expected = 3 * self.prediction_horizon
+        if preview is None or preview.stop - preview.start != expected:
+            raise ValueError(
+                f"PreviewMPC needs an observation 'preview' of the next {self.prediction_horizon} reference "
+                f"positions ({expected} numbers); build the env with "
+                f"preview_steps={self.prediction_horizon}, preview_stride=1"
+            )
+
+    @staticmethod
+    def env_requirements(prediction_horizon: int = 90) -> dict[str, Any]:
+        """Env options this controller needs: the next N_p reference positions, every 2 ms."""
+        return {"preview_steps": prediction_horizon, "preview_stride": 1, "frame_skip": 1}
+
+    def control(self, obs: dict[str, FloatArray]) -> FloatArray:
+        """Motor torques (N·m): the QP with the previewed reference, then Eq. 15."""
+        horizon = obs["preview"].reshape(self.prediction_horizon, 3)
+        tensions = self.optimal_tensions(obs["position"], obs["velocity"], horizon)
+        _, speeds, accels = physics.inverse_kinematics(
+            obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], self.params
+        )
+        return physics.motor_torques(tensions, speeds, accels, self.params)  # Eq. 15

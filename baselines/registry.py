@@ -34,10 +34,22 @@ def _mpc_np80(params: RobotParams, structure: dict[str, slice]) -> PolicyPredict
     return MPC(params, structure, prediction_horizon=80)  # Table 1's R_Y = I_240 = I_{3·80}
 
 
+def _mpc_preview(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from baselines.mpc import PreviewMPC
+
+    return PreviewMPC(params, structure)
+
+
 def _pid(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from baselines.pid import PID
 
     return PID(params, structure, anti_windup=False)
+
+
+def _rl(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from baselines.rl import RLController
+
+    return RLController(params, structure)  # the shipped agent, baselines/agents/sac-residual
 
 
 def _pid_antiwindup(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
@@ -51,9 +63,34 @@ CONTROLLERS: dict[str, Factory] = {
     "feedforward": _feedforward,
     "mpc": _mpc,
     "mpc-np80": _mpc_np80,
+    "mpc-preview": _mpc_preview,
     "pid": _pid,
     "pid-antiwindup": _pid_antiwindup,
+    "rl": _rl,
 }
+
+
+#: name → env options the controller needs (e.g. a preview of the reference); evaluation,
+#: training and the leaderboard add them to the scenario's options when they build the env.
+ENV_REQUIREMENTS: dict[str, dict[str, Any]] = {
+    "mpc-preview": {"preview_steps": 90, "preview_stride": 1, "frame_skip": 1},
+}
+
+
+def controller_env_kwargs(name: str) -> dict[str, Any]:
+    """Env options controller ``name`` needs: from ``ENV_REQUIREMENTS``, or for a user's
+    ``package.module:ClassName`` from the class's ``env_requirements()`` if it has one."""
+    if name in ENV_REQUIREMENTS:
+        return dict(ENV_REQUIREMENTS[name])
+    if ":" in name:
+        module_name, _, class_name = name.partition(":")
+        try:
+            cls = getattr(importlib.import_module(module_name), class_name)
+        except (ImportError, AttributeError) as exc:
+            raise ValueError(f"cannot load controller {name!r}: {exc}") from exc
+        requirements = getattr(cls, "env_requirements", None)
+        return dict(requirements()) if callable(requirements) else {}
+    return {}
 
 
 def make_controller(name: str, params: RobotParams, observation_structure: dict[str, slice]) -> Any:

@@ -13,7 +13,9 @@ import sys
 SUBCOMMAND_MODULES = (
     "train.demo",
     "train.evaluate",
+    "train.reproduce",
     "train.train_rl",
+    "train.leaderboard",
 )
 
 

@@ -122,10 +122,20 @@ def evaluate(
 ) -> tuple[Episode, dict[str, float | int | None]]:
     """Run a controller (name or object) on a reference (name or object) and measure it.
 
-    Builds the env with :func:`make_env` (``env_kwargs`` go to ``CSPR-v0``), the controller with
+    Builds the env with :func:`make_env` (``env_kwargs`` go to ``CSPR-v0``, plus the env options a
+    named controller needs, ``baselines.registry.controller_env_kwargs``), the controller with
     :func:`build_controller`, runs one episode with ``seed`` and returns it with its
     :func:`~cspr_gym.metrics.episode_metrics`.
     """
+    if isinstance(controller, str):
+        from baselines.registry import controller_env_kwargs  # lazy: baselines depends on cspr_gym
+
+        for key, value in controller_env_kwargs(controller).items():
+            if key in env_kwargs and env_kwargs[key] != value:
+                raise ValueError(
+                    f"controller {controller!r} needs the env option {key}={value!r}, but {env_kwargs[key]!r} was given"
+                )
+            env_kwargs[key] = value
     env = make_env(reference, **env_kwargs)
     try:
         ctrl = build_controller(controller, env)

@@ -43,10 +43,23 @@ try:  # numba is a dependency; the fallback keeps the package importable without
         # error_model="numpy": IEEE division (inf/nan, no zero checks in every division).
         return _njit(cache=True, fastmath=False, error_model="numpy")(fn)  # type: ignore[return-value]
 
+    def njit_noalloc(fn: F) -> F:
+        """:func:`njit` for kernels that allocate nothing (no arrays, no views they keep).
+
+        Compiled without numba's reference counting (``_nrt=False``): every array passed to a
+        compiled call otherwise costs two atomic updates, which dominated the physics step.
+        A kernel that tries to allocate fails to compile, so the contract is checked.
+        """
+        return _njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)(fn)  # type: ignore[return-value]
+
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
 
     def njit(fn: F) -> F:
+        """Compile with numba (cached), or return the function unchanged without numba."""
+        return fn
+
+    def njit_noalloc(fn: F) -> F:
         """Compile with numba (cached), or return the function unchanged without numba."""
         return fn
 
@@ -110,7 +123,7 @@ def pack_params(params: RobotParams) -> FloatArray:
 # =========================================================================================
 
 
-@njit
+@njit_noalloc
 def _geometry(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -> None:
     """Cable lengths l_i into ``w[o, i]`` and unit vectors u_i (anchor → mass) into rows
     ``w[o + 1 + i]``, for the mass at ``x[xr, 0:3]`` (m)."""
@@ -125,19 +138,22 @@ def _geometry(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) ->
         w[o + 1 + i, 2] = dz / li
 
 
-@njit
+@njit_noalloc
 def _friction(i: int, speed: float, prm: FloatArray) -> float:
     """Friction torque of motor i: f_v·θ̇ + C·tanh(θ̇/ω_s) (N·m)."""
-    return prm[16 + i] * speed + prm[19 + i] * math.tanh(speed / prm[22])
+    coulomb = prm[19 + i]
+    if coulomb == 0.0:  # the default: skip tanh (the term is ±0)
+        return prm[16 + i] * speed
+    return prm[16 + i] * speed + coulomb * math.tanh(speed / prm[22])
 
 
-@njit
+@njit_noalloc
 def _gap(x: FloatArray, xr: int, prm: FloatArray, i: int, length: float) -> float:
     """Slack length of cable i, gap_i = (l_i0 - r_i·θ_i) - l_i (m); < 0 means stretched."""
     return prm[26 + i] - prm[23 + i] * x[xr, 6 + i] - length
 
 
-@njit
+@njit_noalloc
 def _solve_small(w: FloatArray, o: int, n: int, x: FloatArray, xr: int) -> None:
     """Solve the n×n (n <= 3) system a·y = b by Gaussian elimination with partial pivoting.
 
@@ -173,7 +189,7 @@ def _solve_small(w: FloatArray, o: int, n: int, x: FloatArray, xr: int) -> None:
 LCP_ROWS = 9
 
 
-@njit
+@njit_noalloc
 def _lcp3(w: FloatArray, o: int, cand_mask: int, x: FloatArray, xr: int) -> None:
     """Solve the LCP  y >= 0, v = K·y - b >= 0, y·v = 0  over the candidate indices.
 
@@ -239,7 +255,7 @@ def _lcp3(w: FloatArray, o: int, cand_mask: int, x: FloatArray, xr: int) -> None
             x[xr, i] = 0.0
 
 
-@njit
+@njit_noalloc
 def _taut_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -> int:
     """Rigid cables that are taut and not separating at state ``x[xr]``, as a bit mask: those
     the LCP may put tension on. Scratch rows ``w[o:o + 4]``."""
@@ -254,7 +270,7 @@ def _taut_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -
     return mask
 
 
-@njit
+@njit_noalloc
 def _candidate_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -> int:
     """Cables that may carry tension during a step: the taut set (rigid), all (elastic)."""
     if prm[29] < 0.5:
@@ -267,7 +283,7 @@ DERIV_ROWS = 6 + LCP_ROWS
 DERIV_TENSIONS = 4
 
 
-@njit
+@njit_noalloc
 def _derivative_rows(
     x: FloatArray,
     xr: int,
@@ -361,7 +377,7 @@ def _derivative(
     tensions[:] = w[DERIV_TENSIONS]
 
 
-@njit
+@njit_noalloc
 def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray, w: FloatArray, o: int) -> None:
     """Rigid cables after a step: close the gap of taut cables and apply re-tautening impulses.
 
@@ -416,7 +432,7 @@ def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray
 WORK_ROWS = 1 + max(DERIV_ROWS, 5 + LCP_ROWS)
 
 
-@njit
+@njit_noalloc
 def _rk4(
     s: FloatArray,
     torque: FloatArray,
@@ -475,14 +491,14 @@ def _outputs(
         slack[i] = tensions[i] <= 0.0
 
 
-@njit
+@njit_noalloc
 def _outputs_rows(s: FloatArray, torque: FloatArray, force: FloatArray, prm: FloatArray, w: FloatArray) -> None:
     """Instantaneous tensions of the robot at ``s[ST_STATE]``, left in ``w[1 + DERIV_TENSIONS]`` (N)."""
     candidate = _candidate_mask(s, ST_STATE, prm, w, 1)
     _derivative_rows(s, ST_STATE, ST_K1, torque, force, prm, candidate, w, 1)
 
 
-@njit
+@njit_noalloc
 def step_robot(
     states: FloatArray,
     n: int,
@@ -553,7 +569,7 @@ def _derivative_free(
     deriv[:] = x[1]
 
 
-@njit
+@njit_noalloc
 def _forward_kinematics(angles: FloatArray, prm: FloatArray, out: FloatArray) -> bool:
     """Mass position from motor angles by trilateration, the solution below the anchors.
 
@@ -587,7 +603,7 @@ def _forward_kinematics(angles: FloatArray, prm: FloatArray, out: FloatArray) ->
     return ok
 
 
-@njit
+@njit_noalloc
 def _encoder_velocity(
     pos: FloatArray, n: int, speeds: FloatArray, prm: FloatArray, vel: FloatArray, w: FloatArray
 ) -> None:

@@ -18,81 +18,152 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import CubicSpline
 
 from cspr_gym.params import RobotParams, Workspace
-from cspr_gym.physics import inverse_dynamics_tensions, njit
+from cspr_gym.physics import inverse_dynamics_tensions, njit_noalloc
 
 FloatArray = NDArray[np.float64]
 
 #: Vertices of the geometric-path polyline; the chord error on the paper's circle is ~3e-8 m.
 PATH_RESOLUTION = 8001
-_CHUNK = 32
 
 
 # --- geometric path and the exact distance to it ------------------------------------------
 
+#: Segments per chunk and chunks per group of the polyline's two-level bounding spheres.
+_CHUNK = 16
+_GROUP = 32
+#: Bounding-sphere pruning keeps this much slack (m), so rounding can never prune the nearest segment.
+_PRUNE_SLACK = 1e-12
 
-@njit
-def _polyline_distance(
-    points: FloatArray, vertices: FloatArray, centres: FloatArray, radii: FloatArray, chunk: int
-) -> FloatArray:
-    """Exact distance of each point to a polyline; chunks whose bounding sphere is farther than the
-    best distance so far are skipped (same answer as the brute force, much faster)."""
-    n_seg = vertices.shape[0] - 1
-    out = np.empty(points.shape[0])
-    for k in range(points.shape[0]):
-        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
-        best = np.inf
-        if n_seg == 0:
-            best = math.sqrt((px - vertices[0, 0]) ** 2 + (py - vertices[0, 1]) ** 2 + (pz - vertices[0, 2]) ** 2)
-        # visit chunks nearest-centre first so that pruning bites early
-        dc = np.empty(centres.shape[0])
-        for c in range(centres.shape[0]):
-            dc[c] = math.sqrt((px - centres[c, 0]) ** 2 + (py - centres[c, 1]) ** 2 + (pz - centres[c, 2]) ** 2)
-        order = np.argsort(dc)
-        for oc in range(order.shape[0]):
-            c = order[oc]
-            if dc[c] - radii[c] >= best:
+
+@njit_noalloc
+def _segment_distance2(px: float, py: float, pz: float, data: FloatArray, row: int) -> float:
+    """Squared distance (m²) from point p to the segment between vertices ``data[row]`` and ``data[row + 1]``."""
+    ax, ay, az = data[row, 0], data[row, 1], data[row, 2]
+    bx, by, bz = data[row + 1, 0] - ax, data[row + 1, 1] - ay, data[row + 1, 2] - az
+    wx, wy, wz = px - ax, py - ay, pz - az
+    bb = bx * bx + by * by + bz * bz
+    tt = (wx * bx + wy * by + wz * bz) / bb if bb > 0.0 else 0.0
+    tt = min(max(tt, 0.0), 1.0)
+    ex, ey, ez = wx - tt * bx, wy - tt * by, wz - tt * bz
+    return ex * ex + ey * ey + ez * ez
+
+
+@njit_noalloc
+def _outside(px: float, py: float, pz: float, data: FloatArray, row: int, best: float) -> bool:
+    """True if everything inside the sphere ``data[row]`` = (centre, radius) is at least ``best`` (m)
+    from p: such a chunk or group cannot hold a nearer segment."""
+    dx, dy, dz = px - data[row, 0], py - data[row, 1], pz - data[row, 2]
+    reach = best + data[row, 3] + _PRUNE_SLACK
+    return dx * dx + dy * dy + dz * dz >= reach * reach
+
+
+@njit_noalloc
+def _sphere_distance2(px: float, py: float, pz: float, data: FloatArray, row: int) -> float:
+    """Squared distance from p to the centre of the sphere ``data[row]``, minus nothing (for seeding)."""
+    dx, dy, dz = px - data[row, 0], py - data[row, 1], pz - data[row, 2]
+    d = math.sqrt(dx * dx + dy * dy + dz * dz) - data[row, 3]
+    return d
+
+
+@njit_noalloc
+def _chunk_distance2(px: float, py: float, pz: float, data: FloatArray, start: int, n_seg: int, c: int) -> float:
+    """Squared distance from p to the segments of chunk c (m²)."""
+    best = math.inf
+    for s in range(c * _CHUNK, min((c + 1) * _CHUNK, n_seg)):
+        d = _segment_distance2(px, py, pz, data, start + s)
+        if d < best:
+            best = d
+    return best
+
+
+@njit_noalloc
+def polyline_distance(px: float, py: float, pz: float, data: FloatArray, start: int, n_vertices: int) -> float:
+    """Exact distance (m) from point p to the polyline packed at ``data[start:]`` (see :class:`Polyline`).
+
+    Branch and bound over the two levels of bounding spheres: a seed chunk (the nearest-looking
+    one) gives a first distance, then every group and chunk whose sphere is farther is skipped.
+    Same answer as the brute force over all segments (the pruning keeps a slack of 1e-12 m; the
+    square root of the smallest squared distance is the smallest distance, exactly).
+    """
+    n_seg = n_vertices - 1
+    if n_seg == 0:
+        dx, dy, dz = px - data[start, 0], py - data[start, 1], pz - data[start, 2]
+        return math.sqrt(dx * dx + dy * dy + dz * dz)
+    n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
+    n_groups = (n_chunks + _GROUP - 1) // _GROUP
+    chunks = start + n_vertices
+    groups = chunks + n_chunks
+    # seed: the group, then the chunk within it, with the smallest lower bound
+    g_best, lb_best = 0, math.inf
+    for g in range(n_groups):
+        lb = _sphere_distance2(px, py, pz, data, groups + g)
+        if lb < lb_best:
+            g_best, lb_best = g, lb
+    c_seed, lb_best = g_best * _GROUP, math.inf
+    for c in range(g_best * _GROUP, min((g_best + 1) * _GROUP, n_chunks)):
+        lb = _sphere_distance2(px, py, pz, data, chunks + c)
+        if lb < lb_best:
+            c_seed, lb_best = c, lb
+    best2 = _chunk_distance2(px, py, pz, data, start, n_seg, c_seed)
+    best = math.sqrt(best2)
+    for g in range(n_groups):
+        if _outside(px, py, pz, data, groups + g, best):
+            continue
+        for c in range(g * _GROUP, min((g + 1) * _GROUP, n_chunks)):
+            if c == c_seed or _outside(px, py, pz, data, chunks + c, best):
                 continue
-            start = c * chunk
-            stop = min(start + chunk, n_seg)
-            for s in range(start, stop):
-                ax, ay, az = vertices[s, 0], vertices[s, 1], vertices[s, 2]
-                bx, by, bz = vertices[s + 1, 0] - ax, vertices[s + 1, 1] - ay, vertices[s + 1, 2] - az
-                wx, wy, wz = px - ax, py - ay, pz - az
-                bb = bx * bx + by * by + bz * bz
-                tt = (wx * bx + wy * by + wz * bz) / bb if bb > 0.0 else 0.0
-                tt = min(max(tt, 0.0), 1.0)
-                ex, ey, ez = wx - tt * bx, wy - tt * by, wz - tt * bz
-                d = math.sqrt(ex * ex + ey * ey + ez * ez)
-                if d < best:
-                    best = d
-        out[k] = best
-    return out
+            d2 = _chunk_distance2(px, py, pz, data, start, n_seg, c)
+            if d2 < best2:
+                best2 = d2
+                best = math.sqrt(best2)
+    return best
+
+
+@njit_noalloc
+def _polyline_distances(points: FloatArray, data: FloatArray, n_vertices: int, out: FloatArray) -> None:
+    """Distance of each point (rows of ``points``) to the polyline packed in ``data``."""
+    for k in range(points.shape[0]):
+        out[k] = polyline_distance(points[k, 0], points[k, 1], points[k, 2], data, 0, n_vertices)
+
+
+def _bounding_sphere(points: FloatArray) -> tuple[FloatArray, float]:
+    centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    return centre, float(np.max(np.linalg.norm(points - centre, axis=1)))
 
 
 class Polyline:
-    """A geometric path as a fine polyline, with the exact point-to-path distance."""
+    """A geometric path as a fine polyline, with the exact point-to-path distance.
+
+    ``packed`` holds it for the compiled kernels, one row of 4 floats each: the M vertices
+    (x, y, z, 0), then a bounding sphere (centre, radius) per chunk of 16 segments, then one per
+    group of 32 chunks; :func:`polyline_distance` reads it.
+    """
 
     def __init__(self, vertices: ArrayLike) -> None:
         v = np.ascontiguousarray(vertices, dtype=float)
         if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 1:
             raise ValueError(f"vertices must be an (M, 3) array with M >= 1, got shape {v.shape}")
         self.vertices = v
-        n_seg = max(v.shape[0] - 1, 1)
+        n_seg = v.shape[0] - 1
         n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
-        centres = np.empty((n_chunks, 3))
-        radii = np.empty(n_chunks)
+        n_groups = (n_chunks + _GROUP - 1) // _GROUP
+        packed = np.zeros((v.shape[0] + n_chunks + n_groups, 4))
+        packed[: v.shape[0], :3] = v
         for c in range(n_chunks):
-            pts = v[c * _CHUNK : min((c + 1) * _CHUNK + 1, v.shape[0])]
-            centres[c] = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-            radii[c] = float(np.max(np.linalg.norm(pts - centres[c], axis=1)))
-        self._centres = centres
-        self._radii = radii
+            centre, radius = _bounding_sphere(v[c * _CHUNK : min((c + 1) * _CHUNK, n_seg) + 1])
+            packed[v.shape[0] + c] = (*centre, radius)
+        span = _CHUNK * _GROUP
+        for g in range(n_groups):
+            centre, radius = _bounding_sphere(v[g * span : min((g + 1) * span, n_seg) + 1])
+            packed[v.shape[0] + n_chunks + g] = (*centre, radius)
+        self.packed = packed
 
     def distance(self, points: ArrayLike) -> FloatArray:
         """Distance (m) from each point (``(3,)`` or ``(N, 3)``) to the nearest point of the path."""
         pts = np.asarray(points, dtype=float)
         flat = np.ascontiguousarray(pts.reshape(-1, 3))
-        d = _polyline_distance(flat, self.vertices, self._centres, self._radii, _CHUNK)
+        d = np.empty(flat.shape[0])
+        _polyline_distances(flat, self.packed, self.vertices.shape[0], d)
         return d.reshape(pts.shape[:-1])
 
 

@@ -101,7 +101,7 @@ REALISTIC_REASONS: dict[str, tuple[str, str]] = {
         "filtered finite differences of the counts, first-order low-pass at 50 Hz",
         "drives estimate speed from the encoder: the raw difference at 2 ms has a 0.048 rad/s "
         "(1.7 mm/s of cable) resolution; a 50 Hz filter (3.2 ms time constant) smooths it and "
-        "keeps the cables' stretch out of the speed loop",
+        "attenuates the cable stretch the drum angles carry (at 100 Hz the MPC diverges)",
     ),
     "measurement_delay": (
         "1 control period (2 ms)",
@@ -141,7 +141,7 @@ RANDOMIZED_RANGES = RandomizationConfig(
     viscous_friction=(3e-5, 3e-4),  # [1.5e-4] N·m·s/rad
     coulomb_friction=(0.0, 0.05),  # [0.025] N·m
     drum_radius_scale=(0.99, 1.01),  # [1] × 36 mm: cable winding on the drum
-    anchor_offset=0.01,  # [0] m: frame built and measured to ±1 cm
+    anchor_offset=0.005,  # [0] m: frame built and measured to ±5 mm
     cable_stiffness_scale=(1.0, 2.5),  # [1] × 2e5 N/m; softer destabilizes encoder-speed feedback
 )
 

@@ -12,9 +12,8 @@ raw observations) call, so an agent sees exactly the same inputs and outputs in 
 - :class:`TrackingErrorObservation`: replaces the observation by the tracking error p_ref - p,
   the velocity error, the integral of the tracking error (clamped: anti-windup), and chosen raw
   blocks (by default the measured position and the reference acceleration).
-- :class:`AliveBonus`: a constant reward per step while the episode lasts, and an early end when
-  the tracking error is hopeless, so that leaving the workspace is never the best the agent can
-  do under the env's all-negative reward.
+- :class:`AliveBonus`: a constant reward per step while the episode lasts, so that leaving the
+  workspace is not the best the agent can do under the env's all-negative reward.
 
 For plain torque actions use ``gymnasium.wrappers.RescaleAction(env, -1.0, 1.0)``; for
 observation normalization use SB3's ``VecNormalize`` (saved with the model).
@@ -283,36 +282,27 @@ class FixedReferences(gym.Wrapper[Any, Any, Any, Any]):
 
 
 class AliveBonus(gym.Wrapper[Any, Any, Any, Any]):
-    """Add ``bonus`` to the reward of every step, and end hopeless episodes early.
+    """Add ``bonus`` to the reward of every step that does not end the episode by termination.
 
-    The env's reward is never positive, so without a bonus ending the episode (leaving the
-    workspace) would look attractive to the agent. With the bonus the agent gains by staying
-    alive. If ``max_tracking_error`` (m) is set, the episode terminates once
-    ``info["tracking_error"]`` exceeds it (``info["termination_reason"] = "tracking_error_limit"``),
-    which saves samples on states the agent cannot recover from. For training only: it changes
-    no observation and no action, so a deployed agent does not need it.
+    The env's reward is never positive, so without a bonus ending the episode early (leaving the
+    workspace) would look attractive to the agent; with it, staying alive pays while the step's
+    penalty is smaller than the bonus (with the default weights: a tracking error below about
+    ``bonus / 10`` m). For training only: it changes no observation and no action, so a deployed
+    agent does not need it. (It deliberately does not end episodes itself: SB3 and rl-zoo put
+    their ``Monitor`` inside the ``env_wrapper`` chain, and a Monitor that never sees an episode
+    end breaks the logs and ``evaluate_policy``.)
     """
 
-    def __init__(self, env: gym.Env[Any, Any], bonus: float = 1.0, max_tracking_error: float | None = None) -> None:
+    def __init__(self, env: gym.Env[Any, Any], bonus: float = 1.0) -> None:
         super().__init__(env)
         b = float(bonus)
         if not (math.isfinite(b) and b >= 0.0):
             raise ValueError(f"bonus must be a finite number >= 0 (reward per step), got {bonus!r}")
         self.bonus = b
-        self.max_tracking_error = (
-            None if max_tracking_error is None else _positive(max_tracking_error, "max_tracking_error", "m")
-        )
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the env; add the bonus unless the episode terminated."""
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if (
-            not terminated
-            and self.max_tracking_error is not None
-            and float(info.get("tracking_error", 0.0)) > self.max_tracking_error
-        ):
-            terminated = True
-            info["termination_reason"] = "tracking_error_limit"
         return obs, float(reward) + (0.0 if terminated else self.bonus), terminated, truncated, info
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import pickle
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -187,12 +189,14 @@ def test_disturbance_profiles_are_seeded_and_have_the_stated_statistics() -> Non
     active = np.flatnonzero(np.linalg.norm(imp, axis=1) > 0)
     assert len(active) == 50 and 1.0 <= active[0] * DT <= 4.0
     np.testing.assert_allclose(np.linalg.norm(imp[active], axis=1), 3.0)
-    # In the env the draw comes from reset's seed.
-    env_kwargs = {"disturbances": cfg}
-    f1 = [CSPREnv("hold", **env_kwargs) for _ in range(2)]
-    for env in f1:
-        env.reset(seed=7)
-    np.testing.assert_array_equal(f1[0]._sim.disturbance._table, f1[1]._sim.disturbance._table)  # type: ignore[union-attr]
+    # In the env the draw comes from reset's seed: the force felt over the first 1.5 s.
+    felt = []
+    for seed in (7, 7, 8):
+        env = CSPREnv("hold", disturbances=DisturbanceConfig(gust=cfg.gust))
+        env.reset(seed=seed)
+        felt.append([env.step(np.array([0.7, 0.7, 1.0], dtype=np.float32))[4]["disturbance_force"] for _ in range(750)])
+    np.testing.assert_array_equal(felt[0], felt[1])
+    assert not np.array_equal(felt[0], felt[2])
 
 
 def test_same_seed_same_randomized_robot_different_seeds_differ() -> None:
@@ -255,7 +259,7 @@ def test_overrides_replace_the_scenario_values() -> None:
         (lambda: ImpulseDisturbance(1.0, 0.1, start_window=(-1.0, 1.0)), "impulse.start_window must lie >= 0"),
         (lambda: ImpulseDisturbance(1.0, 0.1, direction=(0.0, 0.0, 0.0)), "impulse.direction must be a non-zero"),
         (lambda: GustDisturbance(std=0.3, correlation_time=0.0), "gust.correlation_time must be > 0"),
-        (lambda: GustDisturbance(std=0.3, correlation_time=1.0, mean=(1.0, 2.0)), "gust.mean must be three finite"),
+        (lambda: GustDisturbance(std=0.3, correlation_time=1.0, mean=(1.0, 2.0)), "gust.mean must be three finite"),  # type: ignore[arg-type]
         (lambda: DisturbanceConfig(gust=0.3), "disturbances.gust must be a GustDisturbance"),  # type: ignore[arg-type]
         (lambda: RandomizationConfig(mass_scale=(0.0, 1.2)), r"randomization.mass_scale must lie > 0"),
         (lambda: RandomizationConfig(mass_scale=(1.3, 1.2)), "randomization.mass_scale must have low <= high"),
@@ -269,3 +273,29 @@ def test_overrides_replace_the_scenario_values() -> None:
 def test_invalid_values_raise_clear_errors(build: object, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         build()  # type: ignore[operator]
+
+
+def test_cli_evaluate_takes_a_scenario(tmp_path: Path) -> None:
+    from cspr_gym.cli import main
+
+    out = {}
+    for name in ("nominal", "realistic"):
+        path = tmp_path / f"{name}.json"
+        argv = [
+            "evaluate",
+            "--controller",
+            "feedforward",
+            "--reference",
+            "hold",
+            "--scenario",
+            name,
+            "--json",
+            str(path),
+        ]
+        assert main(argv) == 0
+        out[name] = json.loads(path.read_text())
+        assert out[name]["scenario"] == name
+    # The unknown +20 % payload makes open-loop feed-forward sag: the scenario really applies.
+    assert out["realistic"]["metrics"]["tracking_error_max_m"] > 100 * out["nominal"]["metrics"]["tracking_error_max_m"]
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--controller", "feedforward", "--reference", "hold", "--scenario", "ideal"])

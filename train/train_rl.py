@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import csv
 import dataclasses
 import inspect
 import json
@@ -35,6 +36,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from numpy.typing import NDArray
 
 ENV_ID = "CSPR-v0"
 ALGOS = ("sac", "td3", "ppo")
@@ -235,20 +237,28 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def read_monitor(directory: Path) -> NDArray[np.float64]:
+    """Episodes of SB3's ``*.monitor.csv`` files as rows (return, length, wall time), by time."""
+    rows: list[tuple[float, float, float]] = []
+    for path in sorted(directory.glob("*.monitor.csv")):
+        with path.open() as fh:
+            fh.readline()  # the JSON header line
+            rows += [(float(r["r"]), float(r["l"]), float(r["t"])) for r in csv.DictReader(fh)]
+    arr = np.array(rows, dtype=float).reshape(-1, 3)
+    return arr[np.argsort(arr[:, 2], kind="stable")]
+
+
 def plot_learning_curve(out: Path, title: str) -> Path:
     """``learning_curve.png``: training episode return (Monitor) and held-out evaluation return."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from stable_baselines3.common.monitor import load_results
-
     fig, ax = plt.subplots(figsize=(7, 4))
-    monitor = out / "monitor"
-    if monitor.is_dir() and any(monitor.glob("*.monitor.csv")):
-        df = load_results(str(monitor)).sort_values("t")
-        steps = np.cumsum(df["l"].to_numpy())
-        ret = df["r"].to_numpy() / np.maximum(df["l"].to_numpy(), 1)
+    episodes = read_monitor(out / "monitor")
+    if len(episodes):
+        steps = np.cumsum(episodes[:, 1])
+        ret = episodes[:, 0] / np.maximum(episodes[:, 1], 1)
         window = max(len(ret) // 50, 1)
         smooth = np.convolve(ret, np.ones(window) / window, mode="valid")
         ax.plot(steps[window - 1 :], smooth, label=f"training paths (mean over {window} episodes)")

@@ -13,8 +13,8 @@ CSPR-v0:
     - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 20.0}
     # it observes p_ref - p, v_ref - v, their clamped integral, the position and the reference acceleration
     - cspr_gym.wrappers.TrackingErrorObservation: {integral: true, error_limit: 0.05, velocity_error_limit: 0.5, integral_limit: 0.01}
-    # +1 per step alive; end episodes whose tracking error exceeds 0.2 m
-    - cspr_gym.wrappers.AliveBonus: {bonus: 1.0, max_tracking_error: 0.2}
+    # +1 per step alive (the env's reward is never positive)
+    - cspr_gym.wrappers.AliveBonus: {bonus: 1.0}
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   learning_rate: !!float 3e-4
   buffer_size: 300000

@@ -1,0 +1,107 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from cspr_gym.cli import main
+from train.leaderboard import LeaderboardConfig, aggregate, run_leaderboard
+
+
+class ExplodingController:
+    """A user controller that raises mid-episode: its rows must report the failure."""
+
+    def __init__(self, params, observation_structure) -> None:
+        self.calls = 0
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        self.calls += 1
+        if self.calls > 5:
+            raise RuntimeError("boom")
+        return np.zeros(3, dtype=np.float32), None
+
+
+def _tiny(**changes):
+    base = {
+        "controllers": ("pid-antiwindup", "feedforward"),
+        "references": ("hold", "random-7001"),
+        "scenarios": ("nominal", "realistic"),
+        "seeds": (0, 1),
+        "jobs": 2,
+    }
+    return LeaderboardConfig(**{**base, **changes})
+
+
+def _comparable(rows):
+    skip = ("compute_time_mean_us", "compute_time_p99_us")
+    return [{k: v for k, v in r.items() if not k.startswith(skip)} for r in rows]
+
+
+def test_every_row_present_finite_and_reproducible() -> None:
+    config = _tiny()
+    rows = aggregate(run_leaderboard(config))
+    assert len(rows) == 2 * 2 * 2
+    keys = {(r["controller"], r["reference"], r["scenario"]) for r in rows}
+    assert len(keys) == 8
+    for r in rows:
+        assert r["failed"] == 0, r["error"]
+        assert r["episodes"] == 2
+        for key in ("contour_error_rms_m_mean", "tracking_error_max_m_mean", "tension_min_n_mean"):
+            assert math.isfinite(r[key])
+    # the realistic scenario is stochastic across seeds, the nominal one is not
+    nominal = next(r for r in rows if r["scenario"] == "nominal" and r["controller"] == "pid-antiwindup")
+    realistic = next(
+        r
+        for r in rows
+        if r["scenario"] == "realistic" and r["controller"] == "pid-antiwindup" and r["reference"] == "hold"
+    )
+    assert nominal["contour_error_rms_m_std"] == 0.0
+    assert realistic["contour_error_rms_m_std"] > 0.0
+    again = aggregate(run_leaderboard(_tiny(backend="threading")))
+    assert _comparable(again) == _comparable(rows)
+
+
+def test_a_raising_controller_is_a_failed_row_not_a_crash() -> None:
+    config = _tiny(controllers=("feedforward", "tests.test_leaderboard:ExplodingController"), scenarios=("nominal",))
+    rows = aggregate(run_leaderboard(config))
+    bad = [r for r in rows if r["controller"].endswith("ExplodingController")]
+    good = [r for r in rows if r["controller"] == "feedforward"]
+    assert bad and all(r["failed"] == r["episodes"] for r in bad)
+    assert all("boom" in r["error"] for r in bad)
+    assert good and all(r["failed"] == 0 for r in good)
+
+
+def test_cli_writes_files(tmp_path) -> None:
+    code = main(
+        [
+            "leaderboard", "--quick", "--only", "feedforward", "--controller", "pid-antiwindup",
+            "--jobs", "2", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    assert code == 0
+    for name in ("leaderboard.md", "leaderboard.csv", "leaderboard.json", "contour_error.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    data = json.loads((tmp_path / "leaderboard.json").read_text())
+    assert {"commit", "packages", "machine", "config"} <= set(data["provenance"])
+    assert len(data["rows"]) == 2 * 4 * 2
+    assert (tmp_path / "contour_error.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--only", "nope"], "unknown controller 'nope'"),
+        (["--only", "nomod.x:Y"], "cannot load controller"),
+        (["--jobs", "0"], "jobs must be"),
+    ],
+)
+def test_bad_arguments(argv, message, capsys, tmp_path) -> None:
+    assert main(["leaderboard", "--quick", "--out", str(tmp_path), *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_unknown_scenario_or_reference() -> None:
+    with pytest.raises(ValueError, match="unknown scenario"):
+        LeaderboardConfig(scenarios=("moon",))
+    with pytest.raises(ValueError, match="unknown reference"):
+        run_leaderboard(_tiny(references=("spiral",)))

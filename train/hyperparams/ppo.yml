@@ -1,0 +1,26 @@
+# PPO on CSPR-v0, rl-zoo layout (keyed by env id). Used by `cspr train --algo ppo` and by
+# `python -m rl_zoo3.train --algo ppo --env CSPR-v0 --gym-packages cspr_gym --conf-file train/hyperparams/ppo.yml`.
+# Same env and wrappers as sac.yml; on-policy, so more envs and more steps.
+CSPR-v0:
+  n_timesteps: !!float 2e6
+  policy: MlpPolicy
+  n_envs: 8
+  env_kwargs:
+    reference: random
+    frame_skip: 5
+  env_wrapper:
+    - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 20.0}
+    - cspr_gym.wrappers.TrackingErrorObservation: {integral: true, error_limit: 0.05, velocity_error_limit: 0.5, integral_limit: 0.01}
+    - cspr_gym.wrappers.AliveBonus: {bonus: 1.0}
+  normalize: "{'norm_obs': True, 'norm_reward': True}"
+  n_steps: 512
+  batch_size: 256
+  n_epochs: 10
+  learning_rate: !!float 3e-4
+  gamma: 0.98
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  use_sde: true
+  sde_sample_freq: 4
+  policy_kwargs: "dict(log_std_init=-2, net_arch=dict(pi=[128, 128], vf=[128, 128]))"
