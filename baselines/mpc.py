@@ -167,6 +167,16 @@ class MPC(Controller):
             cable (1/N²).
         solver: a qpsolvers backend in ``qpsolvers.available_solvers``; ``"daqp"`` (dual
             active set, dense, exact) by default.
+        preview: beyond the paper. Eq. 14 holds r(k) constant over the N_p predicted samples, so
+            the prediction asks the mass to be where the reference is *now* and a moving
+            reference is tracked with a lag. With ``preview=True`` the desired outputs are
+            ``[r(k+1); …; r(k+N_p)]`` from the observation's ``preview`` block, which must hold
+            the next N_p reference positions at the control period (an env built with
+            :meth:`env_requirements`). Registered as ``mpc-preview`` with N_c = 5, chosen on
+            random paths (seeds 100 and 101, never the paper's paths nor the leaderboard's
+            held-out set): contour RMS 0.59 → 0.51 mm (nominal) and 0.95 → 0.79 mm (realistic) on
+            seed 100 against N_c = 1 with preview; N_c = 3 helps less; a smaller R_ΔT (1e-5)
+            tracks better on the nominal robot but loses the realistic one (slack cables).
 
     The QP's scale is irrelevant to its minimizer, so it is normalized to unit-size Hessian
     entries (solver tolerances then mean the same for every backend). A failed solve keeps the
@@ -185,9 +195,18 @@ class MPC(Controller):
         output_weight: float | Sequence[float] = 1.0,
         tension_change_weight: float | Sequence[float] = 1e-3,
         solver: str = "daqp",
+        preview: bool = False,
     ) -> None:
         super().__init__(params, observation_structure)
         n_p = _horizon(prediction_horizon, "prediction_horizon")
+        if preview:
+            block = observation_structure.get("preview")
+            if block is None or block.stop - block.start != 3 * n_p:
+                raise ValueError(
+                    f"preview=True needs an observation 'preview' of the next {n_p} reference positions "
+                    f"({3 * n_p} numbers); build the env with {self.env_requirements(n_p)}"
+                )
+        self.preview = preview
         n_c = _horizon(control_horizon, "control_horizon")
         if n_c > n_p:
             raise ValueError(f"control_horizon ({n_c}) must be <= prediction_horizon ({n_p})")
@@ -318,72 +337,20 @@ class MPC(Controller):
         self._steps += 1
         return tensions
 
+    @staticmethod
+    def env_requirements(prediction_horizon: int = 90) -> dict[str, Any]:
+        """Env options ``preview=True`` needs: the next N_p reference positions, every 2 ms."""
+        return {"preview_steps": prediction_horizon, "preview_stride": 1, "frame_skip": 1}
+
     # --- the control law --------------------------------------------------------------------
     def control(self, obs: dict[str, FloatArray]) -> FloatArray:
         """Motor torques (N·m): optimal tensions (Sec. 3.3), then Eq. 15 with reference motor motion."""
-        tensions = self.optimal_tensions(obs["position"], obs["velocity"], obs["reference_position"])
+        target = (
+            obs["preview"].reshape(self.prediction_horizon, 3) if self.preview else obs["reference_position"]
+        )  # Eq. 14, or the previewed reference
+        tensions = self.optimal_tensions(obs["position"], obs["velocity"], target)
         _, speeds, accels = physics.inverse_kinematics(
             obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], self.params
         )
         return physics.motor_torques(tensions, speeds, accels, self.params)  # Eq. 15
 
-
-class PreviewMPC(MPC):
-    """The paper's MPC with the future reference over the horizon (beyond the paper).
-
-    Eq. 14 holds r(k) constant over the N_p predicted samples, so the prediction always asks the
-    mass to jump to where the reference is *now*, and a moving reference is tracked with a lag.
-    Here ``Y_des = [r(k+1); …; r(k+N_p)]`` comes from the observation's ``preview`` block, which
-    must hold the next N_p reference positions at the control period (an env built with
-    ``preview_steps=N_p, preview_stride=1, frame_skip=1``: see :meth:`env_requirements`).
-    Everything else (model, weights, constraints, Eq. 15) is the paper's, except the control
-    horizon: N_c = 5 by default. Chosen on random paths (seeds 100 and 101, never the paper's
-    paths nor the leaderboard's held-out set): contour RMS 0.59 → 0.51 mm and 0.95 → 0.79 mm
-    (nominal, realistic) on seed 100 against N_c = 1 with preview; N_c = 3 helps less. Smaller
-    R_ΔT (1e-5) tracks better on the nominal robot but loses the realistic one (slack, 0.27 m).
-    """
-
-    name = "mpc-preview"
-
-    def __init__(
-        self,
-        params: RobotParams,
-        observation_structure: dict[str, slice],
-        *,
-        prediction_horizon: int = 90,
-        control_horizon: int = 5,
-        output_weight: float | Sequence[float] = 1.0,
-        tension_change_weight: float | Sequence[float] = 1e-3,
-        solver: str = "daqp",
-    ) -> None:
-        super().__init__(
-            params,
-            observation_structure,
-            prediction_horizon=prediction_horizon,
-            control_horizon=control_horizon,
-            output_weight=output_weight,
-            tension_change_weight=tension_change_weight,
-            solver=solver,
-        )
-        preview = observation_structure.get("preview")
-        expected = 3 * self.prediction_horizon
-        if preview is None or preview.stop - preview.start != expected:
-            raise ValueError(
-                f"PreviewMPC needs an observation 'preview' of the next {self.prediction_horizon} reference "
-                f"positions ({expected} numbers); build the env with "
-                f"preview_steps={self.prediction_horizon}, preview_stride=1"
-            )
-
-    @staticmethod
-    def env_requirements(prediction_horizon: int = 90) -> dict[str, Any]:
-        """Env options this controller needs: the next N_p reference positions, every 2 ms."""
-        return {"preview_steps": prediction_horizon, "preview_stride": 1, "frame_skip": 1}
-
-    def control(self, obs: dict[str, FloatArray]) -> FloatArray:
-        """Motor torques (N·m): the QP with the previewed reference, then Eq. 15."""
-        horizon = obs["preview"].reshape(self.prediction_horizon, 3)
-        tensions = self.optimal_tensions(obs["position"], obs["velocity"], horizon)
-        _, speeds, accels = physics.inverse_kinematics(
-            obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], self.params
-        )
-        return physics.motor_torques(tensions, speeds, accels, self.params)  # Eq. 15

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from typing import Any
 
 from baselines.base import PolicyPredictor
+from baselines.mpc import MPC
 from cspr_gym.params import RobotParams
 
 Factory = Callable[[RobotParams, dict[str, slice]], PolicyPredictor]
@@ -35,9 +36,9 @@ def _mpc_np80(params: RobotParams, structure: dict[str, slice]) -> PolicyPredict
 
 
 def _mpc_preview(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
-    from baselines.mpc import PreviewMPC
+    from baselines.mpc import MPC
 
-    return PreviewMPC(params, structure)
+    return MPC(params, structure, preview=True, control_horizon=5)
 
 
 def _pid(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
@@ -73,8 +74,17 @@ CONTROLLERS: dict[str, Factory] = {
 #: name → env options the controller needs (e.g. a preview of the reference); evaluation,
 #: training and the leaderboard add them to the scenario's options when they build the env.
 ENV_REQUIREMENTS: dict[str, dict[str, Any]] = {
-    "mpc-preview": {"preview_steps": 90, "preview_stride": 1, "frame_skip": 1},
+    "mpc-preview": MPC.env_requirements(prediction_horizon=90),
 }
+
+
+def _load_class(name: str) -> Any:
+    """The class named ``package.module:ClassName``; ValueError if it cannot be imported."""
+    module_name, _, class_name = name.partition(":")
+    try:
+        return getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"cannot load controller {name!r}: {exc}") from exc
 
 
 def controller_env_kwargs(name: str) -> dict[str, Any]:
@@ -83,12 +93,7 @@ def controller_env_kwargs(name: str) -> dict[str, Any]:
     if name in ENV_REQUIREMENTS:
         return dict(ENV_REQUIREMENTS[name])
     if ":" in name:
-        module_name, _, class_name = name.partition(":")
-        try:
-            cls = getattr(importlib.import_module(module_name), class_name)
-        except (ImportError, AttributeError) as exc:
-            raise ValueError(f"cannot load controller {name!r}: {exc}") from exc
-        requirements = getattr(cls, "env_requirements", None)
+        requirements = getattr(_load_class(name), "env_requirements", None)
         return dict(requirements()) if callable(requirements) else {}
     return {}
 
@@ -98,12 +103,7 @@ def make_controller(name: str, params: RobotParams, observation_structure: dict[
     if name in CONTROLLERS:
         return CONTROLLERS[name](params, observation_structure)
     if ":" in name:
-        module_name, _, class_name = name.partition(":")
-        try:
-            cls = getattr(importlib.import_module(module_name), class_name)
-        except (ImportError, AttributeError) as exc:
-            raise ValueError(f"cannot load controller {name!r}: {exc}") from exc
-        controller = cls(params, observation_structure)
+        controller = _load_class(name)(params, observation_structure)
         if not callable(getattr(controller, "predict", None)):
             raise ValueError(f"controller {name!r} has no predict(observation, state, episode_start, deterministic)")
         return controller

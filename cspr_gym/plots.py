@@ -54,7 +54,7 @@ def plot_position_response(ax: Any, episode: Episode, label: str = "", reference
 
     ``label`` prefixes the legend entries (to overlay several episodes on one axes).
     """
-    prefix = f"{label} " if label else ""
+    prefix = f"{label}: " if label else ""
     for i in moving_axes(episode):
         (line,) = ax.plot(episode.time, episode.position[:, i], label=f"{prefix}{AXES[i]}")
         if reference:
@@ -99,16 +99,17 @@ def plot_tensions(ax: Any, episode: Episode, commanded: bool = False) -> None:
     ax.legend(fontsize="small", ncol=len(series))
 
 
-def plot_contour_error(ax: Any, episode: Episode, label: str | None = None, shade_motion: bool = True) -> None:
-    """Contour error (mm) over time (Figures 6b, 8b, 10b), the motion interval shaded."""
+def plot_contour_error(ax: Any, episode: Episode, label: str | None = None, shade_motion: bool = True) -> Any:
+    """Contour error (mm) over time (Figures 6b, 8b, 10b), the motion interval shaded; returns the line."""
     ref = episode.reference
-    ax.plot(episode.time, 1e3 * contour_error(episode.position, ref), color=None if label else "C3", label=label)
+    (line,) = ax.plot(episode.time, 1e3 * contour_error(episode.position, ref), color=None if label else "C3", label=label)
     shaded = shade_motion and ref.motion_end > ref.motion_start
     if shaded:
         ax.axvspan(ref.motion_start, ref.motion_end, color="grey", alpha=0.1, label="motion")
     if label or shaded:
         ax.legend(fontsize="small")
     ax.set(xlabel="time (s)", ylabel="contour error (mm)", title="Contour error")
+    return line
 
 
 def motor_panels(episode: Episode) -> list[tuple[FloatArray, str, str]]:

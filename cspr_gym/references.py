@@ -28,10 +28,10 @@ PATH_RESOLUTION = 8001
 
 # --- geometric path and the exact distance to it ------------------------------------------
 
-#: Segments per chunk and chunks per group of the polyline's two-level bounding spheres.
+#: Segments per chunk and chunks per group of the polyline's two-level bounding capsules.
 _CHUNK = 16
 _GROUP = 32
-#: Bounding-sphere pruning keeps this much slack (m), so rounding can never prune the nearest segment.
+#: The pruning keeps this much slack (m), so rounding can never prune the nearest segment.
 _PRUNE_SLACK = 1e-12
 
 
@@ -49,25 +49,25 @@ def _segment_distance2(px: float, py: float, pz: float, data: FloatArray, row: i
 
 
 @njit_noalloc
-def _outside(px: float, py: float, pz: float, data: FloatArray, row: int, best: float) -> bool:
-    """True if everything inside the sphere ``data[row]`` = (centre, radius) is at least ``best`` (m)
-    from p: such a chunk or group cannot hold a nearer segment."""
-    dx, dy, dz = px - data[row, 0], py - data[row, 1], pz - data[row, 2]
-    reach = best + data[row, 3] + _PRUNE_SLACK
-    return dx * dx + dy * dy + dz * dz >= reach * reach
+def _capsule_bound(px: float, py: float, pz: float, data: FloatArray, row: int) -> float:
+    """Lower bound (m) of the distance from p to a piece of the polyline, from its capsule.
 
-
-@njit_noalloc
-def _sphere_distance2(px: float, py: float, pz: float, data: FloatArray, row: int) -> float:
-    """Squared distance from p to the centre of the sphere ``data[row]``, minus nothing (for seeding)."""
-    dx, dy, dz = px - data[row, 0], py - data[row, 1], pz - data[row, 2]
-    d = math.sqrt(dx * dx + dy * dy + dz * dz) - data[row, 3]
-    return d
+    The capsule is the chord from the piece's first to its last vertex, ``a = data[row, :3]``,
+    ``b = a + data[row + 1, :3]``, and the largest distance ``data[row, 3]`` of the piece's
+    vertices from it (hence of the whole piece: the distance to a segment is convex); ``data[row
+    + 1, 3]`` is 1/|b - a|² (0 for a point).
+    """
+    ax, ay, az = data[row, 0], data[row, 1], data[row, 2]
+    bx, by, bz = data[row + 1, 0], data[row + 1, 1], data[row + 1, 2]
+    wx, wy, wz = px - ax, py - ay, pz - az
+    tt = min(max((wx * bx + wy * by + wz * bz) * data[row + 1, 3], 0.0), 1.0)
+    ex, ey, ez = wx - tt * bx, wy - tt * by, wz - tt * bz
+    return math.sqrt(ex * ex + ey * ey + ez * ez) - data[row, 3] - _PRUNE_SLACK
 
 
 @njit_noalloc
 def _chunk_distance2(px: float, py: float, pz: float, data: FloatArray, start: int, n_seg: int, c: int) -> float:
-    """Squared distance from p to the segments of chunk c (m²)."""
+    """Squared distance (m²) from p to the segments of chunk c."""
     best = math.inf
     for s in range(c * _CHUNK, min((c + 1) * _CHUNK, n_seg)):
         d = _segment_distance2(px, py, pz, data, start + s)
@@ -80,10 +80,11 @@ def _chunk_distance2(px: float, py: float, pz: float, data: FloatArray, start: i
 def polyline_distance(px: float, py: float, pz: float, data: FloatArray, start: int, n_vertices: int) -> float:
     """Exact distance (m) from point p to the polyline packed at ``data[start:]`` (see :class:`Polyline`).
 
-    Branch and bound over the two levels of bounding spheres: a seed chunk (the nearest-looking
-    one) gives a first distance, then every group and chunk whose sphere is farther is skipped.
-    Same answer as the brute force over all segments (the pruning keeps a slack of 1e-12 m; the
-    square root of the smallest squared distance is the smallest distance, exactly).
+    Branch and bound over two levels of bounding capsules: the chunk with the smallest bound
+    in the group with the smallest bound gives a first distance, then every group and chunk
+    whose bound is not below it is skipped. The answer is the brute force's over all segments
+    (the bounds keep a slack of 1e-12 m; the square root of the smallest squared distance is
+    exactly the smallest distance).
     """
     n_seg = n_vertices - 1
     if n_seg == 0:
@@ -92,25 +93,24 @@ def polyline_distance(px: float, py: float, pz: float, data: FloatArray, start: 
     n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
     n_groups = (n_chunks + _GROUP - 1) // _GROUP
     chunks = start + n_vertices
-    groups = chunks + n_chunks
-    # seed: the group, then the chunk within it, with the smallest lower bound
-    g_best, lb_best = 0, math.inf
+    groups = chunks + 2 * n_chunks
+    g_seed, lowest = 0, math.inf
     for g in range(n_groups):
-        lb = _sphere_distance2(px, py, pz, data, groups + g)
-        if lb < lb_best:
-            g_best, lb_best = g, lb
-    c_seed, lb_best = g_best * _GROUP, math.inf
-    for c in range(g_best * _GROUP, min((g_best + 1) * _GROUP, n_chunks)):
-        lb = _sphere_distance2(px, py, pz, data, chunks + c)
-        if lb < lb_best:
-            c_seed, lb_best = c, lb
+        lb = _capsule_bound(px, py, pz, data, groups + 2 * g)
+        if lb < lowest:
+            g_seed, lowest = g, lb
+    c_seed, lowest = g_seed * _GROUP, math.inf
+    for c in range(g_seed * _GROUP, min((g_seed + 1) * _GROUP, n_chunks)):
+        lb = _capsule_bound(px, py, pz, data, chunks + 2 * c)
+        if lb < lowest:
+            c_seed, lowest = c, lb
     best2 = _chunk_distance2(px, py, pz, data, start, n_seg, c_seed)
     best = math.sqrt(best2)
     for g in range(n_groups):
-        if _outside(px, py, pz, data, groups + g, best):
+        if _capsule_bound(px, py, pz, data, groups + 2 * g) >= best:
             continue
         for c in range(g * _GROUP, min((g + 1) * _GROUP, n_chunks)):
-            if c == c_seed or _outside(px, py, pz, data, chunks + c, best):
+            if c == c_seed or _capsule_bound(px, py, pz, data, chunks + 2 * c) >= best:
                 continue
             d2 = _chunk_distance2(px, py, pz, data, start, n_seg, c)
             if d2 < best2:
@@ -126,17 +126,22 @@ def _polyline_distances(points: FloatArray, data: FloatArray, n_vertices: int, o
         out[k] = polyline_distance(points[k, 0], points[k, 1], points[k, 2], data, 0, n_vertices)
 
 
-def _bounding_sphere(points: FloatArray) -> tuple[FloatArray, float]:
-    centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
-    return centre, float(np.max(np.linalg.norm(points - centre, axis=1)))
+def _capsule(points: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The two packed rows of the capsule of a piece of polyline (see :func:`_capsule_bound`)."""
+    a, chord = points[0], points[-1] - points[0]
+    bb = float(chord @ chord)
+    inv = 1.0 / bb if bb > 0.0 else 0.0
+    t = np.clip((points - a) @ chord * inv, 0.0, 1.0)
+    radius = float(np.max(np.linalg.norm(points - a - t[:, None] * chord, axis=1)))
+    return np.array([*a, radius]), np.array([*chord, inv])
 
 
 class Polyline:
     """A geometric path as a fine polyline, with the exact point-to-path distance.
 
-    ``packed`` holds it for the compiled kernels, one row of 4 floats each: the M vertices
-    (x, y, z, 0), then a bounding sphere (centre, radius) per chunk of 16 segments, then one per
-    group of 32 chunks; :func:`polyline_distance` reads it.
+    ``packed`` holds it for the compiled kernels, in rows of 4 floats: the M vertices
+    (x, y, z, 0), then two rows per chunk of 16 segments and two per group of 32 chunks, their
+    bounding capsules (see :func:`_capsule_bound`); :func:`polyline_distance` reads it.
     """
 
     def __init__(self, vertices: ArrayLike) -> None:
@@ -147,15 +152,13 @@ class Polyline:
         n_seg = v.shape[0] - 1
         n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
         n_groups = (n_chunks + _GROUP - 1) // _GROUP
-        packed = np.zeros((v.shape[0] + n_chunks + n_groups, 4))
+        packed = np.zeros((v.shape[0] + 2 * (n_chunks + n_groups), 4))
         packed[: v.shape[0], :3] = v
-        for c in range(n_chunks):
-            centre, radius = _bounding_sphere(v[c * _CHUNK : min((c + 1) * _CHUNK, n_seg) + 1])
-            packed[v.shape[0] + c] = (*centre, radius)
-        span = _CHUNK * _GROUP
-        for g in range(n_groups):
-            centre, radius = _bounding_sphere(v[g * span : min((g + 1) * span, n_seg) + 1])
-            packed[v.shape[0] + n_chunks + g] = (*centre, radius)
+        row = v.shape[0]
+        for size, count in ((_CHUNK, n_chunks), (_CHUNK * _GROUP, n_groups)):
+            for k in range(count):
+                packed[row : row + 2] = _capsule(v[k * size : min((k + 1) * size, n_seg) + 1])
+                row += 2
         self.packed = packed
 
     def distance(self, points: ArrayLike) -> FloatArray:

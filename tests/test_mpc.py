@@ -351,3 +351,32 @@ def test_registry_and_first_step() -> None:
     np.testing.assert_allclose(ctrl.last_tensions, physics.static_tensions(pose, PARAMS), rtol=1e-6)
     np.testing.assert_allclose(action, physics.holding_torques(pose, PARAMS), rtol=1e-5)
     assert len(ctrl.compute_times) == 1 and ctrl.compute_times[0] > 0.0
+
+
+def test_preview_mpc_needs_the_preview_and_equals_eq14_on_a_fixed_reference() -> None:
+    import gymnasium as gym
+
+    from baselines.mpc import MPC
+
+    plain_env = gym.make("CSPR-v0", reference="hold")
+    u = plain_env.unwrapped
+    with pytest.raises(ValueError, match="preview=True needs an observation 'preview'"):
+        MPC(u.nominal_params, u.observation_structure, preview=True)
+    env = gym.make("CSPR-v0", reference="hold", **MPC.env_requirements(90))
+    w = env.unwrapped
+    held = MPC(w.nominal_params, w.observation_structure)
+    previewed = MPC(w.nominal_params, w.observation_structure, preview=True)
+    obs, _ = env.reset(seed=0)
+    for _ in range(50):
+        a, _ = held.predict(obs)
+        b, _ = previewed.predict(obs)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+        obs, *_ = env.step(a)
+    # on a moving reference the preview changes the move
+    env = gym.make("CSPR-v0", reference="circle", **MPC.env_requirements(90))
+    obs, _ = env.reset(seed=0)
+    for _ in range(600):  # into the motion
+        obs, *_ = env.step(held.predict(obs)[0])
+    held.reset()
+    previewed.reset()
+    assert not np.allclose(held.predict(obs)[0], previewed.predict(obs)[0], atol=1e-4)

@@ -69,7 +69,7 @@ class Column:
 COLUMNS = (
     Column("mpc", "MPC, N_p = 90", CONTROLLERS["mpc"]),
     Column("mpc-np80", "MPC, N_p = 80", CONTROLLERS["mpc-np80"]),
-    Column("pid", "PID, plain saturation", CONTROLLERS["pid"]),
+    Column("pid", "PID, plain saturation", CONTROLLERS["pid"]),  # on the paths: = anti-windup (no saturation)
     Column("pid-antiwindup", "PID, anti-windup", CONTROLLERS["pid-antiwindup"]),
     Column("pid-antiwindup-no-ff", "PID, anti-windup, no p̈_ref feed-forward", _pid_without_feedforward),
 )
@@ -278,7 +278,8 @@ def path_figure(reference: str, runs: dict[str, tuple[Episode, Metrics]], path: 
         else:  # the paper's line numbers are distances to the infinite line
             ax.plot(episode.time, 1e3 * line_distance(episode.position, *episode.reference.line), label=column.header)
     if mpc.reference.line is not None:
-        plot_contour_error(ax, mpc, label="MPC, N_p = 90: to the finite segment", shade_motion=True)
+        segment = plot_contour_error(ax, mpc, label="MPC, N_p = 90: to the finite segment", shade_motion=True)
+        segment.set(color="black", linestyle="--", linewidth=1.0)
         ax.set_title("distance to the infinite line")
     ax.set_yscale("log")
     ax.set_ylim(bottom=1e-4)
