@@ -22,10 +22,9 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from baselines.base import Controller, FloatArray
 from cspr_gym.params import RobotParams
 from cspr_gym.wrappers import Residual, TrackingFeatures, wrapper_specs
-
-from baselines.base import Controller, FloatArray
 
 #: The agent shipped with the package (see its ``README.md``/``config.yml``).
 DEFAULT_AGENT = Path(__file__).resolve().parent / "agents" / "sac-residual"
@@ -93,7 +92,7 @@ class RLController(Controller):
         from stable_baselines3 import PPO, SAC, TD3
 
         algo = str(config.get("args", {}).get("algo", "sac"))
-        algos = {"sac": SAC, "td3": TD3, "ppo": PPO}
+        algos: dict[str, Any] = {"sac": SAC, "td3": TD3, "ppo": PPO}
         if algo not in algos:
             raise ValueError(f"agent algo must be one of {sorted(algos)}, got {algo!r}")
         model_path = directory / "model.zip"

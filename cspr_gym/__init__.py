@@ -11,6 +11,7 @@ if "CSPR-v0" not in registry:
     register(
         id="CSPR-v0",
         entry_point="cspr_gym.envs:CSPREnv",
+        vector_entry_point="cspr_gym.envs:CSPRVectorEnv",
         # One episode per reference; the env truncates at the reference's end itself.
         max_episode_steps=None,
     )

@@ -16,6 +16,7 @@ SUBCOMMAND_MODULES = (
     "train.reproduce",
     "train.train_rl",
     "train.leaderboard",
+    "train.bench",
 )
 
 

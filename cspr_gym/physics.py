@@ -22,8 +22,12 @@ the single and the vector environment call.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 from collections.abc import Callable
+from functools import lru_cache
+from types import ModuleType
 from typing import Any, TypeVar
 
 import numpy as np
@@ -48,9 +52,11 @@ try:  # numba is a dependency; the fallback keeps the package importable without
 
         Compiled without numba's reference counting (``_nrt=False``): every array passed to a
         compiled call otherwise costs two atomic updates, which dominated the physics step.
-        A kernel that tries to allocate fails to compile, so the contract is checked.
+        A kernel that tries to allocate fails to compile, so the contract is checked. It also
+        releases the GIL, so threads can run it on disjoint robots.
         """
-        return _njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)(fn)  # type: ignore[return-value]
+        options: dict[str, Any] = {"_nrt": False}  # a private numba option, stable since numba 0.3x
+        return _njit(cache=True, fastmath=False, error_model="numpy", nogil=True, **options)(fn)  # type: ignore[no-any-return]
 
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
@@ -62,6 +68,23 @@ except ImportError:  # pragma: no cover - exercised only without numba
     def njit_noalloc(fn: F) -> F:
         """Compile with numba (cached), or return the function unchanged without numba."""
         return fn
+
+
+def njit_noalloc_using(*modules: ModuleType) -> Callable[[F], F]:
+    """:func:`njit_noalloc` for a kernel that calls kernels of ``modules`` (other files).
+
+    numba's cache only checks the kernel's own file: after an edit of a called module the cached
+    kernel would go on running the old code. The modules' file stamps (time, size) go into the
+    kernel's cache name instead, so such an edit compiles it anew.
+    """
+    stamps = [(os.stat(m.__file__ or "").st_mtime_ns, os.stat(m.__file__ or "").st_size) for m in modules]
+    tag = hashlib.sha1(repr(stamps).encode()).hexdigest()[:10]
+
+    def wrap(fn: F) -> F:
+        fn.__qualname__ = f"{fn.__qualname__}_{tag}"
+        return njit_noalloc(fn)
+
+    return wrap
 
 
 FloatArray = NDArray[np.float64]
@@ -617,6 +640,16 @@ def _encoder_velocity(
     _solve_small(w, 1, 3, vel, n)
 
 
+@njit_noalloc
+def encoder_pose(
+    angles: FloatArray, speeds: FloatArray, params: FloatArray, n: int, pos: FloatArray, vel: FloatArray, w: FloatArray
+) -> None:
+    """Pose ``pos[n]`` (m) and velocity ``vel[n]`` (m/s) of robot n from its encoder angles
+    ``angles[n]`` (rad) and speeds ``speeds[n]`` (rad/s) (forward kinematics); ``w``: 5 scratch rows."""
+    _forward_kinematics(angles[n], params[n], pos[n])
+    _encoder_velocity(pos, n, speeds[n], params[n], vel, w)
+
+
 @njit
 def encoder_pose_batch(
     angles: FloatArray, speeds: FloatArray, params: FloatArray, pos: FloatArray, vel: FloatArray
@@ -624,8 +657,7 @@ def encoder_pose_batch(
     """Pose and velocity of N robots from encoder angles and speeds (forward kinematics)."""
     w = np.empty((5, 3))
     for n in range(angles.shape[0]):
-        _forward_kinematics(angles[n], params[n], pos[n])
-        _encoder_velocity(pos, n, speeds[n], params[n], vel, w)
+        encoder_pose(angles, speeds, params, n, pos, vel, w)
 
 
 # =========================================================================================
@@ -637,7 +669,8 @@ def _as_points(p: ArrayLike, name: str = "p") -> FloatArray:
     arr = np.asarray(p, dtype=float)
     if arr.shape[-1:] != (3,):
         raise ValueError(f"{name} must have a last dimension of 3 (x, y, z), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    finite = all(map(math.isfinite, arr.tolist())) if arr.ndim == 1 else np.all(np.isfinite(arr))  # one point: fast
+    if not finite:
         raise ValueError(f"{name} must be finite, got {arr!r}")
     return arr
 
@@ -656,12 +689,80 @@ def structure_matrix(p: ArrayLike, params: RobotParams) -> FloatArray:
     return np.swapaxes(units, -1, -2)
 
 
+@lru_cache(maxsize=64)
+def _packed(params: RobotParams) -> FloatArray:
+    """:func:`pack_params`, computed once per robot. Shared: never write to it. (Not flagged
+    read-only: numba's fast dispatch does not take read-only arrays.)"""
+    return pack_params(params)
+
+
+def _rows(*arrays: FloatArray) -> tuple[tuple[int, ...], list[FloatArray]]:
+    """The arrays broadcast together and flattened to (K, 3) rows, and their common shape."""
+    if all(a.shape == (3,) for a in arrays):  # one pose: the common case, made cheap
+        return (3,), [a.reshape(1, 3) for a in arrays]
+    shape = np.broadcast_shapes(*(a.shape for a in arrays))
+    return shape, [np.ascontiguousarray(np.broadcast_to(a, shape).reshape(-1, 3)) for a in arrays]
+
+
+@njit_noalloc
+def _inverse_dynamics_rows(p: FloatArray, a: FloatArray, prm: FloatArray, tensions: FloatArray, w: FloatArray) -> None:
+    """Row n of ``tensions``: V(p)·T = m·(g - p̈) at ``p[n]``, ``a[n]`` (Eq. 1); ``w``: 8 scratch rows."""
+    mass = prm[0]
+    for n in range(p.shape[0]):
+        _geometry(p, n, prm, w, 0)  # u_i in rows 1..3; V's row r is (u_0[r], u_1[r], u_2[r])
+        for r in range(3):
+            for i in range(3):
+                w[4 + r, i] = w[1 + i, r]
+            w[7, r] = mass * (prm[1 + r] - a[n, r])
+        _solve_small(w, 4, 3, tensions, n)
+
+
+@njit_noalloc
+def _inverse_kinematics_rows(
+    p: FloatArray,
+    v: FloatArray,
+    a: FloatArray,
+    prm: FloatArray,
+    angles: FloatArray,
+    speeds: FloatArray,
+    accels: FloatArray,
+    w: FloatArray,
+) -> None:
+    """Rows n of motor angles, speeds, accelerations for the mass motion ``p[n], v[n], a[n]``."""
+    for n in range(p.shape[0]):
+        _geometry(p, n, prm, w, 0)
+        vx, vy, vz = v[n, 0], v[n, 1], v[n, 2]
+        v2 = vx * vx + vy * vy + vz * vz
+        for i in range(3):
+            u = 1 + i
+            uv = w[u, 0] * vx + w[u, 1] * vy + w[u, 2] * vz
+            ua = w[u, 0] * a[n, 0] + w[u, 1] * a[n, 1] + w[u, 2] * a[n, 2]
+            r = prm[23 + i]
+            angles[n, i] = (prm[26 + i] - w[0, i]) / r
+            speeds[n, i] = -uv / r
+            accels[n, i] = -(ua + (v2 - uv * uv) / w[0, i]) / r
+
+
+@njit_noalloc
+def _motor_torques_rows(t: FloatArray, w: FloatArray, wd: FloatArray, prm: FloatArray, out: FloatArray) -> None:
+    """Rows n of Eq. 15: C_m = J·θ̈ + r·T + f_v·θ̇ + C·tanh(θ̇/ω_s)."""
+    for n in range(t.shape[0]):
+        for i in range(3):
+            coulomb = prm[19 + i] * math.tanh(w[n, i] / prm[22])
+            out[n, i] = prm[13 + i] * wd[n, i] + prm[23 + i] * t[n, i] + prm[16 + i] * w[n, i] + coulomb
+
+
 def inverse_dynamics_tensions(p: ArrayLike, acceleration: ArrayLike, params: RobotParams) -> FloatArray:
-    """Tensions (N) that give the mass acceleration p̈ at p: V·T = m·(g - p̈) (Eq. 1)."""
-    acc = _as_points(acceleration, "acceleration")
-    rhs = params.mass * (params.gravity_vector - acc)
-    tensions = np.asarray(np.linalg.solve(structure_matrix(p, params), rhs[..., None])[..., 0], dtype=np.float64)
-    return tensions
+    """Tensions (N) that give the mass acceleration p̈ at p: V·T = m·(g - p̈) (Eq. 1).
+
+    Raises ``numpy.linalg.LinAlgError`` where V is singular (the mass in the anchors' plane).
+    """
+    shape, (pts, acc) = _rows(_as_points(p), _as_points(acceleration, "acceleration"))
+    tensions = np.empty_like(pts)
+    _inverse_dynamics_rows(pts, acc, _packed(params), tensions, np.empty((8, 3)))
+    if not np.all(np.isfinite(tensions)):
+        raise np.linalg.LinAlgError("Singular matrix: the structure matrix V(p) is singular")
+    return tensions.reshape(shape)
 
 
 def static_tensions(p: ArrayLike, params: RobotParams) -> FloatArray:
@@ -676,31 +777,22 @@ def inverse_kinematics(
 
     θ = (l0 - l)/r, θ̇ = -u·ṗ/r, θ̈ = -(u·p̈ + (|ṗ|² - (u·ṗ)²)/l)/r.
     """
-    vel = _as_points(velocity, "velocity")
-    acc = _as_points(acceleration, "acceleration")
-    lengths, units = cable_geometry(p, params)
-    r = np.asarray(params.drum_radius)
-    uv = np.einsum("...ij,...j->...i", units, vel)
-    ua = np.einsum("...ij,...j->...i", units, acc)
-    v2 = np.sum(vel * vel, axis=-1)[..., None]
-    angles = (params.cable_lengths_at_zero - lengths) / r
-    speeds = -uv / r
-    accels = -(ua + (v2 - uv * uv) / lengths) / r
-    return angles, speeds, accels
+    shape, rows = _rows(_as_points(p), _as_points(velocity, "velocity"), _as_points(acceleration, "acceleration"))
+    angles, speeds, accels = (np.empty_like(rows[0]) for _ in range(3))
+    _inverse_kinematics_rows(*rows, _packed(params), angles, speeds, accels, np.empty((4, 3)))
+    return angles.reshape(shape), speeds.reshape(shape), accels.reshape(shape)
 
 
 def motor_torques(tensions: ArrayLike, speeds: ArrayLike, accelerations: ArrayLike, params: RobotParams) -> FloatArray:
     """Eq. 15: C_m = J·θ̈ + r·T + f_v·θ̇ + C_friction(θ̇) (N·m)."""
-    t = np.asarray(tensions, dtype=float)
-    w = np.asarray(speeds, dtype=float)
-    wd = np.asarray(accelerations, dtype=float)
-    coulomb = np.asarray(params.coulomb_friction) * np.tanh(w / params.coulomb_velocity_scale)
-    return (
-        np.asarray(params.motor_inertia) * wd
-        + np.asarray(params.drum_radius) * t
-        + np.asarray(params.viscous_friction) * w
-        + coulomb
-    )
+    arrays = [np.asarray(x, dtype=float) for x in (tensions, speeds, accelerations)]
+    for name, x in zip(("tensions", "speeds", "accelerations"), arrays, strict=True):
+        if x.shape[-1:] != (3,):
+            raise ValueError(f"{name} must have a last dimension of 3 (one per motor), got shape {x.shape}")
+    shape, (t, w, wd) = _rows(*arrays)
+    out = np.empty_like(t)
+    _motor_torques_rows(t, w, wd, _packed(params), out)
+    return out.reshape(shape)
 
 
 def holding_torques(p: ArrayLike, params: RobotParams) -> FloatArray:

@@ -5,6 +5,7 @@ in Figure 2), the 3-D path against the reference (Figures 6a, 8a, 10a), cable te
 the bounds drawn (Figures 3, 7, 9, 11), contour error over time (Figures 6b, 8b, 10b), motor
 angles, speeds and accelerations (Figure 4; accelerations by finite differences of the recorded
 speeds), motor torques (Figure 5). Off-screen (Agg canvas); no pyplot state is touched.
+Each panel is a function of (axes, episode), so other figures (``cspr reproduce``) compose them.
 """
 
 from __future__ import annotations
@@ -102,7 +103,8 @@ def plot_tensions(ax: Any, episode: Episode, commanded: bool = False) -> None:
 def plot_contour_error(ax: Any, episode: Episode, label: str | None = None, shade_motion: bool = True) -> Any:
     """Contour error (mm) over time (Figures 6b, 8b, 10b), the motion interval shaded; returns the line."""
     ref = episode.reference
-    (line,) = ax.plot(episode.time, 1e3 * contour_error(episode.position, ref), color=None if label else "C3", label=label)
+    error_mm = 1e3 * contour_error(episode.position, ref)
+    (line,) = ax.plot(episode.time, error_mm, color=None if label else "C3", label=label)
     shaded = shade_motion and ref.motion_end > ref.motion_start
     if shaded:
         ax.axvspan(ref.motion_start, ref.motion_end, color="grey", alpha=0.1, label="motion")

@@ -66,6 +66,19 @@ def _capsule_bound(px: float, py: float, pz: float, data: FloatArray, row: int) 
 
 
 @njit_noalloc
+def _capsule_outside(px: float, py: float, pz: float, data: FloatArray, row: int, best: float) -> bool:
+    """True if the capsule at ``data[row]`` (see :func:`_capsule_bound`) lies at ``best`` (m) or
+    farther from p: the same test as ``_capsule_bound(...) >= best``, without a square root."""
+    ax, ay, az = data[row, 0], data[row, 1], data[row, 2]
+    bx, by, bz = data[row + 1, 0], data[row + 1, 1], data[row + 1, 2]
+    wx, wy, wz = px - ax, py - ay, pz - az
+    tt = min(max((wx * bx + wy * by + wz * bz) * data[row + 1, 3], 0.0), 1.0)
+    ex, ey, ez = wx - tt * bx, wy - tt * by, wz - tt * bz
+    reach = best + data[row, 3] + _PRUNE_SLACK
+    return ex * ex + ey * ey + ez * ez >= reach * reach
+
+
+@njit_noalloc
 def _chunk_distance2(px: float, py: float, pz: float, data: FloatArray, start: int, n_seg: int, c: int) -> float:
     """Squared distance (m²) from p to the segments of chunk c."""
     best = math.inf
@@ -77,53 +90,61 @@ def _chunk_distance2(px: float, py: float, pz: float, data: FloatArray, start: i
 
 
 @njit_noalloc
-def polyline_distance(px: float, py: float, pz: float, data: FloatArray, start: int, n_vertices: int) -> float:
-    """Exact distance (m) from point p to the polyline packed at ``data[start:]`` (see :class:`Polyline`).
+def polyline_distance(
+    px: float, py: float, pz: float, data: FloatArray, start: int, n_vertices: int, hint: int
+) -> tuple[float, int]:
+    """Exact distance (m) from point p to the polyline packed at ``data[start:]`` (see
+    :class:`Polyline`), and the chunk that holds its nearest segment.
 
-    Branch and bound over two levels of bounding capsules: the chunk with the smallest bound
-    in the group with the smallest bound gives a first distance, then every group and chunk
-    whose bound is not below it is skipped. The answer is the brute force's over all segments
-    (the bounds keep a slack of 1e-12 m; the square root of the smallest squared distance is
-    exactly the smallest distance).
+    Branch and bound over two levels of bounding capsules: a seed chunk gives a first distance,
+    then every group and chunk whose bound is not below it is skipped. The seed is ``hint`` if it
+    is a valid chunk (e.g. the nearest chunk of the previous step: it only saves work), else the
+    chunk with the smallest bound in the group with the smallest bound. The answer is the brute
+    force's over all segments (the bounds keep a slack of 1e-12 m; the square root of the
+    smallest squared distance is exactly the smallest distance).
     """
     n_seg = n_vertices - 1
     if n_seg == 0:
         dx, dy, dz = px - data[start, 0], py - data[start, 1], pz - data[start, 2]
-        return math.sqrt(dx * dx + dy * dy + dz * dz)
+        return math.sqrt(dx * dx + dy * dy + dz * dz), 0
     n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
     n_groups = (n_chunks + _GROUP - 1) // _GROUP
     chunks = start + n_vertices
     groups = chunks + 2 * n_chunks
-    g_seed, lowest = 0, math.inf
-    for g in range(n_groups):
-        lb = _capsule_bound(px, py, pz, data, groups + 2 * g)
-        if lb < lowest:
-            g_seed, lowest = g, lb
-    c_seed, lowest = g_seed * _GROUP, math.inf
-    for c in range(g_seed * _GROUP, min((g_seed + 1) * _GROUP, n_chunks)):
-        lb = _capsule_bound(px, py, pz, data, chunks + 2 * c)
-        if lb < lowest:
-            c_seed, lowest = c, lb
+    c_seed = hint
+    if not 0 <= hint < n_chunks:
+        g_seed, lowest = 0, math.inf
+        for g in range(n_groups):
+            lb = _capsule_bound(px, py, pz, data, groups + 2 * g)
+            if lb < lowest:
+                g_seed, lowest = g, lb
+        c_seed, lowest = g_seed * _GROUP, math.inf
+        for c in range(g_seed * _GROUP, min((g_seed + 1) * _GROUP, n_chunks)):
+            lb = _capsule_bound(px, py, pz, data, chunks + 2 * c)
+            if lb < lowest:
+                c_seed, lowest = c, lb
     best2 = _chunk_distance2(px, py, pz, data, start, n_seg, c_seed)
     best = math.sqrt(best2)
+    nearest = c_seed
     for g in range(n_groups):
-        if _capsule_bound(px, py, pz, data, groups + 2 * g) >= best:
+        if _capsule_outside(px, py, pz, data, groups + 2 * g, best):
             continue
         for c in range(g * _GROUP, min((g + 1) * _GROUP, n_chunks)):
-            if c == c_seed or _capsule_bound(px, py, pz, data, chunks + 2 * c) >= best:
+            if c == c_seed or _capsule_outside(px, py, pz, data, chunks + 2 * c, best):
                 continue
             d2 = _chunk_distance2(px, py, pz, data, start, n_seg, c)
             if d2 < best2:
                 best2 = d2
                 best = math.sqrt(best2)
-    return best
+                nearest = c
+    return best, nearest
 
 
 @njit_noalloc
 def _polyline_distances(points: FloatArray, data: FloatArray, n_vertices: int, out: FloatArray) -> None:
     """Distance of each point (rows of ``points``) to the polyline packed in ``data``."""
     for k in range(points.shape[0]):
-        out[k] = polyline_distance(points[k, 0], points[k, 1], points[k, 2], data, 0, n_vertices)
+        out[k] = polyline_distance(points[k, 0], points[k, 1], points[k, 2], data, 0, n_vertices, -1)[0]
 
 
 def _capsule(points: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -12,8 +12,9 @@ raw observations) call, so an agent sees exactly the same inputs and outputs in 
 - :class:`TrackingErrorObservation`: replaces the observation by the tracking error p_ref - p,
   the velocity error, the integral of the tracking error (clamped: anti-windup), and chosen raw
   blocks (by default the measured position and the reference acceleration).
-- :class:`AliveBonus`: a constant reward per step while the episode lasts, so that leaving the
-  workspace is not the best the agent can do under the env's all-negative reward.
+- :class:`AliveBonus`: a constant reward per step while the episode lasts and a penalty when it
+  terminates, so that leaving the workspace is never the best the agent can do under the env's
+  all-negative reward.
 
 For plain torque actions use ``gymnasium.wrappers.RescaleAction(env, -1.0, 1.0)``; for
 observation normalization use SB3's ``VecNormalize`` (saved with the model).
@@ -69,20 +70,29 @@ class Residual:
     """Action in [-1, 1]³ → motor torques (N·m): nominal feed-forward plus a bounded correction.
 
     ``mode="force"``: the action times ``limit`` (N) is an extra force ΔF on the mass; the extra
-    tensions solve -V(p)·ΔT = ΔF (Eq. 1, V the nominal structure matrix at the reference pose)
+    tensions solve -V·ΔT = ΔF (Eq. 1, V the nominal structure matrix at the reference pose)
     and the extra torques are r·ΔT (Eq. 15's tension term). ``mode="torque"``: the action times
-    ``limit`` (N·m) is added to the torques directly. Uses only the observation and the nominal
-    robot, so a controller can apply it outside an env.
+    ``limit`` (N·m) is added to the torques directly (ΔT = ΔC/r). With ``bound_tensions`` the
+    extra tensions are clipped so that the commanded tensions of the nominal model, feed-forward
+    T_ff plus ΔT, stay in [T_min, T_max] (the constraint the paper's MPC enforces); the agent
+    then cannot command a cable slack. Uses only the observation and the nominal robot, so a
+    controller can apply it outside an env.
     """
 
     def __init__(
-        self, params: RobotParams, observation_structure: dict[str, slice], mode: str = "force", limit: float = 10.0
+        self,
+        params: RobotParams,
+        observation_structure: dict[str, slice],
+        mode: str = "force",
+        limit: float = 10.0,
+        bound_tensions: bool = True,
     ) -> None:
         if mode not in RESIDUAL_MODES:
             raise ValueError(f"residual mode must be one of {RESIDUAL_MODES}, got {mode!r}")
         unit = "N" if mode == "force" else "N·m"
         self.limit = _positive(limit, "residual limit", unit)
         self.mode = mode
+        self.bound_tensions = bool(bound_tensions)
         self.params = params
         self.structure = observation_structure
         self.radius = np.asarray(params.drum_radius, dtype=float)
@@ -93,15 +103,19 @@ class Residual:
         obs = np.asarray(observation, dtype=np.float64)
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(3), -1.0, 1.0)
         s = self.structure
-        torque = physics.feedforward_torques(
-            obs[s["reference_position"]], obs[s["reference_velocity"]], obs[s["reference_acceleration"]], self.params
-        )
+        p, v, acc = obs[s["reference_position"]], obs[s["reference_velocity"]], obs[s["reference_acceleration"]]
+        torque = physics.feedforward_torques(p, v, acc, self.params)
         if self.mode == "torque":
-            return torque, self.limit * a
-        # the structure matrix at the reference pose: always inside the workspace and well
-        # conditioned, unlike the measured pose of a robot that went astray
-        v = physics.structure_matrix(obs[s["reference_position"]], self.params)
-        extra_tensions = np.linalg.solve(v, -self.limit * a)  # -V·ΔT = ΔF (Eq. 1)
+            extra_tensions = self.limit * a / self.radius
+        else:
+            # the structure matrix at the reference pose: always inside the workspace and well
+            # conditioned, unlike the measured pose of a robot that went astray
+            extra_tensions = np.linalg.solve(physics.structure_matrix(p, self.params), -self.limit * a)  # Eq. 1
+        if self.bound_tensions:
+            t_ff = physics.inverse_dynamics_tensions(p, acc, self.params)
+            extra_tensions = np.clip(
+                extra_tensions, self.params.tension_min - t_ff, self.params.tension_max - t_ff
+            )
         return torque, self.radius * extra_tensions  # r·ΔT (Eq. 15)
 
 
@@ -110,16 +124,23 @@ class ResidualFeedForward(gym.Wrapper[NDArray[np.float32], NDArray[np.float32], 
 
     Action: `Box(-1, 1, (3,), float32)`, scaled by ``limit`` (N for ``mode="force"``, N·m for
     ``mode="torque"``) and added to :func:`cspr_gym.physics.feedforward_torques` of the reference
-    in the observation (see :class:`Residual`). The env saturates the sum at its torque limit.
+    in the observation (see :class:`Residual`); with ``bound_tensions`` the correction keeps the
+    nominal commanded tensions in [T_min, T_max]. The env saturates the sum at its torque limit.
     Observations, rewards and ``info`` pass through unchanged; ``info["residual_torque"]`` is the
     correction actually added (N·m). With a zero action the agent *is* the feed-forward controller,
     so it starts from a working controller and learns the feedback that the model misses.
     Wrap it directly around the env (it needs the raw observation).
     """
 
-    def __init__(self, env: gym.Env[NDArray[np.float32], NDArray[np.float32]], mode: str = "force", limit: float = 10.0):
+    def __init__(
+        self,
+        env: gym.Env[NDArray[np.float32], NDArray[np.float32]],
+        mode: str = "force",
+        limit: float = 10.0,
+        bound_tensions: bool = True,
+    ):
         super().__init__(env)
-        self.residual = Residual(_nominal_of(env), _structure_of(env), mode, limit)
+        self.residual = Residual(_nominal_of(env), _structure_of(env), mode, limit, bound_tensions)
         self.action_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
         self._last_obs: NDArray[np.float32] | None = None
 
@@ -177,7 +198,9 @@ class TrackingFeatures:
         self.integral_limit = _positive(integral_limit, "integral_limit", "m·s")
         unknown = [k for k in keep if k not in observation_structure]
         if unknown:
-            raise ValueError(f"keep lists unknown observation blocks {unknown}; available: {sorted(observation_structure)}")
+            raise ValueError(
+                f"keep lists unknown observation blocks {unknown}; available: {sorted(observation_structure)}"
+            )
         self.source = dict(observation_structure)
         self.integral = bool(integral)
         self.keep = tuple(keep)
@@ -260,50 +283,59 @@ class TrackingErrorObservation(gym.Wrapper[NDArray[np.float32], Any, NDArray[np.
 class FixedReferences(gym.Wrapper[Any, Any, Any, Any]):
     """Cycle through a fixed list of references, one per episode (e.g. held-out ``random-<seed>``).
 
-    Each ``reset`` passes the next name as ``options["reference"]``, so an evaluation callback
-    compares checkpoints on the same paths every time.
+    Each ``reset`` passes the next name as ``options["reference"]`` and, if ``seeds`` are given,
+    the next seed (so randomized robots and disturbances repeat too): an evaluation callback then
+    compares checkpoints on the same episodes every time.
     """
 
-    def __init__(self, env: gym.Env[Any, Any], references: Sequence[str]) -> None:
+    def __init__(self, env: gym.Env[Any, Any], references: Sequence[str], seeds: Sequence[int] | None = None) -> None:
         super().__init__(env)
         if len(references) == 0 or not all(isinstance(r, str) for r in references):
             raise ValueError(f"references must be a non-empty list of reference names, got {references!r}")
+        if seeds is not None and len(seeds) != len(references):
+            raise ValueError(f"seeds must have one seed per reference ({len(references)}), got {len(seeds)}")
         self.references = list(references)
+        self.seeds = None if seeds is None else [int(s) for s in seeds]
         self._next = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
-        """Reset the env on the next reference of the list."""
-        chosen = self.references[self._next % len(self.references)]
+        """Reset the env on the next reference (and seed) of the list."""
+        k = self._next % len(self.references)
         self._next += 1
-        return self.env.reset(seed=seed, options={**(options or {}), "reference": chosen})
+        if self.seeds is not None:
+            seed = self.seeds[k]
+        return self.env.reset(seed=seed, options={**(options or {}), "reference": self.references[k]})
 
 
 # --- reward shaping -------------------------------------------------------------------------
 
 
 class AliveBonus(gym.Wrapper[Any, Any, Any, Any]):
-    """Add ``bonus`` to the reward of every step that does not end the episode by termination.
+    """Add ``bonus`` to the reward of every step, and ``-termination_penalty`` when the episode terminates.
 
-    The env's reward is never positive, so without a bonus ending the episode early (leaving the
-    workspace) would look attractive to the agent; with it, staying alive pays while the step's
-    penalty is smaller than the bonus (with the default weights: a tracking error below about
-    ``bonus / 10`` m). For training only: it changes no observation and no action, so a deployed
-    agent does not need it. (It deliberately does not end episodes itself: SB3 and rl-zoo put
-    their ``Monitor`` inside the ``env_wrapper`` chain, and a Monitor that never sees an episode
-    end breaks the logs and ``evaluate_policy``.)
+    The env's reward is never positive, so without these ending the episode early (leaving the
+    workspace) would look attractive to an agent whose tracking is poor: the agent would learn
+    to crash. With a penalty larger than the discounted sum of any plausible per-step cost
+    (e.g. 300 ≥ 6 per step / (1 - 0.98)) staying alive always pays. For training only: it
+    changes no observation and no action, so a deployed agent does not need it. (It does not
+    end episodes itself: SB3 and rl-zoo put their ``Monitor`` inside the ``env_wrapper`` chain,
+    and a Monitor that never sees an episode end breaks the logs and ``evaluate_policy``.)
     """
 
-    def __init__(self, env: gym.Env[Any, Any], bonus: float = 1.0) -> None:
+    def __init__(self, env: gym.Env[Any, Any], bonus: float = 1.0, termination_penalty: float = 0.0) -> None:
         super().__init__(env)
-        b = float(bonus)
-        if not (math.isfinite(b) and b >= 0.0):
-            raise ValueError(f"bonus must be a finite number >= 0 (reward per step), got {bonus!r}")
-        self.bonus = b
+        for name, value in (("bonus", bonus), ("termination_penalty", termination_penalty)):
+            v = float(value)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0 (reward), got {value!r}")
+        self.bonus = float(bonus)
+        self.termination_penalty = float(termination_penalty)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        """Step the env; add the bonus unless the episode terminated."""
+        """Step the env; add the bonus, or subtract the penalty if the episode terminated."""
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, float(reward) + (0.0 if terminated else self.bonus), terminated, truncated, info
+        extra = -self.termination_penalty if terminated else self.bonus
+        return obs, float(reward) + extra, terminated, truncated, info
 
 
 # --- rl-zoo's ``env_wrapper`` specification ---------------------------------------------------
@@ -322,7 +354,9 @@ def wrapper_specs(spec: object) -> list[tuple[str, dict[str, Any]]]:
         elif isinstance(item, dict) and len(item) == 1:
             name, kwargs = next(iter(item.items()))
             if not isinstance(name, str) or not isinstance(kwargs or {}, dict):
-                raise ValueError(f"env_wrapper entry must be 'module.Class' or {{'module.Class': kwargs}}, got {item!r}")
+                raise ValueError(
+                    f"env_wrapper entry must be 'module.Class' or {{'module.Class': kwargs}}, got {item!r}"
+                )
             out.append((name, dict(kwargs or {})))
         else:
             raise ValueError(f"env_wrapper entry must be 'module.Class' or {{'module.Class': kwargs}}, got {item!r}")

@@ -166,7 +166,7 @@ def aggregate(results: list[EpisodeResult]) -> list[dict[str, Any]]:
 def provenance(config: LeaderboardConfig, elapsed_s: float) -> dict[str, Any]:
     """Seeds, package versions, commit and machine of a run."""
     packages = ("cspr-gym", "numpy", "scipy", "numba", "gymnasium", "qpsolvers", "daqp", "stable-baselines3", "torch")
-    versions = {}
+    versions: dict[str, str | None] = {}
     for pkg in packages:
         try:
             versions[pkg] = metadata.version(pkg)

@@ -3,8 +3,9 @@
     cspr reproduce --out docs
 
 Runs the paper's MPC (N_p = 90 as in its text, and N_p = 80 as Table 1's R_Y = I_240 implies),
-the task-space PID with plain saturation and with anti-windup, and, as a control experiment, the
-anti-windup PID without the reference-acceleration feed-forward, on the four references of
+the task-space PID with plain saturation and with anti-windup, and two control experiments (the
+MPC given the reference over its horizon instead of Eq. 14's constant one, ``mpc-preview``; the
+anti-windup PID without the reference-acceleration feed-forward) on the four references of
 Section 4.2 (``step``, ``circle``, ``lemniscate``, ``line``), nominal scenario, one seed. Writes
 
 - ``OUT/reproduction.md``: the table, paper vs ours (the README's section shows it);
@@ -26,7 +27,7 @@ import numpy as np
 
 from baselines.base import PolicyPredictor
 from baselines.pid import PID
-from baselines.registry import CONTROLLERS
+from baselines.registry import CONTROLLERS, controller_env_kwargs
 from cspr_gym import physics
 from cspr_gym.evaluation import make_env, run_episode
 from cspr_gym.metrics import BOUND_TOLERANCE_N, BoolArray, Episode, episode_metrics, line_distance
@@ -69,12 +70,15 @@ class Column:
 COLUMNS = (
     Column("mpc", "MPC, N_p = 90", CONTROLLERS["mpc"]),
     Column("mpc-np80", "MPC, N_p = 80", CONTROLLERS["mpc-np80"]),
+    Column("mpc-preview", "MPC + reference preview, N_c = 5 (not the paper's)", CONTROLLERS["mpc-preview"]),
     Column("pid", "PID, plain saturation", CONTROLLERS["pid"]),  # on the paths: = anti-windup (no saturation)
     Column("pid-antiwindup", "PID, anti-windup", CONTROLLERS["pid-antiwindup"]),
     Column("pid-antiwindup-no-ff", "PID, anti-windup, no p̈_ref feed-forward", _pid_without_feedforward),
 )
 #: Columns compared with the paper in % (the paper's controller).
 COMPARED = ("mpc", "mpc-np80")
+#: Columns of the step's z-response panel (Figure 2).
+STEP_FIGURE = ("mpc", "mpc-np80", "pid", "pid-antiwindup")
 
 
 @dataclass(frozen=True)
@@ -99,8 +103,8 @@ ROWS = (
     Row("step", "settling time 2 %", "settling_time_s", 1.0, "s", 0.81),
     Row("step", "overshoot, % of the final value \\|z\\| = 1.5 m", "overshoot_of_final_value_pct", 1.0, "%", 1.95),
     Row("step", "overshoot, % of the 1 m step", "overshoot_pct", 1.0, "%", "—"),
-    Row("step", "commanded tensions at T_min (paper: about)", "commanded_time_at_lower_bound_s", 1.0, "s", 0.4),
-    Row("step", "plant tensions at T_min (± 1e-3 N)", "time_at_lower_bound_s", 1.0, "s", "—"),
+    Row("step", "time at T_min, commanded tensions", "commanded_time_at_lower_bound_s", 1.0, "s", 0.4),
+    Row("step", "time at T_min, plant tensions (within 1e-3 N)", "time_at_lower_bound_s", 1.0, "s", "—"),
     Row("step", "plant tension, min", "tension_min_n", 1.0, "N", "—"),
     Row("circle", "contour error, max", "contour_error_max_m", 1e3, "mm", 5.3),
     Row("circle", "contour error, RMS", "contour_error_rms_m", 1e3, "mm", 2.3),
@@ -175,8 +179,12 @@ def extra_metrics(episode: Episode, params: RobotParams) -> Metrics:
 
 
 def run_one(column: Column, reference: str, seed: int) -> tuple[Episode, Metrics]:
-    """One controller on one reference in the nominal scenario: the episode and all its metrics."""
-    env = make_env(reference, **scenario_env_kwargs(SCENARIO))
+    """One controller on one reference in the nominal scenario: the episode and all its metrics.
+
+    The env gets the scenario's options plus what the controller needs (``controller_env_kwargs``,
+    e.g. the reference preview of ``mpc-preview``; it changes the observation, not the robot).
+    """
+    env = make_env(reference, **scenario_env_kwargs(SCENARIO), **controller_env_kwargs(column.key))
     try:
         u: Any = env.unwrapped
         controller = column.factory(u.nominal_params, u.observation_structure)
@@ -250,8 +258,9 @@ def step_figure(runs: dict[str, tuple[Episode, Metrics]], path: Path) -> Path:
     """Figures 2–5: z responses of the four controllers; the MPC's tensions, motor motion and torques."""
     fig = _figure(11.0, 10.0, "Test 1, position step: Fig. 2 (z), Fig. 3 (tensions), Fig. 4 (motors), Fig. 5 (torques)")
     ax = fig.add_subplot(3, 2, 1)
-    for k, column in enumerate(COLUMNS[:4]):
-        plot_position_response(ax, runs[column.key][0], label=column.header, reference=k == 0)
+    headers = {c.key: c.header for c in COLUMNS}
+    for k, key in enumerate(STEP_FIGURE):
+        plot_position_response(ax, runs[key][0], label=headers[key], reference=k == 0)
     ax.set_title("Fig. 2: z response")
     mpc = runs["mpc"][0]
     ax = fig.add_subplot(3, 2, 2)

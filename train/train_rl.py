@@ -24,6 +24,7 @@ import ast
 import csv
 import dataclasses
 import inspect
+import itertools
 import json
 import platform
 import shlex
@@ -91,7 +92,7 @@ def _field_docs(cls: type) -> dict[str, str]:
     tree = ast.parse(inspect.getsource(cls))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
-    for prev, node in zip(body, body[1:], strict=False):
+    for prev, node in itertools.pairwise(body):
         if (
             isinstance(prev, ast.AnnAssign)
             and isinstance(prev.target, ast.Name)
@@ -186,10 +187,16 @@ def _algo_kwargs(hp: dict[str, Any]) -> dict[str, Any]:
 
 
 def make_envs(
-    env_kwargs: dict[str, Any], wrappers: object, n_envs: int, seed: int, monitor_dir: str | None, references: list[str] | None
+    env_kwargs: dict[str, Any],
+    wrappers: object,
+    n_envs: int,
+    seed: int,
+    monitor_dir: str | None,
+    references: list[str] | None,
 ) -> Any:
     """A ``DummyVecEnv`` of ``n_envs`` CSPR-v0 envs: Monitor then the ``env_wrapper`` chain
-    (SB3's and rl-zoo's order), optionally cycling through fixed ``references``."""
+    (SB3's and rl-zoo's order), optionally cycling through fixed ``references`` (episode k
+    seeded ``seed + k``, so the scenario's random draws repeat at every evaluation)."""
     import gymnasium as gym
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -202,10 +209,15 @@ def make_envs(
 
     def make(**kwargs: Any) -> gym.Env[Any, Any]:
         env = gym.make(ENV_ID, **kwargs)
-        return FixedReferences(env, references) if references else env
+        return FixedReferences(env, references, [seed + k for k in range(len(references))]) if references else env
 
     return make_vec_env(
-        make, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, monitor_dir=monitor_dir, wrapper_class=wrap,
+        make,
+        n_envs=n_envs,
+        seed=seed,
+        env_kwargs=env_kwargs,
+        monitor_dir=monitor_dir,
+        wrapper_class=wrap,
         vec_env_cls=DummyVecEnv,
     )
 
@@ -254,6 +266,7 @@ def plot_learning_curve(out: Path, title: str) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(7, 4))
     episodes = read_monitor(out / "monitor")
     if len(episodes):
@@ -266,12 +279,15 @@ def plot_learning_curve(out: Path, title: str) -> Path:
     if evals.is_file():
         data = np.load(evals)
         per_step = data["results"] / np.maximum(data["ep_lengths"], 1)
-        ax.errorbar(data["timesteps"], per_step.mean(axis=1), yerr=per_step.std(axis=1), fmt="o-", label="held-out paths")
+        ax.errorbar(
+            data["timesteps"], per_step.mean(axis=1), yerr=per_step.std(axis=1), fmt="o-", label="held-out paths"
+        )
     ax.set_xlabel("agent steps")
     ax.set_ylabel("env reward per step (without bonus)")
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
     fig.tight_layout()
     path = out / "learning_curve.png"
     fig.savefig(path, dpi=100)
@@ -312,11 +328,12 @@ def train(args: Args, command: str) -> Path:
     n_envs = int(args.n_envs or hp.get("n_envs", 1))
     env_kwargs = {"reference": "random", **dict(hp.get("env_kwargs") or {})}
     if env_kwargs["reference"] != "random":
-        raise ValueError(f"training must use reference='random' (never the paper's paths), got {env_kwargs['reference']!r}")
+        raise ValueError(
+            f"training must use reference='random' (never the paper's paths), got {env_kwargs['reference']!r}"
+        )
     scenario_kwargs = scenario_env_kwargs(args.scenario)
-    eval_scenario = "nominal" if args.scenario == "randomized" else args.scenario
-    eval_kwargs = {**env_kwargs, **scenario_env_kwargs(eval_scenario)}
     env_kwargs = {**env_kwargs, **scenario_kwargs}
+    eval_references = [f"random-{args.eval_seed + k}" for k in range(args.eval_episodes)]
     wrappers = hp.get("env_wrapper")
     normalize = _normalize_kwargs(hp)
     out = Path(args.out or f"runs/{args.algo}-{args.scenario}-seed{args.seed}")
@@ -332,8 +349,7 @@ def train(args: Args, command: str) -> Path:
         "n_envs": n_envs,
         "scenario": args.scenario,
         "env_kwargs": {k: v for k, v in env_kwargs.items() if k not in scenario_kwargs},
-        "eval_references": [f"random-{args.eval_seed + k}" for k in range(args.eval_episodes)],
-        "eval_scenario": eval_scenario,
+        "eval_references": eval_references,
         "env_wrapper": wrappers,
         "normalize": normalize,
     }
@@ -344,7 +360,7 @@ def train(args: Args, command: str) -> Path:
     )
 
     venv = make_envs(env_kwargs, wrappers, n_envs, args.seed, str(out / "monitor"), None)
-    eval_env = make_envs(eval_kwargs, wrappers, 1, args.eval_seed, None, config["eval_references"])
+    eval_env = make_envs(env_kwargs, wrappers, 1, args.eval_seed, None, eval_references)
     if args.resume:
         resume = Path(args.resume)
         if not resume.is_file():
@@ -359,7 +375,7 @@ def train(args: Args, command: str) -> Path:
     if normalize is not None:
         eval_env = VecNormalize(eval_env, training=False, norm_obs=normalize.get("norm_obs", True), norm_reward=False)
 
-    algo_cls = {"sac": SAC, "td3": TD3, "ppo": PPO}[args.algo]
+    algo_cls: Any = {"sac": SAC, "td3": TD3, "ppo": PPO}[args.algo]
     kwargs = _algo_kwargs(hp)
     if hp.get("noise_type") == "normal":
         kwargs["action_noise"] = NormalActionNoise(np.zeros(3), float(hp.get("noise_std", 0.1)) * np.ones(3))
@@ -367,8 +383,13 @@ def train(args: Args, command: str) -> Path:
         model = algo_cls.load(args.resume, env=venv, device=args.device, tensorboard_log=str(out / "tb"))
     else:
         model = algo_cls(
-            hp.get("policy", "MlpPolicy"), venv, seed=args.seed, device=args.device, tensorboard_log=str(out / "tb"),
-            verbose=0, **kwargs,
+            hp.get("policy", "MlpPolicy"),
+            venv,
+            seed=args.seed,
+            device=args.device,
+            tensorboard_log=str(out / "tb"),
+            verbose=0,
+            **kwargs,
         )
 
     class SaveVecNormalize(BaseCallback):
@@ -417,7 +438,88 @@ def train(args: Args, command: str) -> Path:
     return out
 
 
-# --- cspr subcommand ------------------------------------------------------------------------------
+# --- the shipped agent ---------------------------------------------------------------------------
+
+#: Files of a run copied into an agent directory (``model.zip`` is the best model).
+AGENT_FILES = (
+    "config.yml",
+    "command.txt",
+    "versions.json",
+    "training.json",
+    "learning_curve.png",
+    "evaluations.npz",
+)
+PAPER_PATHS = ("step", "circle", "lemniscate", "line")
+REPORT_SCENARIOS = ("nominal", "realistic")
+
+
+def export_agent(run_dir: str | Path, agent_dir: str | Path) -> Path:
+    """Copy a run's best model, its VecNormalize statistics and its provenance into ``agent_dir``."""
+    import shutil
+
+    run, agent = Path(run_dir), Path(agent_dir)
+    best = run / "best_model.zip"
+    if not best.is_file():
+        raise ValueError(f"run directory {str(run)!r} has no best_model.zip (written by cspr train)")
+    agent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(best, agent / "model.zip")
+    if (run / "vecnormalize.pkl").is_file():
+        shutil.copyfile(run / "vecnormalize.pkl", agent / "vecnormalize.pkl")
+    for name in AGENT_FILES:
+        if (run / name).is_file():
+            shutil.copyfile(run / name, agent / name)
+    return agent
+
+
+def agent_report(agent_dir: str | Path, seed: int = 0) -> dict[str, Any]:
+    """The agent and feed-forward alone on the paper's four paths in ``nominal`` and ``realistic``
+    (``cspr_gym.evaluation.evaluate``); written to ``<agent_dir>/metrics.json``."""
+    from baselines.rl import RLController
+    from cspr_gym.evaluation import evaluate, make_env
+    from cspr_gym.scenarios import scenario_env_kwargs as kwargs_of
+
+    results: list[dict[str, Any]] = []
+    for scenario in REPORT_SCENARIOS:
+        kwargs = kwargs_of(scenario)
+        for reference in PAPER_PATHS:
+            env = make_env(reference, **kwargs)
+            agent = RLController(env.unwrapped.nominal_params, env.unwrapped.observation_structure, agent_dir)  # type: ignore[attr-defined]
+            env.close()
+            for name, controller in (("rl", agent), ("feedforward", "feedforward")):
+                episode, metrics = evaluate(controller, reference, seed=seed, **kwargs)
+                results.append(
+                    {
+                        "controller": name,
+                        "reference": reference,
+                        "scenario": scenario,
+                        "seed": seed,
+                        "termination_reason": episode.termination_reason,
+                        "metrics": metrics,
+                    }
+                )
+    report = {"agent": str(agent_dir), "results": results}
+    (Path(agent_dir) / "metrics.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def report_table(report: dict[str, Any]) -> str:
+    """The report as a Markdown table (contour error RMS/max in mm, slack and out-of-bounds time in s)."""
+    lines = [
+        "| scenario | path | controller | contour RMS (mm) | contour max (mm) | time slack (s) "
+        "| time outside bounds (s) | end |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in report["results"]:
+        m = r["metrics"]
+        lines.append(
+            f"| {r['scenario']} | {r['reference']} | {r['controller']} | {1e3 * m['contour_error_rms_m']:.2f} | "
+            f"{1e3 * m['contour_error_max_m']:.2f} | {m['time_slack_s']:.3f} | {m['time_outside_bounds_s']:.3f} | "
+            f"{r['termination_reason'] or 'path done'} |"
+        )
+    return "\n".join(lines)
+
+
+# --- cspr subcommands -----------------------------------------------------------------------------
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -425,6 +527,24 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("train", help="train an SB3 agent (sac, td3, ppo) on random paths", description=Args.__doc__)
     add_arguments(p)
     p.set_defaults(func=run)
+    q = sub.add_parser(
+        "agent-report",
+        help="export a trained run as an agent directory and measure it on the paper's paths",
+        description="Copy <run>/best_model.zip and its provenance to --to (if given), then evaluate the agent and "
+        "feed-forward alone on step, circle, lemniscate and line in nominal and realistic; writes metrics.json.",
+    )
+    q.add_argument("agent", help="agent directory (model.zip, vecnormalize.pkl, config.yml), or the run with --to")
+    q.add_argument("--to", default=None, help="export the run directory AGENT into this agent directory first")
+    q.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default: 0)")
+    q.set_defaults(func=run_report)
+
+
+def run_report(ns: argparse.Namespace) -> int:
+    """Run ``cspr agent-report``."""
+    agent = export_agent(ns.agent, ns.to) if ns.to else Path(ns.agent)
+    print(report_table(agent_report(agent, seed=ns.seed)))
+    print(f"wrote {agent / 'metrics.json'}")
+    return 0
 
 
 def run(ns: argparse.Namespace) -> int:
@@ -446,4 +566,3 @@ def _cmd(args: Args) -> str:
         elif value is not None:
             parts += [flag, shlex.quote(str(value))]
     return " ".join(parts)
-

@@ -2,5 +2,6 @@
 
 from cspr_gym.envs.core import RewardWeights, Simulation, SimulationConfig
 from cspr_gym.envs.cspr_env import CSPREnv
+from cspr_gym.envs.vector_env import CSPRVectorEnv
 
-__all__ = ["CSPREnv", "RewardWeights", "Simulation", "SimulationConfig"]
+__all__ = ["CSPREnv", "CSPRVectorEnv", "RewardWeights", "Simulation", "SimulationConfig"]

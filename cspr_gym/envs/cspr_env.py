@@ -10,12 +10,93 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from cspr_gym.disturbances import DisturbanceConfig, RandomizationConfig
-from cspr_gym.envs.core import RewardWeights, Simulation, SimulationConfig
+from cspr_gym.envs.core import (
+    STEP_FLAGS,
+    STEP_FLOATS,
+    RewardWeights,
+    Simulation,
+    SimulationConfig,
+    termination_reason,
+)
 from cspr_gym.params import RobotParams
 from cspr_gym.references import Reference, make_reference, random_reference
 from cspr_gym.sensors import SensorConfig
 
 INFO_BOUNDS = ("tension_min", "tension_max")
+TERMINATED = STEP_FLAGS["terminated"].start
+TRUNCATED = STEP_FLAGS["truncated"].start
+
+
+def env_config(
+    params: RobotParams | None = None,
+    nominal_params: RobotParams | None = None,
+    preview_steps: int = 0,
+    preview_stride: int = 1,
+    frame_skip: int = 1,
+    substeps: int | None = None,
+    reward_weights: RewardWeights | None = None,
+    sensors: SensorConfig | None = None,
+    torque_delay: int = 0,
+    disturbances: DisturbanceConfig | None = None,
+    randomization: RandomizationConfig | None = None,
+) -> SimulationConfig:
+    """The world of an env from its constructor arguments (see :class:`CSPREnv`), defaults filled in."""
+    return SimulationConfig(
+        params=params or RobotParams(),
+        nominal_params=nominal_params,
+        preview_steps=preview_steps,
+        preview_stride=preview_stride,
+        frame_skip=frame_skip,
+        substeps=substeps,
+        reward_weights=reward_weights or RewardWeights(),
+        sensors=sensors or SensorConfig(),
+        torque_delay=torque_delay,
+        disturbances=disturbances or DisturbanceConfig(),
+        randomization=randomization,
+    )
+
+
+def check_reference(reference: object, params: RobotParams) -> str | Reference:
+    """A reference argument checked and built (``"random"`` stays a name: a new path every reset)."""
+    if reference == "random":
+        return "random"
+    if isinstance(reference, (str, Reference)):
+        return make_reference(reference, params)
+    raise ValueError(f"reference must be a name or a Reference, got {type(reference).__name__}")
+
+
+def check_options(options: dict[str, Any] | None, allowed: tuple[str, ...]) -> None:
+    """ValueError for a reset option not in ``allowed``."""
+    unknown = set(options or {}) - set(allowed)
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; expected only {', '.join(map(repr, allowed))}")
+
+
+def episode_reference(
+    default: str | Reference, options: dict[str, Any] | None, rng: np.random.Generator, params: RobotParams
+) -> Reference:
+    """The reference of a new episode: ``options["reference"]`` or ``default``; ``"random"`` draws
+    a new seeded random path from ``rng``."""
+    chosen = check_reference(options["reference"], params) if options and "reference" in options else default
+    if chosen == "random":
+        chosen = random_reference(int(rng.integers(2**31 - 1)), params)
+    assert isinstance(chosen, Reference)
+    return chosen
+
+
+def reset_info(sim: Simulation, i: int) -> dict[str, Any]:
+    """The ``info`` of robot i's episode start."""
+    reference = sim.references[i]
+    assert reference is not None
+    true = sim.true_params[i]
+    return {
+        "reference_name": reference.name,
+        "tensions": sim.tensions[i].copy(),
+        "tension_min": sim.config.params.tension_min,
+        "tension_max": sim.config.params.tension_max,
+        "time": 0.0,
+        "true_params": true,
+    }
 
 
 class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
@@ -140,23 +221,23 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         disturbances: DisturbanceConfig | None = None,
         randomization: RandomizationConfig | None = None,
     ) -> None:
-        self.config = SimulationConfig(
-            params=params or RobotParams(),
-            nominal_params=nominal_params,
-            preview_steps=preview_steps,
-            preview_stride=preview_stride,
-            frame_skip=frame_skip,
-            substeps=substeps,
-            reward_weights=reward_weights or RewardWeights(),
-            sensors=sensors or SensorConfig(),
-            torque_delay=torque_delay,
-            disturbances=disturbances or DisturbanceConfig(),
-            randomization=randomization,
+        self.config = env_config(
+            params,
+            nominal_params,
+            preview_steps,
+            preview_stride,
+            frame_skip,
+            substeps,
+            reward_weights,
+            sensors,
+            torque_delay,
+            disturbances,
+            randomization,
         )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.render_mode = render_mode
-        self.default_reference = self._check_reference(reference)
+        self.default_reference = check_reference(reference, self.params)
         self._sim = Simulation(self.config, 1)
         limit = np.full(3, self.params.motor_torque_limit, dtype=np.float32)
         self.action_space = spaces.Box(-limit, limit, dtype=np.float32)
@@ -192,37 +273,17 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self.config.agent_period
 
     # --- Gymnasium API ---------------------------------------------------------------------
-    def _check_reference(self, reference: object) -> str | Reference:
-        if reference == "random":
-            return "random"
-        if isinstance(reference, (str, Reference)):
-            return make_reference(reference, self.params)
-        raise ValueError(f"reference must be a name or a Reference, got {type(reference).__name__}")
-
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         """Start an episode (Gymnasium API)."""
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - {"reference"}
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; expected only 'reference'")
-        chosen = self._check_reference(options["reference"]) if "reference" in options else self.default_reference
-        if chosen == "random":
-            chosen = random_reference(int(self.np_random.integers(2**31 - 1)), self.params)
-        assert isinstance(chosen, Reference)
+        check_options(options, ("reference",))
+        chosen = episode_reference(self.default_reference, options, self.np_random, self.params)
         self._sim.reset_robot(0, chosen, self.np_random)
         self._trace = [self._sim.state[0, :3].copy()]
         obs = self._sim.observe()[0]
-        info = {
-            "reference_name": chosen.name,
-            "tensions": self._sim.tensions[0].copy(),
-            "tension_min": self.params.tension_min,
-            "tension_max": self.params.tension_max,
-            "time": 0.0,
-            "true_params": self._sim.true_params[0],
-        }
+        info = reset_info(self._sim, 0)
         if self.render_mode == "human":
             self.render()
         return obs, info
@@ -233,27 +294,19 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """Advance one agent step (Gymnasium API)."""
         if self._sim.references[0] is None:
             raise RuntimeError("call reset() before step()")
-        out = self._sim.step(self._sim.validate_actions(action))
+        out = self._sim.step(action)
         obs = self._sim.observe()[0]
-        terminated = bool(out["terminated"][0])
-        reason = None
-        if out["non_finite"][0]:
-            reason = "non_finite_state"
-            obs = np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
-        elif out["left_workspace"][0]:
-            reason = "left_workspace"
-        info: dict[str, Any] = {
-            key: (val[0].copy() if np.ndim(val) > 1 else val[0].item())
-            for key, val in out.items()
-            if key not in ("reward", "terminated", "truncated", "left_workspace", "non_finite")
-        }
+        flags = out.flags[0]
+        info = out.info(0)
         info["tension_min"] = self.params.tension_min
         info["tension_max"] = self.params.tension_max
-        info["termination_reason"] = reason
-        self._trace.append(self._sim.state[0, :3].copy())
-        if self.render_mode == "human":
-            self.render()
-        return obs, float(out["reward"][0]), terminated, bool(out["truncated"][0]), info
+        info["termination_reason"] = termination_reason(out, 0)
+        if self.render_mode is not None:
+            self._trace.append(self._sim.state[0, :3].copy())
+            if self.render_mode == "human":
+                self.render()
+        reward = float(out.out[0, STEP_FLOATS["reward"].start])
+        return obs, reward, bool(flags[TERMINATED]), bool(flags[TRUNCATED]), info
 
     def render(self) -> NDArray[np.uint8] | None:
         """Render the current frame (Gymnasium API)."""

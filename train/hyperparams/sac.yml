@@ -9,12 +9,13 @@ CSPR-v0:
     reference: random
     frame_skip: 5
   env_wrapper:
-    # the agent corrects the nominal inverse-dynamics feed-forward with a force on the mass, |dF| <= 20 N per axis
-    - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 20.0}
+    # the agent corrects the nominal inverse-dynamics feed-forward with a force on the mass, |dF| <= 30 N per
+    # axis, clipped so that the nominal commanded tensions stay in [T_min, T_max]
+    - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 30.0, bound_tensions: true}
     # it observes p_ref - p, v_ref - v, their clamped integral, the position and the reference acceleration
     - cspr_gym.wrappers.TrackingErrorObservation: {integral: true, error_limit: 0.05, velocity_error_limit: 0.5, integral_limit: 0.01}
-    # +1 per step alive (the env's reward is never positive)
-    - cspr_gym.wrappers.AliveBonus: {bonus: 1.0}
+    # +1 per step alive, -300 for leaving the workspace (the env's reward is never positive)
+    - cspr_gym.wrappers.AliveBonus: {bonus: 1.0, termination_penalty: 300.0}
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   learning_rate: !!float 3e-4
   buffer_size: 300000
@@ -23,6 +24,8 @@ CSPR-v0:
   tau: 0.01
   train_freq: 1
   gradient_steps: 1
-  learning_starts: 5000
-  ent_coef: auto
-  policy_kwargs: "dict(net_arch=[128, 128])"
+  learning_starts: 2000
+  ent_coef: auto_0.1
+  # gSDE with a small initial noise (std e^-3 = 0.05, 1.5 N): the agent starts as the feed-forward controller
+  use_sde: true
+  policy_kwargs: "dict(log_std_init=-3, net_arch=[128, 128])"

@@ -11,7 +11,7 @@ CSPR-v0:
   env_wrapper:
     - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 20.0}
     - cspr_gym.wrappers.TrackingErrorObservation: {integral: true, error_limit: 0.05, velocity_error_limit: 0.5, integral_limit: 0.01}
-    - cspr_gym.wrappers.AliveBonus: {bonus: 1.0}
+    - cspr_gym.wrappers.AliveBonus: {bonus: 1.0, termination_penalty: 300.0}
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   noise_type: normal
   noise_std: 0.1

@@ -1,0 +1,282 @@
+"""The native vector environment of ``CSPR-v0``: N robots in one :class:`~cspr_gym.envs.core.Simulation`.
+
+``gym.make_vec("CSPR-v0", num_envs=N, vectorization_mode="vector_entry_point")`` builds it. It
+steps all robots in the same compiled kernels as the single env (no second copy of the
+equations) and behaves like ``SyncVectorEnv`` over N :class:`~cspr_gym.envs.cspr_env.CSPREnv`:
+same observations, rewards, flags and infos, with ``reset(seed=s)`` seeding robot i as a single
+env reset with seed ``s + i``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from numpy.typing import NDArray
+
+from cspr_gym.disturbances import DisturbanceConfig, RandomizationConfig
+from cspr_gym.envs.core import (
+    INFO_FLAG_VECTORS,
+    INFO_FLOAT_SCALARS,
+    INFO_FLOAT_VECTORS,
+    STEP_FLAGS,
+    STEP_FLOATS,
+    RewardWeights,
+    Simulation,
+    StepResult,
+    termination_reason,
+)
+from cspr_gym.envs.cspr_env import check_options, check_reference, env_config, episode_reference, reset_info
+from cspr_gym.params import RobotParams
+from cspr_gym.references import Reference
+from cspr_gym.sensors import SensorConfig
+
+_REWARD = STEP_FLOATS["reward"].start
+_TERMINATED = STEP_FLAGS["terminated"].start
+_TRUNCATED = STEP_FLAGS["truncated"].start
+_ENDED = (STEP_FLAGS["left_workspace"].start, STEP_FLAGS["non_finite"].start)
+_AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
+
+
+class CSPRVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[Any]]):
+    r"""
+    ## Description
+
+    N independent robots of ``CSPR-v0`` (see :class:`~cspr_gym.envs.cspr_env.CSPREnv` for the
+    robot, the spaces with units, the reward and the episode), simulated together: one call
+    steps all of them in compiled code.
+
+    ## Spaces
+
+    `single_action_space` and `single_observation_space` are the single env's; `action_space` is
+    `Box(-C_max, C_max, (N, 3), float32)` (N·m), `observation_space` the (N, D) batch.
+
+    ## Autoreset
+
+    `metadata["autoreset_mode"]` is `AutoresetMode.NEXT_STEP` (Gymnasium's default): the step
+    after a robot's episode ended returns its reset observation, reward 0, terminated and
+    truncated False and the reset's info entries, and ignores that robot's action (it must still
+    be finite). With `autoreset_mode=AutoresetMode.DISABLED` the caller resets ended robots with
+    `reset(options={"reset_mask": mask})`.
+
+    ## Info
+
+    A dict of arrays over the robots with a boolean `_key` mask each (Gymnasium's vector
+    convention): the single env's step entries for the robots that stepped, its reset entries
+    (`reference_name`, `true_params`, ...) for those that were reset.
+
+    ## Arguments
+
+    `num_envs` (N >= 1), `autoreset_mode`, and the single env's arguments: `reference`, `params`,
+    `nominal_params`, `preview_steps`, `preview_stride`, `frame_skip`, `substeps`,
+    `reward_weights`, `sensors`, `torque_delay`, `disturbances`, `randomization`. Rendering is
+    not supported (`render_mode` must be None; render a single `CSPREnv`).
+
+    ## Seeding
+
+    `reset(seed=s)` seeds robot i with `s + i` (a list gives one seed per robot), exactly as
+    `SyncVectorEnv` seeds its sub-envs: robot i then follows the trajectory of `CSPREnv` reset
+    with that seed, autoresets included (they continue robot i's generator).
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}  # noqa: RUF012 (as in VectorEnv)
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        reference: str | Reference = "circle",
+        params: RobotParams | None = None,
+        nominal_params: RobotParams | None = None,
+        preview_steps: int = 0,
+        preview_stride: int = 1,
+        frame_skip: int = 1,
+        substeps: int | None = None,
+        reward_weights: RewardWeights | None = None,
+        render_mode: str | None = None,
+        sensors: SensorConfig | None = None,
+        torque_delay: int = 0,
+        disturbances: DisturbanceConfig | None = None,
+        randomization: RandomizationConfig | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+    ) -> None:
+        if not isinstance(num_envs, (int, np.integer)) or isinstance(num_envs, bool) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if render_mode is not None:
+            raise ValueError(f"the vector env does not render (render_mode must be None), got {render_mode!r}")
+        try:
+            mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            raise ValueError(
+                f"autoreset_mode must be one of {[m.value for m in _AUTORESET_MODES]}, got {autoreset_mode!r}"
+            ) from None
+        if mode not in _AUTORESET_MODES:
+            raise ValueError(f"autoreset_mode must be one of {[m.value for m in _AUTORESET_MODES]}, got {mode.value!r}")
+        self.config = env_config(
+            params,
+            nominal_params,
+            preview_steps,
+            preview_stride,
+            frame_skip,
+            substeps,
+            reward_weights,
+            sensors,
+            torque_delay,
+            disturbances,
+            randomization,
+        )
+        self.num_envs = int(num_envs)
+        self.autoreset_mode = mode
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self.render_mode = None
+        self.default_reference = check_reference(reference, self.params)
+        self._sim = Simulation(self.config, self.num_envs)
+        limit = np.full(3, self.params.motor_torque_limit, dtype=np.float32)
+        self.single_action_space = spaces.Box(-limit, limit, dtype=np.float32)
+        high = self.config.observation_high
+        self.single_observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._obs: NDArray[np.float32] | None = None
+
+    # --- what users and controllers may read (as on CSPREnv) ------------------------------
+    @property
+    def params(self) -> RobotParams:
+        """The true robot (the base of the draws under randomization)."""
+        return self.config.params
+
+    @property
+    def nominal_params(self) -> RobotParams:
+        """The robot as controllers know it."""
+        return self.config.nominal
+
+    @property
+    def observation_structure(self) -> dict[str, slice]:
+        """Name → slice of a robot's flat observation."""
+        return self.config.observation_structure
+
+    @property
+    def references(self) -> list[Reference | None]:
+        """The reference of each robot's current episode."""
+        return list(self._sim.references)
+
+    @property
+    def dt(self) -> float:
+        """Agent period (s)."""
+        return self.config.agent_period
+
+    # --- Gymnasium vector API -------------------------------------------------------------
+    def _rng(self, i: int) -> np.random.Generator:
+        rng = self._rngs[i]
+        if rng is None:
+            rng, _ = seeding.np_random()
+            self._rngs[i] = rng
+        return rng
+
+    def _reset_robot(self, i: int, options: dict[str, Any] | None) -> dict[str, Any]:
+        rng = self._rng(i)
+        self._sim.reset_robot(i, episode_reference(self.default_reference, options, rng, self.params), rng)
+        return reset_info(self._sim, i)
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset every robot, or those of ``options["reset_mask"]`` (Gymnasium vector API).
+
+        ``seed``: None, an int (robot i gets ``seed + i``) or one seed per robot.
+        ``options``: ``reference`` (as for the single env) and ``reset_mask`` ((N,) bool).
+        """
+        n = self.num_envs
+        check_options(options, ("reference", "reset_mask"))
+        if seed is None:
+            seeds: list[int | None] = [None] * n
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            seeds = [int(seed) + i for i in range(n)]
+        elif isinstance(seed, (list, tuple)) and len(seed) == n:
+            seeds = list(seed)
+        else:
+            raise ValueError(f"seed must be None, an int or a list of {n} seeds, got {seed!r}")
+        mask = np.ones(n, dtype=bool)
+        if options is not None and "reset_mask" in options:
+            mask = options["reset_mask"]
+            if not (isinstance(mask, np.ndarray) and mask.dtype == np.bool_ and mask.shape == (n,) and mask.any()):
+                raise ValueError(f"options['reset_mask'] must be a ({n},) bool array with a True value, got {mask!r}")
+        infos: dict[str, Any] = {}
+        for i in np.flatnonzero(mask):
+            if seeds[i] is not None:
+                self._rngs[i], _ = seeding.np_random(seeds[i])
+            infos = self._add_info(infos, self._reset_robot(int(i), options), int(i))
+        self._autoreset[mask] = False
+        observed = self._sim.observe()
+        if self._obs is None or mask.all():
+            self._obs = observed
+        else:
+            self._obs = self._obs.copy()
+            self._obs[mask] = observed[mask]
+        return self._obs.copy(), infos
+
+    def step(
+        self, actions: NDArray[np.float32]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+        """Step every robot; robots whose episode ended at the previous step are reset instead
+        (next-step autoreset). ValueError, before anything moves, for actions that are not
+        finite or not of shape (N, 3)."""
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        result = self._sim.step(actions)
+        next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
+        resetting = np.flatnonzero(self._autoreset) if next_step else np.zeros(0, dtype=np.int64)
+        stepped = np.ones(self.num_envs, dtype=bool)
+        reset_infos = []
+        for i in resetting:
+            # The robot also stepped, wastefully: its reset overwrites everything it did.
+            reset_infos.append(self._reset_robot(int(i), None))
+            stepped[i] = False
+        if len(resetting):
+            result.out[resetting] = 0.0
+            result.flags[resetting] = False
+        infos = self._step_infos(result, stepped, len(resetting) > 0)
+        for i, info in zip(resetting, reset_infos, strict=True):
+            infos = self._add_info(infos, info, int(i))
+        self._obs = self._sim.observe()
+        rewards = result.out[:, _REWARD].copy()
+        terminated = result.flags[:, _TERMINATED].copy()
+        truncated = result.flags[:, _TRUNCATED].copy()
+        self._autoreset = terminated | truncated
+        return self._obs.copy(), rewards, terminated, truncated, infos
+
+    def _step_infos(self, result: StepResult, stepped: NDArray[np.bool_], separate_masks: bool) -> dict[str, Any]:
+        """The step's info entries of the robots that stepped, each with its ``_key`` mask."""
+        if not stepped.any():
+            return {}
+        mask = stepped
+        mask.flags.writeable = separate_masks  # one shared read-only mask unless resets add to some
+        infos: dict[str, Any] = {}
+
+        def add(name: str, value: NDArray[Any]) -> None:
+            infos[name] = value
+            infos[f"_{name}"] = mask.copy() if separate_masks else mask
+
+        out, flags = result.out, result.flags
+        for name, column in INFO_FLOAT_SCALARS:
+            add(name, out[:, column])
+        for name, sl in INFO_FLOAT_VECTORS:
+            add(name, out[:, sl])
+        for name, sl in INFO_FLAG_VECTORS:
+            add(name, flags[:, sl])
+        n = self.num_envs
+        add("tension_min", np.full(n, self.params.tension_min))
+        add("tension_max", np.full(n, self.params.tension_max))
+        reasons = np.full(n, None, dtype=object)
+        for i in np.flatnonzero(flags[:, _ENDED[0]] | flags[:, _ENDED[1]]):
+            reasons[i] = termination_reason(result, int(i))
+        add("termination_reason", reasons)
+        return infos
+
+    def __repr__(self) -> str:
+        return f"CSPRVectorEnv(num_envs={self.num_envs})"

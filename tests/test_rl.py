@@ -1,0 +1,366 @@
+"""The RL side: wrappers, the training pipeline (smoke run), the shipped agent as a controller."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+
+import cspr_gym  # noqa: F401
+from baselines.feedforward import FeedForward
+from baselines.rl import DEFAULT_AGENT, RLController
+from cspr_gym import physics
+from cspr_gym.cli import main
+from cspr_gym.wrappers import (
+    AliveBonus,
+    FixedReferences,
+    Residual,
+    ResidualFeedForward,
+    TrackingErrorObservation,
+    TrackingFeatures,
+    apply_wrappers,
+    wrapper_specs,
+)
+from train.train_rl import Args, agent_report, export_agent, load_hyperparams, train
+
+HYPERPARAMS = Path(__file__).resolve().parent.parent / "train" / "hyperparams"
+
+
+def _env(**kwargs: object) -> Any:
+    return gym.make("CSPR-v0", **{"reference": "circle", **kwargs})
+
+
+# --- wrappers ------------------------------------------------------------------------------
+
+
+def test_residual_zero_action_is_feedforward() -> None:
+    env = ResidualFeedForward(_env(), mode="force", limit=20.0)
+    plain = _env()
+    u = plain.unwrapped
+    ff = FeedForward(u.nominal_params, u.observation_structure)
+    obs_w, _ = env.reset(seed=0)
+    obs_p, _ = plain.reset(seed=0)
+    assert env.action_space.low.tolist() == [-1, -1, -1] and env.action_space.high.tolist() == [1, 1, 1]
+    for _ in range(200):
+        obs_w, *_ = env.step(np.zeros(3, dtype=np.float32))
+        obs_p, *_ = plain.step(ff.predict(obs_p)[0])
+    np.testing.assert_array_equal(obs_w, obs_p)
+
+
+@pytest.mark.parametrize("mode", ["force", "torque"])
+def test_residual_correction_is_the_scaled_action(mode: str) -> None:
+    env = _env()
+    u = env.unwrapped
+    obs, _ = env.reset(seed=0)
+    res = Residual(u.nominal_params, u.observation_structure, mode=mode, limit=7.0, bound_tensions=False)
+    action = np.array([0.5, -0.25, 1.0])
+    ff, correction = res.torques(obs, action)
+    s = u.observation_structure
+    np.testing.assert_allclose(
+        ff,
+        physics.feedforward_torques(
+            obs[s["reference_position"]], obs[s["reference_velocity"]], obs[s["reference_acceleration"]], u.params
+        ),
+    )
+    if mode == "torque":
+        np.testing.assert_allclose(correction, 7.0 * action)
+    else:  # the extra tensions exert the force 7 N · action on the mass: -V·ΔT (Eq. 1)
+        tensions = correction / np.asarray(u.params.drum_radius)
+        v = physics.structure_matrix(obs[s["reference_position"]], u.params)
+        np.testing.assert_allclose(-v @ tensions, 7.0 * action, atol=1e-12)
+    # actions are clipped to [-1, 1]
+    np.testing.assert_allclose(res.torques(obs, 3 * action)[1], res.torques(obs, np.clip(3 * action, -1, 1))[1])
+
+
+@pytest.mark.parametrize("mode", ["force", "torque"])
+def test_residual_keeps_commanded_tensions_in_bounds(mode: str) -> None:
+    env = _env(reference="lemniscate")
+    u = env.unwrapped
+    s = u.observation_structure
+    res = Residual(u.nominal_params, u.observation_structure, mode=mode, limit=100.0 if mode == "force" else 5.0)
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    hit_bound = False
+    for _ in range(300):
+        ff, correction = res.torques(obs, rng.choice([-1.0, 1.0], size=3))
+        t_ff = physics.inverse_dynamics_tensions(obs[s["reference_position"]], obs[s["reference_acceleration"]], u.params)
+        commanded = t_ff + correction / np.asarray(u.params.drum_radius)
+        assert np.all(commanded >= u.params.tension_min - 1e-9) and np.all(commanded <= u.params.tension_max + 1e-9)
+        hit_bound |= bool(np.any(np.isclose(commanded, u.params.tension_min)))
+        obs, *_ = env.step((ff + 0.0 * correction).astype(np.float32))
+    assert hit_bound
+
+
+def test_residual_errors() -> None:
+    env = _env()
+    u = env.unwrapped
+    with pytest.raises(ValueError, match="residual mode must be one of"):
+        Residual(u.nominal_params, u.observation_structure, mode="tension")
+    with pytest.raises(ValueError, match="residual limit must be a positive"):
+        Residual(u.nominal_params, u.observation_structure, limit=0.0)
+    wrapped = ResidualFeedForward(env)
+    with pytest.raises(RuntimeError, match="reset"):
+        wrapped.step(np.zeros(3))
+    wrapped.reset(seed=0)
+    with pytest.raises(ValueError, match="3 finite numbers"):
+        wrapped.step(np.array([np.nan, 0.0, 0.0]))
+
+
+def test_tracking_features() -> None:
+    env = _env()
+    u = env.unwrapped
+    s = u.observation_structure
+    f = TrackingFeatures(s, dt=0.01, error_limit=0.05, integral_limit=0.002)
+    obs = np.zeros(u.observation_space.shape[0])
+    obs[s["reference_position"]] = [0.01, -0.2, 0.0]  # 10 mm, then clipped at 50 mm
+    obs[s["reference_velocity"]] = [0.1, 0.0, 0.0]
+    obs[s["position"]] = [0.0, 0.0, 0.0]
+    x = f(obs)
+    np.testing.assert_allclose(x[f.structure["error"]], [0.01, -0.05, 0.0], atol=1e-7)
+    np.testing.assert_allclose(x[f.structure["velocity_error"]], [0.1, 0.0, 0.0], atol=1e-7)
+    np.testing.assert_allclose(x[f.structure["integral_error"]], [1e-4, -2e-3, 0.0], atol=1e-7)
+    x = f(obs)  # the integral grows by e·dt and is clamped (anti-windup)
+    np.testing.assert_allclose(x[f.structure["integral_error"]], [2e-4, -2e-3, 0.0], atol=1e-7)
+    f.reset()
+    np.testing.assert_allclose(f(obs)[f.structure["integral_error"]], [1e-4, -2e-3, 0.0], atol=1e-7)
+    obs[s["position"]] = np.nan  # an unresolved reading: bounded, finite features
+    assert np.all(np.isfinite(f(obs)))
+    with pytest.raises(ValueError, match="unknown observation blocks"):
+        TrackingFeatures(s, dt=0.01, keep=("tensions",))
+    with pytest.raises(ValueError, match="dt must be a positive"):
+        TrackingFeatures(s, dt=0.0)
+
+
+def test_tracking_error_observation_wrapper() -> None:
+    env = TrackingErrorObservation(ResidualFeedForward(_env(frame_skip=5)))
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == env.observation_space.shape == (15,)
+    assert set(env.observation_structure) == {
+        "error",
+        "velocity_error",
+        "integral_error",
+        "position",
+        "reference_acceleration",
+    }
+    for _ in range(3):
+        obs, *_ = env.step(np.zeros(3, dtype=np.float32))
+    assert env.observation_space.contains(obs)
+
+
+def test_alive_bonus_and_fixed_references() -> None:
+    env = AliveBonus(_env(), bonus=2.5)
+    plain = _env()
+    env.reset(seed=0)
+    plain.reset(seed=0)
+    a = np.zeros(3, dtype=np.float32)
+    assert env.step(a)[1] == pytest.approx(plain.step(a)[1] + 2.5)
+    with pytest.raises(ValueError, match="bonus must be"):
+        AliveBonus(_env(), bonus=-1.0)
+    with pytest.raises(ValueError, match="termination_penalty must be"):
+        AliveBonus(_env(), termination_penalty=float("nan"))
+    # zero torques: the mass falls out of the workspace; the last step carries the penalty
+    falling = AliveBonus(_env(reference="hold", frame_skip=10), bonus=1.0, termination_penalty=300.0)
+    plain = _env(reference="hold", frame_skip=10)
+    falling.reset(seed=0)
+    plain.reset(seed=0)
+    for _ in range(200):
+        _, r, terminated, _, info = falling.step(a)
+        r_plain = plain.step(a)[1]
+        assert r == pytest.approx(r_plain + (-300.0 if terminated else 1.0))
+        if terminated:
+            break
+    assert terminated and info["termination_reason"] == "left_workspace"
+    cyc = FixedReferences(_env(), ["random-5", "hold"], seeds=[1, 2])
+    names = [cyc.reset()[1]["reference_name"] for _ in range(3)]
+    assert names == ["random-5", "hold", "random-5"]
+    with pytest.raises(ValueError, match="non-empty list"):
+        FixedReferences(_env(), [])
+
+
+def test_wrapper_specs_follow_rl_zoo() -> None:
+    hp = load_hyperparams(HYPERPARAMS / "sac.yml")
+    specs = wrapper_specs(hp["env_wrapper"])
+    assert [name.rpartition(".")[2] for name, _ in specs] == [
+        "ResidualFeedForward",
+        "TrackingErrorObservation",
+        "AliveBonus",
+    ]
+    env = apply_wrappers(_env(), hp["env_wrapper"])
+    assert isinstance(env, AliveBonus)
+    assert wrapper_specs("gymnasium.wrappers.RescaleAction") == [("gymnasium.wrappers.RescaleAction", {})]
+    with pytest.raises(ValueError, match="env_wrapper entry"):
+        wrapper_specs([{"a.B": {}, "c.D": {}}])
+    with pytest.raises(ValueError, match="cannot import env_wrapper"):
+        apply_wrappers(_env(), "cspr_gym.wrappers.NoSuchWrapper")
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3", "ppo"])
+def test_hyperparameter_files_train_on_random_paths(algo: str) -> None:
+    hp = load_hyperparams(HYPERPARAMS / f"{algo}.yml")
+    assert hp["env_kwargs"]["reference"] == "random"
+    assert hp["policy"] == "MlpPolicy"
+
+
+# --- training smoke run (the same code path as the full run) --------------------------------
+
+
+def _small_hyperparams(tmp_path: Path) -> Path:
+    data = yaml.safe_load((HYPERPARAMS / "sac.yml").read_text())
+    data["CSPR-v0"].update(learning_starts=300, batch_size=64, n_envs=2, policy_kwargs="dict(net_arch=[32, 32])")
+    path = tmp_path / "sac_small.yml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.mark.slow
+def test_training_smoke_run_is_complete_and_reproducible(tmp_path: Path) -> None:
+    hp = _small_hyperparams(tmp_path)
+    common: dict[str, Any] = dict(
+        algo="sac",
+        seed=3,
+        total_timesteps=1200,
+        hyperparams=str(hp),
+        scenario="randomized",
+        eval_freq=600,
+        eval_episodes=1,
+        checkpoint_freq=600,
+        progress_bar=False,
+    )
+    out = train(Args(**common, out=str(tmp_path / "a")), "test")  # type: ignore[arg-type]
+    for name in (
+        "best_model.zip",
+        "vecnormalize.pkl",
+        "final_model.zip",
+        "config.yml",
+        "command.txt",
+        "versions.json",
+        "learning_curve.png",
+        "evaluations.npz",
+        "training.json",
+        "checkpoints/rl_model_600_steps.zip",
+        "checkpoints/rl_model_vecnormalize_600_steps.pkl",
+    ):
+        assert (out / name).is_file(), name
+    assert any((out / "tb").iterdir())
+    versions = json.loads((out / "versions.json").read_text())
+    assert versions["seed"] == 3 and "stable-baselines3" in versions and "git_commit" in versions
+    config = yaml.safe_load((out / "config.yml").read_text())
+    assert config["env_kwargs"]["reference"] == "random" and config["scenario"] == "randomized"
+    assert all(r.startswith("random-") for r in config["eval_references"])
+
+    # same seed, same agent
+    again = train(Args(**common, out=str(tmp_path / "b")), "test")  # type: ignore[arg-type]
+    from stable_baselines3 import SAC
+
+    pa = SAC.load(out / "final_model.zip").policy.state_dict()
+    pb = SAC.load(again / "final_model.zip").policy.state_dict()
+    assert all(np.array_equal(pa[k].numpy(), pb[k].numpy()) for k in pa)
+
+    # resume from a checkpoint
+    resumed = train(
+        Args(
+            **{**common, "total_timesteps": 300},
+            out=str(tmp_path / "c"),  # type: ignore[arg-type]
+            resume=str(out / "checkpoints" / "rl_model_600_steps.zip"),
+        ),
+        "test",
+    )
+    assert json.loads((resumed / "training.json").read_text())["total_timesteps"] >= 900
+
+    # the exported run is a controller behind predict()
+    agent = export_agent(out, tmp_path / "agent")
+    env = _env()
+    u = env.unwrapped
+    ctrl = RLController(u.nominal_params, u.observation_structure, agent)
+    obs, _ = env.reset(seed=0)
+    action, state = ctrl.predict(obs)
+    assert action.shape == (3,) and action.dtype == np.float32 and state is None
+
+
+def test_training_errors(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="does not exist"):
+        load_hyperparams(tmp_path / "none.yml")
+    (tmp_path / "bad.yml").write_text("Pendulum-v1: {}\n")
+    with pytest.raises(ValueError, match="no entry 'CSPR-v0'"):
+        load_hyperparams(tmp_path / "bad.yml")
+    data = yaml.safe_load((HYPERPARAMS / "sac.yml").read_text())
+    data["CSPR-v0"]["env_kwargs"]["reference"] = "circle"
+    (tmp_path / "circle.yml").write_text(yaml.safe_dump(data))
+    with pytest.raises(ValueError, match=r"reference=.random"):
+        train(Args(hyperparams=str(tmp_path / "circle.yml"), out=str(tmp_path / "x")), "test")
+    assert main(["train", "--eval-freq", "0", "--out", str(tmp_path / "y")]) == 2
+
+
+# --- the shipped agent ------------------------------------------------------------------------
+
+
+def test_shipped_agent_has_its_provenance() -> None:
+    for name in (
+        "model.zip",
+        "vecnormalize.pkl",
+        "config.yml",
+        "command.txt",
+        "versions.json",
+        "learning_curve.png",
+        "metrics.json",
+    ):
+        assert (DEFAULT_AGENT / name).is_file(), name
+    size = sum(p.stat().st_size for p in DEFAULT_AGENT.iterdir())
+    assert size < 5e6
+    config = yaml.safe_load((DEFAULT_AGENT / "config.yml").read_text())
+    assert config["env_kwargs"]["reference"] == "random"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("scenario", "target_mm"), [("nominal", 10.0), ("realistic", 15.0)])
+def test_shipped_agent_meets_its_target_on_the_circle(tmp_path: Path, scenario: str, target_mm: float) -> None:
+    out = tmp_path / "rl.json"
+    args = ["evaluate", "--controller", "rl", "--reference", "circle", "--scenario", scenario, "--json", str(out)]
+    assert main(args) == 0
+    metrics = json.loads(out.read_text())["metrics"]
+    assert metrics["contour_error_rms_m"] <= target_mm * 1e-3
+    assert metrics["time_slack_s"] == 0.0
+
+
+def test_evaluate_policy_runs_the_rl_controller() -> None:
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    env = _env(reference="hold")
+    u = env.unwrapped
+    ctrl = RLController(u.nominal_params, u.observation_structure)
+    mean, _std = evaluate_policy(ctrl, env, n_eval_episodes=1, deterministic=True)  # type: ignore[arg-type,misc]
+    assert np.isfinite(mean) and mean > -50.0
+
+
+def test_rl_controller_errors(tmp_path: Path) -> None:
+    env = _env()
+    u = env.unwrapped
+    with pytest.raises(ValueError, match=r"has no config\.yml"):
+        RLController(u.nominal_params, u.observation_structure, tmp_path)
+    with pytest.raises(ValueError, match="call_period"):
+        RLController(u.nominal_params, u.observation_structure, call_period=0.003)
+    ctrl = RLController(u.nominal_params, u.observation_structure)
+    with pytest.raises(ValueError, match="observation must have shape"):
+        ctrl.predict(np.zeros(5))
+
+
+def test_agent_report_is_reproduced_by_its_command() -> None:
+    """metrics.json of the shipped agent is what ``cspr agent-report`` measures (circle, nominal)."""
+    shipped = json.loads((DEFAULT_AGENT / "metrics.json").read_text())
+    row = next(
+        r
+        for r in shipped["results"]
+        if r == r and r["controller"] == "rl" and r["reference"] == "circle" and r["scenario"] == "nominal"
+    )
+    from cspr_gym.evaluation import evaluate
+
+    env = _env()
+    u = env.unwrapped
+    _, metrics = evaluate(RLController(u.nominal_params, u.observation_structure), "circle", seed=row["seed"])
+    assert metrics["contour_error_rms_m"] == pytest.approx(row["metrics"]["contour_error_rms_m"], rel=1e-6)
+    assert callable(agent_report)

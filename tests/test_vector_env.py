@@ -1,0 +1,325 @@
+import pickle
+import re
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+import cspr_gym  # noqa: F401
+from cspr_gym.envs import CSPREnv, CSPRVectorEnv
+from cspr_gym.envs.core import Simulation
+from cspr_gym.references import Hold
+from cspr_gym.scenarios import scenario_env_kwargs
+
+SHORT = Hold((0.05, 0.1, -0.7), duration=0.06)  # 30 steps: truncations come quickly
+
+
+def _actions(n_steps: int, num_envs: int, seed: int = 0, scale: float = 8.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-scale, scale, (n_steps, num_envs, 3)).astype(np.float32)
+
+
+def _assert_infos_equal(a: dict[str, Any], b: dict[str, Any], where: str) -> None:
+    assert set(a) == set(b), (where, sorted(set(a) ^ set(b)))
+    for key in a:
+        x, y = np.asarray(a[key]), np.asarray(b[key])
+        assert x.shape == y.shape and x.dtype == y.dtype, (where, key, x.shape, y.shape, x.dtype, y.dtype)
+        if x.dtype == object:
+            assert all(p == q for p, q in zip(x, y, strict=True)), (where, key, x, y)
+        elif x.dtype.kind == "f":
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-12, err_msg=f"{where} {key}")
+            assert np.array_equal(np.isnan(x), np.isnan(y)), (where, key)
+        else:
+            assert np.array_equal(x, y), (where, key, x, y)
+
+
+def _run_both(
+    kwargs: dict[str, Any], num_envs: int, n_steps: int, seed: int, actions: np.ndarray
+) -> tuple[int, int]:
+    """Step the native vector env and SyncVectorEnv of single envs side by side; compare everything."""
+    native = CSPRVectorEnv(num_envs, **kwargs)
+    sync = SyncVectorEnv([lambda: CSPREnv(**kwargs) for _ in range(num_envs)])
+    obs_n, info_n = native.reset(seed=seed)
+    obs_s, info_s = sync.reset(seed=seed)
+    np.testing.assert_allclose(obs_n, obs_s, rtol=0, atol=1e-12)
+    _assert_infos_equal(info_n, info_s, "reset")
+    ended = resets = 0
+    for t in range(n_steps):
+        out_n = native.step(actions[t])
+        out_s = sync.step(actions[t])
+        assert out_n[0].dtype == out_s[0].dtype == np.float32
+        np.testing.assert_allclose(out_n[0], out_s[0], rtol=0, atol=1e-12, err_msg=f"obs at step {t}")
+        np.testing.assert_allclose(out_n[1], out_s[1], rtol=0, atol=1e-12, err_msg=f"reward at step {t}")
+        np.testing.assert_array_equal(out_n[2], out_s[2])
+        np.testing.assert_array_equal(out_n[3], out_s[3])
+        _assert_infos_equal(out_n[4], out_s[4], f"step {t}")
+        ended += int(np.sum(out_n[2] | out_n[3]))
+        resets += int(np.sum(out_n[4].get("_reference_name", 0)))
+    return ended, resets
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "n_steps"),
+    [
+        ({"reference": SHORT}, 200),
+        ({"reference": "random", "preview_steps": 3, "preview_stride": 2}, 420),
+        ({"reference": SHORT, "frame_skip": 3, **scenario_env_kwargs("randomized")}, 120),
+    ],
+    ids=["short-hold", "random-preview", "randomized-frameskip"],
+)
+def test_vector_env_matches_single_envs_across_autoresets(kwargs: dict[str, Any], n_steps: int) -> None:
+    num_envs = 3
+    ended, resets = _run_both(kwargs, num_envs, n_steps, seed=7, actions=_actions(n_steps, num_envs))
+    assert ended >= num_envs  # episodes did end ...
+    assert resets >= num_envs - 1  # ... and the robots were reset on the next step
+
+
+def test_make_vec_uses_the_native_vector_env() -> None:
+    env = gym.make_vec("CSPR-v0", num_envs=5, vectorization_mode="vector_entry_point", reference="line")
+    native = env.unwrapped
+    assert isinstance(native, CSPRVectorEnv)
+    assert env.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    assert env.action_space.shape == (5, 3) and env.observation_space.shape[0] == 5
+    single = CSPREnv(reference="line")
+    assert env.single_observation_space == single.observation_space
+    assert env.single_action_space == single.action_space
+    assert native.observation_structure == single.observation_structure
+    assert native.nominal_params == single.nominal_params and native.dt == single.dt
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    env.action_space.seed(0)
+    obs, rewards, terminated, truncated, infos = env.step(env.action_space.sample())
+    assert env.observation_space.contains(obs)
+    assert rewards.shape == (5,) and rewards.dtype == np.float64
+    assert terminated.dtype == truncated.dtype == np.bool_
+    assert infos["tensions"].shape == (5, 3) and infos["_tensions"].all()
+    env.close()
+
+
+def test_seeding_matches_single_env_resets_with_seed_plus_index() -> None:
+    native = CSPRVectorEnv(4, reference="random")
+    obs, info = native.reset(seed=11)
+    for i in range(4):
+        single_obs, single_info = CSPREnv(reference="random").reset(seed=11 + i)
+        np.testing.assert_array_equal(obs[i], single_obs)
+        assert info["reference_name"][i] == single_info["reference_name"]
+    again, _ = CSPRVectorEnv(4, reference="random").reset(seed=[11, 12, 13, 14])
+    np.testing.assert_array_equal(obs, again)
+    other, _ = CSPRVectorEnv(4, reference="random").reset(seed=12)
+    assert not np.array_equal(obs[0], other[0])
+    np.testing.assert_array_equal(obs[1:], other[:3])
+
+
+def test_next_step_autoreset_returns_the_reset_and_ignores_the_action() -> None:
+    env = CSPRVectorEnv(2, reference=SHORT)
+    obs0, _ = env.reset(seed=3)
+    actions = np.zeros((2, 3), dtype=np.float32)
+    k = 0
+    while True:
+        _, _, terminated, truncated, infos = env.step(actions)
+        k += 1
+        if truncated.any() or terminated.any():
+            break
+    assert k == 30 and truncated.all() and not terminated.any()
+    assert "_reference_name" not in infos
+    wild = np.array([[8.0, -8.0, 8.0], [-8.0, 8.0, -8.0]], dtype=np.float32)  # ignored: the robots reset
+    obs, rewards, terminated, truncated, infos = env.step(wild)
+    np.testing.assert_array_equal(obs, obs0)
+    np.testing.assert_array_equal(rewards, 0.0)
+    assert not terminated.any() and not truncated.any()
+    assert infos["_reference_name"].all() and list(infos["reference_name"]) == ["hold", "hold"]
+    np.testing.assert_array_equal(infos["time"], 0.0)
+    assert "contour_error" not in infos and "termination_reason" not in infos  # nobody stepped
+    obs, _, _, _, infos = env.step(actions)  # an ordinary step again
+    assert infos["_contour_error"].all() and "_reference_name" not in infos
+    np.testing.assert_allclose(infos["time"], env.dt)
+
+
+def test_mixed_step_gives_each_robot_its_entries() -> None:
+    env = CSPRVectorEnv(2, reference=SHORT)
+    sync = SyncVectorEnv([lambda: CSPREnv(reference=SHORT) for _ in range(2)])
+    actions = _actions(60, 2, seed=1, scale=0.5)
+    for e in (env, sync):  # robot 0 restarts 10 steps later than robot 1
+        e.reset(seed=0)
+        for a in actions[:10]:
+            e.step(a)
+        e.reset(options={"reset_mask": np.array([True, False])})
+    mixed = 0
+    for t, a in enumerate(actions[10:]):
+        out, ref = env.step(a), sync.step(a)
+        np.testing.assert_allclose(out[0], ref[0], rtol=0, atol=1e-12)
+        _assert_infos_equal(out[4], ref[4], f"step {t}")
+        if "_reference_name" in out[4]:
+            mixed += 1
+            infos = out[4]
+            assert infos["_reference_name"].sum() == 1 and infos["_contour_error"].sum() == 1
+            assert (infos["_contour_error"] != infos["_reference_name"]).all()
+            assert infos["_tensions"].all()  # a step entry for one robot, a reset entry for the other
+    assert mixed == 2
+
+
+def test_disabled_autoreset_and_reset_mask() -> None:
+    env = CSPRVectorEnv(3, reference=SHORT, autoreset_mode="Disabled")
+    assert env.metadata["autoreset_mode"] == AutoresetMode.DISABLED
+    obs0, _ = env.reset(seed=5)
+    for _ in range(30):
+        obs, _, _, truncated, _ = env.step(np.zeros((3, 3), dtype=np.float32))
+    assert truncated.all()
+    before = obs.copy()
+    mask = np.array([True, False, True])
+    obs, infos = env.reset(options={"reset_mask": mask})
+    np.testing.assert_array_equal(obs[mask], obs0[mask])
+    np.testing.assert_array_equal(obs[1], before[1])
+    np.testing.assert_array_equal(infos["_reference_name"], mask)
+    obs, _, _, _, infos = env.step(np.zeros((3, 3), dtype=np.float32))  # no autoreset: all step
+    assert infos["_contour_error"].all()
+
+
+def test_threads_do_not_change_results() -> None:
+    kwargs = {"reference": "random", "preview_steps": 2}
+    one = CSPRVectorEnv(7, **kwargs)
+    one._sim = Simulation(one.config, 7, num_threads=1)
+    three = CSPRVectorEnv(7, **kwargs)
+    three._sim = Simulation(three.config, 7, num_threads=3)
+    assert three._sim.num_threads == 3
+    np.testing.assert_array_equal(one.reset(seed=1)[0], three.reset(seed=1)[0])
+    for a in _actions(150, 7, seed=2):
+        x, y = one.step(a), three.step(a)
+        for u, v in zip(x[:4], y[:4], strict=True):
+            np.testing.assert_array_equal(u, v)
+        _assert_infos_equal(x[4], y[4], "threads")
+    assert Simulation(one.config, 1024).num_threads >= 1
+
+
+@pytest.mark.parametrize(
+    ("action", "message"),
+    [
+        (np.zeros((3, 3)), r"^action must be motor torques of shape \(2, 3\) \(N·m\), got shape \(3, 3\)$"),
+        (np.zeros(3), r"^action must be motor torques of shape \(2, 3\) \(N·m\), got shape \(3,\)$"),
+        (np.array([[0.0, np.nan, 0.0], [0.0, 0.0, 0.0]]), r"^action must be finite motor torques \(N·m\)"),
+        (np.array([[0.0, 0.0, 0.0], [np.inf, 0.0, 0.0]]), r"^action must be finite motor torques \(N·m\)"),
+    ],
+)
+def test_bad_actions_raise_before_anything_moves(action: np.ndarray, message: str) -> None:
+    env = CSPRVectorEnv(2)
+    env.reset(seed=0)
+    state = env._sim.state.copy()
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+    np.testing.assert_array_equal(env._sim.state, state)
+    env.step(np.zeros((2, 3)))  # still usable
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"num_envs": 0}, r"^num_envs must be an integer >= 1, got 0$"),
+        ({"num_envs": 2.5}, r"^num_envs must be an integer >= 1, got 2.5$"),
+        ({"render_mode": "human"}, r"^the vector env does not render"),
+        ({"autoreset_mode": "SameStep"}, r"^autoreset_mode must be one of \['NextStep', 'Disabled'\], got 'SameStep'$"),
+        ({"autoreset_mode": "sometimes"}, r"^autoreset_mode must be one of"),
+        ({"reference": 3}, r"^reference must be a name or a Reference, got int$"),
+    ],
+)
+def test_bad_constructor_arguments(kwargs: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        CSPRVectorEnv(**kwargs)
+
+
+def test_bad_reset_arguments_and_step_before_reset() -> None:
+    env = CSPRVectorEnv(2)
+    with pytest.raises(RuntimeError, match=re.escape("call reset() before step()")):
+        env.step(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"^seed must be None, an int or a list of 2 seeds, got \[1\]$"):
+        env.reset(seed=[1])
+    with pytest.raises(ValueError, match=r"^unknown reset option\(s\) \['bogus'\]"):
+        env.reset(options={"bogus": 1})
+    with pytest.raises(ValueError, match=r"^options\['reset_mask'\] must be a \(2,\) bool array"):
+        env.reset(options={"reset_mask": np.array([1, 0])})
+
+
+def test_pickle_round_trip_continues_identically() -> None:
+    env = CSPRVectorEnv(3, reference="random")
+    env.reset(seed=4)
+    actions = _actions(60, 3, seed=5, scale=1.0)
+    for a in actions[:20]:
+        env.step(a)
+    clone = pickle.loads(pickle.dumps(env))
+    for a in actions[20:]:
+        x, y = env.step(a), clone.step(a)
+        np.testing.assert_array_equal(x[0], y[0])
+        np.testing.assert_array_equal(x[1], y[1])
+
+
+# --- the Stable-Baselines3 adapter ---------------------------------------------------------
+
+
+def _assert_info_dicts_equal(a: dict[str, Any], b: dict[str, Any], where: str) -> None:
+    assert set(a) == set(b), (where, sorted(set(a) ^ set(b)))
+    for key in a:
+        x, y = a[key], b[key]
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol=0, atol=1e-12, err_msg=key)
+        else:
+            assert x == y or (x != x and y != y), (where, key, x, y)
+
+
+def test_sb3_adapter_matches_dummy_vec_env() -> None:
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from cspr_gym.envs.sb3 import CSPRVecEnv
+
+    kwargs = {"reference": SHORT}
+    native = CSPRVecEnv.make(3, **kwargs)
+    dummy = DummyVecEnv([lambda: CSPREnv(**kwargs) for _ in range(3)])
+    for venv in (native, dummy):
+        venv.seed(9)
+    np.testing.assert_array_equal(native.reset(), dummy.reset())
+    for i in range(3):
+        _assert_info_dicts_equal(native.reset_infos[i], dummy.reset_infos[i], "reset")
+    dones_seen = 0
+    for t, a in enumerate(_actions(70, 3, seed=3)):
+        obs_n, rew_n, done_n, info_n = native.step(a)
+        obs_d, rew_d, done_d, info_d = dummy.step(a)
+        np.testing.assert_allclose(obs_n, obs_d, rtol=0, atol=1e-12, err_msg=f"step {t}")
+        assert rew_n.dtype == rew_d.dtype == np.float32
+        np.testing.assert_array_equal(rew_n, rew_d)
+        np.testing.assert_array_equal(done_n, done_d)
+        for i in range(3):
+            _assert_info_dicts_equal(info_n[i], info_d[i], f"step {t} robot {i}")
+            _assert_info_dicts_equal(native.reset_infos[i], dummy.reset_infos[i], f"step {t} reset {i}")
+        dones_seen += int(done_n.sum())
+    assert dones_seen >= 6  # autoresets (truncations every 30 steps) were compared
+    lean = CSPRVecEnv.make(2, info_keys=("cost",), **kwargs)
+    lean.reset()
+    _, _, _, infos = lean.step(np.zeros((2, 3), dtype=np.float32))
+    assert set(infos[0]) == {"cost", "TimeLimit.truncated"}
+
+
+def test_sb3_adapter_vec_env_api_and_ppo() -> None:
+    pytest.importorskip("stable_baselines3")
+    from gymnasium.wrappers.vector import RescaleAction
+    from stable_baselines3 import PPO
+
+    from cspr_gym.envs.sb3 import CSPRVecEnv
+
+    unit = np.ones(3, dtype=np.float32)
+    venv = CSPRVecEnv(RescaleAction(CSPRVectorEnv(4, reference=SHORT), -unit, unit))
+    assert venv.num_envs == 4 and venv.action_space.high.tolist() == [1.0, 1.0, 1.0]
+    assert venv.get_attr("dt") == [0.002] * 4
+    assert venv.get_attr("observation_structure", indices=[1, 2])[0]["position"] == slice(0, 3)
+    assert venv.env_method("__repr__", indices=0) == ["CSPRVectorEnv(num_envs=4)"]
+    assert venv.env_is_wrapped(gym.Wrapper) == [False] * 4
+    venv.set_attr("default_reference", SHORT)
+    with pytest.raises(ValueError, match="set_attr applies to all of them"):
+        venv.set_attr("default_reference", SHORT, indices=[0])
+    with pytest.raises(ValueError, match="must be a gymnasium VectorEnv"):
+        CSPRVecEnv(CSPREnv())  # type: ignore[arg-type]
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=128)
+    action, _ = model.predict(venv.reset(), deterministic=True)
+    assert action.shape == (4, 3) and np.all(np.abs(action) <= 1.0)
+    venv.close()

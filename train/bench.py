@@ -1,0 +1,241 @@
+"""``cspr bench``: steps per second of the envs and the controllers' time per step, in one run.
+
+    cspr bench [--json FILE] [--steps N]
+
+Measures, on this machine and in this run:
+
+* ``gym.make("CSPR-v0")`` and ``gym.make("Pendulum-v1")``: the same number of steps with random
+  actions drawn beforehand from each action space, reset when an episode ends; steps/s and
+  their ratio (the issue's target: CSPR-v0 >= 0.5 × Pendulum-v1);
+* the native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``) at
+  N = 1, 64, 1024 robots: robot-steps/s (target >= 1,000,000 at N = 1024);
+* the MPC and PID control step over one closed-loop episode on the circle: median and p99 of
+  the time of ``predict`` (µs), and how many times they fit in the 2 ms control period.
+
+Each timing is the best of ``--repeats`` runs (other processes on the machine only ever slow a
+run down); the load average before and after is reported, because it is what makes numbers
+from a busy machine low. A controller that is missing or fails is reported as skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import cspr_gym
+from cspr_gym.params import RobotParams
+
+#: The control period of the paper's robot (s): the real-time budget of one control step.
+BUDGET_S = RobotParams().control_period
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add the ``bench`` subcommand."""
+    p = sub.add_parser("bench", help="measure env steps/s (vs Pendulum-v1), vector env and controller step times")
+    p.add_argument("--steps", type=int, default=20000, help="steps of CSPR-v0 and of Pendulum-v1 (default: 20000)")
+    p.add_argument(
+        "--vector-sizes",
+        default="1,64,1024",
+        help="robot counts of the native vector env, comma-separated (default: 1,64,1024)",
+    )
+    p.add_argument(
+        "--vector-robot-steps",
+        type=int,
+        default=200_000,
+        help="robot-steps per vector env measurement (at least 10 steps each; default: 200000)",
+    )
+    p.add_argument("--controllers", default="mpc,pid", help="controllers to time, comma-separated (default: mpc,pid)")
+    p.add_argument("--reference", default="circle", help="reference of the closed-loop episodes (default: circle)")
+    p.add_argument(
+        "--controller-steps", type=int, default=None, help="cut the closed-loop episodes after this many steps"
+    )
+    p.add_argument("--repeats", type=int, default=3, help="runs per timing; the best counts (default: 3)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the actions and resets (default: 0)")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the results as JSON here")
+    p.set_defaults(func=run)
+
+
+def _positive(value: int, name: str) -> int:
+    if value < 1:
+        raise ValueError(f"{name} must be >= 1, got {value}")
+    return value
+
+
+def _best_time(run_once: Callable[[], None], repeats: int) -> float:
+    """Shortest wall time (s) of ``repeats`` calls."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run_once()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def env_steps_per_s(env_id: str, steps: int, repeats: int, seed: int) -> float:
+    """Steps/s of ``gym.make(env_id)`` under random actions (drawn beforehand), reset at episode ends."""
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(steps)]
+    env.reset(seed=seed)
+    for a in actions[:10]:  # warm up (compiled kernels load, the env checker's first step)
+        env.step(a)
+
+    def run_once() -> None:
+        env.reset(seed=seed)
+        for a in actions:
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                env.reset()
+
+    elapsed = _best_time(run_once, repeats)
+    env.close()
+    return steps / elapsed
+
+
+def vector_steps_per_s(num_envs: int, robot_steps: int, repeats: int, seed: int) -> tuple[float, int]:
+    """Robot-steps/s of the native vector env with ``num_envs`` robots (random actions), and its threads."""
+    env = gym.make_vec("CSPR-v0", num_envs=num_envs, vectorization_mode="vector_entry_point")
+    steps = max(robot_steps // num_envs, 10)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(steps)]
+    env.reset(seed=seed)
+    for a in actions[:3]:
+        env.step(a)
+
+    def run_once() -> None:
+        env.reset(seed=seed)
+        for a in actions:
+            env.step(a)  # next-step autoreset: ended robots restart by themselves
+
+    elapsed = _best_time(run_once, repeats)
+    threads = int(env.unwrapped._sim.num_threads)  # type: ignore[attr-defined]
+    env.close()
+    return num_envs * steps / elapsed, threads
+
+
+def controller_step_times(name: str, reference: str, max_steps: int | None, seed: int) -> np.ndarray:
+    """Wall time (s) of each ``predict`` call of controller ``name`` over one closed-loop episode."""
+    from baselines.registry import controller_env_kwargs, make_controller
+
+    env = gym.make("CSPR-v0", reference=reference, **controller_env_kwargs(name))
+    u: Any = env.unwrapped
+    controller = make_controller(name, u.nominal_params, u.observation_structure)
+    obs, _ = env.reset(seed=seed)
+    controller.predict(obs, deterministic=True)  # warm up: first-call setup is not a control step
+    if hasattr(controller, "reset"):
+        controller.reset()
+    times: list[float] = []
+    while max_steps is None or len(times) < max_steps:
+        t0 = time.perf_counter()
+        action, _ = controller.predict(obs, deterministic=True)
+        times.append(time.perf_counter() - t0)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            break
+    env.close()
+    return np.asarray(times)
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    """Every measurement of ``cspr bench``, as the JSON record."""
+    steps = _positive(args.steps, "--steps")
+    repeats = _positive(args.repeats, "--repeats")
+    try:
+        sizes = [_positive(int(s), "--vector-sizes") for s in args.vector_sizes.split(",")]
+    except ValueError as exc:
+        raise ValueError(f"--vector-sizes must be positive integers separated by commas: {exc}") from None
+    record: dict[str, Any] = {
+        "machine": {
+            "cpu_count": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "cspr_gym": cspr_gym.__version__,
+            "gymnasium": gym.__version__,
+            "numpy": np.__version__,
+            "load_average_before": list(os.getloadavg()),
+        },
+        "steps": steps,
+        "repeats": repeats,
+    }
+    env_rate = env_steps_per_s("CSPR-v0", steps, repeats, args.seed)
+    pendulum_rate = env_steps_per_s("Pendulum-v1", steps, repeats, args.seed)
+    record.update(
+        env_steps_per_s=env_rate,
+        pendulum_steps_per_s=pendulum_rate,
+        env_vs_pendulum=env_rate / pendulum_rate,
+        env_step_us=1e6 / env_rate,
+        pendulum_step_us=1e6 / pendulum_rate,
+    )
+    record["vector_steps_per_s"] = {}
+    record["vector_threads"] = {}
+    robot_steps = _positive(args.vector_robot_steps, "--vector-robot-steps")
+    for n in sizes:
+        rate, threads = vector_steps_per_s(n, robot_steps, repeats, args.seed)
+        record["vector_steps_per_s"][str(n)] = rate
+        record["vector_threads"][str(n)] = threads
+    record["controller_reference"] = args.reference
+    record["controllers_skipped"] = {}
+    for name in [c for c in args.controllers.split(",") if c]:
+        key = name.replace("-", "_")
+        try:
+            times = controller_step_times(name, args.reference, args.controller_steps, args.seed)
+        except Exception as exc:  # a missing or broken controller is reported, not fatal
+            record["controllers_skipped"][name] = f"{type(exc).__name__}: {exc}"
+            record[f"{key}_step_median_us"] = None
+            record[f"{key}_step_p99_us"] = None
+            continue
+        median = float(np.median(times))
+        record[f"{key}_step_median_us"] = 1e6 * median
+        record[f"{key}_step_p99_us"] = 1e6 * float(np.percentile(times, 99))
+        record[f"{key}_step_max_us"] = 1e6 * float(times.max())
+        record[f"{key}_steps"] = int(times.size)
+        record[f"{key}_budget_ratio"] = BUDGET_S / median  # this many steps fit in one control period
+    record["machine"]["load_average_after"] = list(os.getloadavg())
+    return record
+
+
+def format_report(record: dict[str, Any]) -> str:
+    """The results as readable lines."""
+    m = record["machine"]
+    lines = [
+        f"machine: {m['cpu_count']} CPUs, load average {m['load_average_before'][0]:.2f} before, "
+        f"{m['load_average_after'][0]:.2f} after (1 min)",
+        f"gym.make('CSPR-v0')     {record['env_steps_per_s']:>12,.0f} steps/s  ({record['env_step_us']:.1f} µs/step)",
+        f"gym.make('Pendulum-v1') {record['pendulum_steps_per_s']:>12,.0f} steps/s  "
+        f"({record['pendulum_step_us']:.1f} µs/step)",
+        f"CSPR-v0 / Pendulum-v1   {record['env_vs_pendulum']:>12.2f}   (target >= 0.5)",
+    ]
+    for n, rate in record["vector_steps_per_s"].items():
+        threads = record["vector_threads"][n]
+        lines.append(f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  ({threads} thread{'s' * (threads > 1)})")
+    for name, reason in record["controllers_skipped"].items():
+        lines.append(f"{name}: skipped ({reason})")
+    for key in [k[: -len("_step_median_us")] for k in record if k.endswith("_step_median_us")]:
+        if record[f"{key}_step_median_us"] is None:
+            continue
+        lines.append(
+            f"{key} step on {record['controller_reference']}: median {record[f'{key}_step_median_us']:.1f} µs, "
+            f"p99 {record[f'{key}_step_p99_us']:.1f} µs over {record[f'{key}_steps']} steps; "
+            f"{record[f'{key}_budget_ratio']:.0f}× inside the {1e3 * BUDGET_S:.0f} ms budget"
+        )
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Measure, print, and write the JSON."""
+    record = measure(args)
+    print(format_report(record))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(record, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
