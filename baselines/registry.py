@@ -50,7 +50,7 @@ def _pid(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
 def _rl(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from baselines.rl import RLController
 
-    return RLController(params, structure)  # the shipped agent, baselines/agents/sac-residual
+    return RLController(params, structure)  # the shipped agent, baselines/agents/ppo-residual
 
 
 def _pid_antiwindup(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:

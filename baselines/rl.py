@@ -26,8 +26,8 @@ from baselines.base import Controller, FloatArray
 from cspr_gym.params import RobotParams
 from cspr_gym.wrappers import Residual, TrackingFeatures, wrapper_specs
 
-#: The agent shipped with the package (see its ``README.md``/``config.yml``).
-DEFAULT_AGENT = Path(__file__).resolve().parent / "agents" / "sac-residual"
+#: The agent shipped with the package (its ``config.yml``, ``command.txt`` and ``metrics.json`` say how it was made).
+DEFAULT_AGENT = Path(__file__).resolve().parent / "agents" / "ppo-residual"
 #: Wrappers that only shape the training reward: nothing to apply at deployment.
 TRAINING_ONLY_WRAPPERS = ("cspr_gym.wrappers.AliveBonus",)
 

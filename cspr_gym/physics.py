@@ -665,12 +665,16 @@ def encoder_pose_batch(
 # =========================================================================================
 
 
+def _all_finite(arr: FloatArray) -> bool:
+    """True if no NaN or inf (fast for the few numbers of one pose)."""
+    return all(map(math.isfinite, arr.ravel().tolist())) if arr.size <= 12 else bool(np.all(np.isfinite(arr)))
+
+
 def _as_points(p: ArrayLike, name: str = "p") -> FloatArray:
     arr = np.asarray(p, dtype=float)
     if arr.shape[-1:] != (3,):
         raise ValueError(f"{name} must have a last dimension of 3 (x, y, z), got shape {arr.shape}")
-    finite = all(map(math.isfinite, arr.tolist())) if arr.ndim == 1 else np.all(np.isfinite(arr))  # one point: fast
-    if not finite:
+    if not _all_finite(arr):
         raise ValueError(f"{name} must be finite, got {arr!r}")
     return arr
 
@@ -760,7 +764,7 @@ def inverse_dynamics_tensions(p: ArrayLike, acceleration: ArrayLike, params: Rob
     shape, (pts, acc) = _rows(_as_points(p), _as_points(acceleration, "acceleration"))
     tensions = np.empty_like(pts)
     _inverse_dynamics_rows(pts, acc, _packed(params), tensions, np.empty((8, 3)))
-    if not np.all(np.isfinite(tensions)):
+    if not _all_finite(tensions):
         raise np.linalg.LinAlgError("Singular matrix: the structure matrix V(p) is singular")
     return tensions.reshape(shape)
 
@@ -777,9 +781,11 @@ def inverse_kinematics(
 
     θ = (l0 - l)/r, θ̇ = -u·ṗ/r, θ̈ = -(u·p̈ + (|ṗ|² - (u·ṗ)²)/l)/r.
     """
-    shape, rows = _rows(_as_points(p), _as_points(velocity, "velocity"), _as_points(acceleration, "acceleration"))
-    angles, speeds, accels = (np.empty_like(rows[0]) for _ in range(3))
-    _inverse_kinematics_rows(*rows, _packed(params), angles, speeds, accels, np.empty((4, 3)))
+    shape, (pts, vel, acc) = _rows(
+        _as_points(p), _as_points(velocity, "velocity"), _as_points(acceleration, "acceleration")
+    )
+    angles, speeds, accels = (np.empty_like(pts) for _ in range(3))
+    _inverse_kinematics_rows(pts, vel, acc, _packed(params), angles, speeds, accels, np.empty((4, 3)))
     return angles.reshape(shape), speeds.reshape(shape), accels.reshape(shape)
 
 

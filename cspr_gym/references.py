@@ -28,9 +28,10 @@ PATH_RESOLUTION = 8001
 
 # --- geometric path and the exact distance to it ------------------------------------------
 
-#: Segments per chunk and chunks per group of the polyline's two-level bounding capsules.
+#: The polyline's bounding capsules: chunks of 16 segments, 8 chunks per middle node, 8 middle
+#: nodes per top node (so a top node spans 1024 segments).
 _CHUNK = 16
-_GROUP = 32
+_FAN = 8
 #: The pruning keeps this much slack (m), so rounding can never prune the nearest segment.
 _PRUNE_SLACK = 1e-12
 
@@ -90,16 +91,27 @@ def _chunk_distance2(px: float, py: float, pz: float, data: FloatArray, start: i
 
 
 @njit_noalloc
+def _lowest_bound(px: float, py: float, pz: float, data: FloatArray, base: int, first: int, stop: int) -> int:
+    """Index (from ``first`` to ``stop - 1``) of the capsule at ``data[base + 2·index]`` with the smallest bound."""
+    best, lowest = first, math.inf
+    for k in range(first, stop):
+        lb = _capsule_bound(px, py, pz, data, base + 2 * k)
+        if lb < lowest:
+            best, lowest = k, lb
+    return best
+
+
+@njit_noalloc
 def polyline_distance(
     px: float, py: float, pz: float, data: FloatArray, start: int, n_vertices: int, hint: int
 ) -> tuple[float, int]:
     """Exact distance (m) from point p to the polyline packed at ``data[start:]`` (see
     :class:`Polyline`), and the chunk that holds its nearest segment.
 
-    Branch and bound over two levels of bounding capsules: a seed chunk gives a first distance,
-    then every group and chunk whose bound is not below it is skipped. The seed is ``hint`` if it
-    is a valid chunk (e.g. the nearest chunk of the previous step: it only saves work), else the
-    chunk with the smallest bound in the group with the smallest bound. The answer is the brute
+    Branch and bound over three levels of bounding capsules: a seed chunk gives a first distance,
+    then every node whose bound is not below it is skipped. The seed is ``hint`` if it is a valid
+    chunk (e.g. the nearest chunk of the previous step: it only saves work), else the chunk
+    reached by always descending into the node with the smallest bound. The answer is the brute
     force's over all segments (the bounds keep a slack of 1e-12 m; the square root of the
     smallest squared distance is exactly the smallest distance).
     """
@@ -108,35 +120,33 @@ def polyline_distance(
         dx, dy, dz = px - data[start, 0], py - data[start, 1], pz - data[start, 2]
         return math.sqrt(dx * dx + dy * dy + dz * dz), 0
     n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
-    n_groups = (n_chunks + _GROUP - 1) // _GROUP
+    n_mids = (n_chunks + _FAN - 1) // _FAN
+    n_tops = (n_mids + _FAN - 1) // _FAN
     chunks = start + n_vertices
-    groups = chunks + 2 * n_chunks
+    mids = chunks + 2 * n_chunks
+    tops = mids + 2 * n_mids
     c_seed = hint
     if not 0 <= hint < n_chunks:
-        g_seed, lowest = 0, math.inf
-        for g in range(n_groups):
-            lb = _capsule_bound(px, py, pz, data, groups + 2 * g)
-            if lb < lowest:
-                g_seed, lowest = g, lb
-        c_seed, lowest = g_seed * _GROUP, math.inf
-        for c in range(g_seed * _GROUP, min((g_seed + 1) * _GROUP, n_chunks)):
-            lb = _capsule_bound(px, py, pz, data, chunks + 2 * c)
-            if lb < lowest:
-                c_seed, lowest = c, lb
+        t = _lowest_bound(px, py, pz, data, tops, 0, n_tops)
+        m = _lowest_bound(px, py, pz, data, mids, t * _FAN, min((t + 1) * _FAN, n_mids))
+        c_seed = _lowest_bound(px, py, pz, data, chunks, m * _FAN, min((m + 1) * _FAN, n_chunks))
     best2 = _chunk_distance2(px, py, pz, data, start, n_seg, c_seed)
     best = math.sqrt(best2)
     nearest = c_seed
-    for g in range(n_groups):
-        if _capsule_outside(px, py, pz, data, groups + 2 * g, best):
+    for t in range(n_tops):
+        if _capsule_outside(px, py, pz, data, tops + 2 * t, best):
             continue
-        for c in range(g * _GROUP, min((g + 1) * _GROUP, n_chunks)):
-            if c == c_seed or _capsule_outside(px, py, pz, data, chunks + 2 * c, best):
+        for m in range(t * _FAN, min((t + 1) * _FAN, n_mids)):
+            if _capsule_outside(px, py, pz, data, mids + 2 * m, best):
                 continue
-            d2 = _chunk_distance2(px, py, pz, data, start, n_seg, c)
-            if d2 < best2:
-                best2 = d2
-                best = math.sqrt(best2)
-                nearest = c
+            for c in range(m * _FAN, min((m + 1) * _FAN, n_chunks)):
+                if c == c_seed or _capsule_outside(px, py, pz, data, chunks + 2 * c, best):
+                    continue
+                d2 = _chunk_distance2(px, py, pz, data, start, n_seg, c)
+                if d2 < best2:
+                    best2 = d2
+                    best = math.sqrt(best2)
+                    nearest = c
     return best, nearest
 
 
@@ -161,8 +171,9 @@ class Polyline:
     """A geometric path as a fine polyline, with the exact point-to-path distance.
 
     ``packed`` holds it for the compiled kernels, in rows of 4 floats: the M vertices
-    (x, y, z, 0), then two rows per chunk of 16 segments and two per group of 32 chunks, their
-    bounding capsules (see :func:`_capsule_bound`); :func:`polyline_distance` reads it.
+    (x, y, z, 0), then two rows per node of the capsule tree (see :func:`_capsule_bound`): the
+    chunks of 16 segments, the middle nodes of 8 chunks, the top nodes of 8 middle nodes;
+    :func:`polyline_distance` reads it.
     """
 
     def __init__(self, vertices: ArrayLike) -> None:
@@ -172,11 +183,12 @@ class Polyline:
         self.vertices = v
         n_seg = v.shape[0] - 1
         n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
-        n_groups = (n_chunks + _GROUP - 1) // _GROUP
-        packed = np.zeros((v.shape[0] + 2 * (n_chunks + n_groups), 4))
+        n_mids = (n_chunks + _FAN - 1) // _FAN
+        n_tops = (n_mids + _FAN - 1) // _FAN
+        packed = np.zeros((v.shape[0] + 2 * (n_chunks + n_mids + n_tops), 4))
         packed[: v.shape[0], :3] = v
         row = v.shape[0]
-        for size, count in ((_CHUNK, n_chunks), (_CHUNK * _GROUP, n_groups)):
+        for size, count in ((_CHUNK, n_chunks), (_CHUNK * _FAN, n_mids), (_CHUNK * _FAN * _FAN, n_tops)):
             for k in range(count):
                 packed[row : row + 2] = _capsule(v[k * size : min((k + 1) * size, n_seg) + 1])
                 row += 2

@@ -178,8 +178,11 @@ class TrackingFeatures:
     v_ref - v (m/s), ``integral_error`` ∫(p_ref - p) dt (m·s) if ``integral``, then each block of
     ``keep`` from the raw observation. The errors are clipped to ±``error_limit`` and
     ±``velocity_error_limit``, the integral to ±``integral_limit`` (anti-windup), so a far-off
-    state (e.g. a step of the reference) looks like a large but familiar one. ``dt`` is the
-    agent period (s), the time between two calls.
+    state (e.g. a step of the reference) looks like a large but familiar one. With
+    ``resolution = (r_e, r_v, r_i)`` (m, m/s, m·s) each of the three is then compressed as
+    sign(x)·log(1 + |x|/r) ("symlog"): millimetre errors stay visible next to decimetre ones,
+    which a linear scaling (or ``VecNormalize`` alone, whose statistics the early large errors
+    dominate) hides. ``dt`` is the agent period (s), the time between two calls.
     """
 
     def __init__(
@@ -191,8 +194,17 @@ class TrackingFeatures:
         error_limit: float = 0.05,
         velocity_error_limit: float = 0.5,
         integral_limit: float = 0.01,
+        resolution: Sequence[float] | None = None,
     ) -> None:
         self.dt = _positive(dt, "dt", "s")
+        if resolution is None:
+            self.resolution: tuple[float, ...] | None = None
+        else:
+            if len(resolution) != 3:
+                raise ValueError(f"resolution must be 3 numbers (m, m/s, m·s), got {resolution!r}")
+            self.resolution = tuple(
+                _positive(r, f"resolution[{i}]", u) for i, (r, u) in enumerate(zip(resolution, ("m", "m/s", "m·s")))
+            )
         self.error_limit = _positive(error_limit, "error_limit", "m")
         self.velocity_error_limit = _positive(velocity_error_limit, "velocity_error_limit", "m/s")
         self.integral_limit = _positive(integral_limit, "integral_limit", "m·s")
@@ -231,6 +243,8 @@ class TrackingFeatures:
         if self.integral:
             self._integral = np.clip(self._integral + error * self.dt, -self.integral_limit, self.integral_limit)
             parts.append(self._integral.copy())
+        if self.resolution is not None:
+            parts = [np.sign(x) * np.log1p(np.abs(x) / r) for x, r in zip(parts, self.resolution, strict=False)]
         parts += [np.clip(obs[s[k]], -_KEEP_LIMIT, _KEEP_LIMIT) for k in self.keep]
         return np.concatenate(parts).astype(np.float32)
 
@@ -240,7 +254,8 @@ class TrackingErrorObservation(gym.Wrapper[NDArray[np.float32], Any, NDArray[np.
 
     Observation: `Box(-inf, inf, (9 + kept,), float32)` with the blocks of
     :class:`TrackingFeatures` (``self.observation_structure`` maps names to slices). Units:
-    m, m/s, m·s, then the kept raw blocks in their own units. The integral is reset with the env.
+    m, m/s, m·s (or their symlog with ``resolution``), then the kept raw blocks in their own units.
+    The integral is reset with the env.
     Place it outside :class:`ResidualFeedForward` (which needs the raw observation).
     """
 
@@ -252,13 +267,14 @@ class TrackingErrorObservation(gym.Wrapper[NDArray[np.float32], Any, NDArray[np.
         error_limit: float = 0.05,
         velocity_error_limit: float = 0.5,
         integral_limit: float = 0.01,
+        resolution: Sequence[float] | None = None,
     ) -> None:
         super().__init__(env)
         dt = getattr(env.unwrapped, "dt", None)
         if not isinstance(dt, float):
             raise ValueError("the wrapped env must provide dt, the agent period in s (a CSPR-v0 env)")
         self.features = TrackingFeatures(
-            _structure_of(env), dt, integral, keep, error_limit, velocity_error_limit, integral_limit
+            _structure_of(env), dt, integral, keep, error_limit, velocity_error_limit, integral_limit, resolution
         )
         self.observation_structure = dict(self.features.structure)
         self.observation_space = spaces.Box(-np.inf, np.inf, (self.features.size,), dtype=np.float32)

@@ -460,3 +460,26 @@ def test_reference_outside_the_robot_workspace_raises_at_construction() -> None:
     with pytest.raises(ValueError, match=r"reference 'step' leaves the workspace"):
         make_reference("step", low)
     assert CSPREnv(reference=Hold((0.0, 0.0, -1.0)), params=low).default_reference is not None
+
+
+def test_observation_outside_the_box_is_clipped_and_flagged() -> None:
+    # Large unwinding torques slacken the cables; the encoders' forward kinematics then gives
+    # poses and speeds beyond the Box: the observation is clipped into it and the step flagged.
+    env = gym.make("CSPR-v0", reference="hold")
+    obs, _ = env.reset(seed=0)
+    flagged = False
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        obs, _, terminated, truncated, info = env.step(rng.uniform(-8, 8, 3).astype(np.float32))
+        assert env.observation_space.contains(obs)
+        assert isinstance(info["observation_clipped"], bool)
+        flagged |= info["observation_clipped"]
+        if terminated or truncated:
+            break
+    assert flagged
+    env.reset(seed=0)
+    from cspr_gym.physics import holding_torques
+
+    hold = holding_torques(env.unwrapped.reference.initial_position, env.unwrapped.params)
+    _, _, _, _, info = env.step(hold.astype(np.float32))
+    assert info["observation_clipped"] is False

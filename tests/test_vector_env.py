@@ -179,11 +179,9 @@ def test_disabled_autoreset_and_reset_mask() -> None:
 
 def test_threads_do_not_change_results() -> None:
     kwargs = {"reference": "random", "preview_steps": 2}
-    one = CSPRVectorEnv(7, **kwargs)
-    one._sim = Simulation(one.config, 7, num_threads=1)
-    three = CSPRVectorEnv(7, **kwargs)
-    three._sim = Simulation(three.config, 7, num_threads=3)
-    assert three._sim.num_threads == 3
+    one = CSPRVectorEnv(7, num_threads=1, **kwargs)
+    three = CSPRVectorEnv(7, num_threads=3, **kwargs)
+    assert one._sim.num_threads == 1 and three._sim.num_threads == 3
     np.testing.assert_array_equal(one.reset(seed=1)[0], three.reset(seed=1)[0])
     for a in _actions(150, 7, seed=2):
         x, y = one.step(a), three.step(a)
@@ -191,6 +189,7 @@ def test_threads_do_not_change_results() -> None:
             np.testing.assert_array_equal(u, v)
         _assert_infos_equal(x[4], y[4], "threads")
     assert Simulation(one.config, 1024).num_threads >= 1
+    assert Simulation(one.config, 10).num_threads == 1
 
 
 @pytest.mark.parametrize(
@@ -221,6 +220,9 @@ def test_bad_actions_raise_before_anything_moves(action: np.ndarray, message: st
         ({"autoreset_mode": "SameStep"}, r"^autoreset_mode must be one of \['NextStep', 'Disabled'\], got 'SameStep'$"),
         ({"autoreset_mode": "sometimes"}, r"^autoreset_mode must be one of"),
         ({"reference": 3}, r"^reference must be a name or a Reference, got int$"),
+        ({"bogus": 1}, r"^unknown argument of CSPR-v0 \(.*'bogus'\); see CSPREnv for the arguments$"),
+        ({"num_threads": 0}, r"^num_threads must be an integer >= 1, got 0$"),
+        ({"frame_skip": 0}, r"^frame_skip must be an integer >= 1, got 0$"),
     ],
 )
 def test_bad_constructor_arguments(kwargs: dict[str, Any], message: str) -> None:
@@ -323,3 +325,25 @@ def test_sb3_adapter_vec_env_api_and_ppo() -> None:
     action, _ = model.predict(venv.reset(), deterministic=True)
     assert action.shape == (4, 3) and np.all(np.abs(action) <= 1.0)
     venv.close()
+
+
+# --- cspr bench ----------------------------------------------------------------------------
+
+
+def test_bench_cli_smoke(tmp_path: Any) -> None:
+    import json
+
+    from cspr_gym.cli import main
+
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--steps", "40", "--vector-sizes", "1,3", "--vector-robot-steps", "30", "--repeats", "1"]
+    argv += ["--controllers", "pid,no-such-controller", "--controller-steps", "5", "--json", str(out)]
+    assert main(argv) == 0
+    record = json.loads(out.read_text())
+    for key in ("env_steps_per_s", "pendulum_steps_per_s", "env_vs_pendulum", "pid_step_median_us", "pid_step_p99_us"):
+        assert record[key] > 0, key
+    assert set(record["vector_steps_per_s"]) == {"1", "3"}
+    assert record["pid_steps"] == 5
+    assert record["no_such_controller_step_median_us"] is None
+    assert "no-such-controller" in record["controllers_skipped"]
+    assert main(["bench", "--steps", "0"]) == 2  # bad input: a clear error, exit code 2

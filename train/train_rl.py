@@ -550,7 +550,7 @@ def run_report(ns: argparse.Namespace) -> int:
 def run(ns: argparse.Namespace) -> int:
     """Run ``cspr train``."""
     args = args_from_namespace(ns)
-    command = " ".join(shlex.quote(a) for a in sys.argv)
+    command = " ".join([Path(sys.argv[0]).name] + [shlex.quote(a) for a in sys.argv[1:]])
     train(args, f"{command}\n# resolved: {_cmd(args)}")
     return 0
 

@@ -51,6 +51,16 @@ OBSERVATION_BOUNDS = {
 }
 
 
+def _columns(*blocks: tuple[str, int]) -> dict[str, slice]:
+    """Name → slice of consecutive blocks of the given sizes."""
+    out: dict[str, slice] = {}
+    start = 0
+    for name, size in blocks:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
 @dataclass(frozen=True)
 class RewardWeights:
     """Weights of the reward r = -(w_tracking·|e| + w_tension·Σ violation + w_torque_change·|ΔC|²).
@@ -144,12 +154,7 @@ class SimulationConfig:
         blocks = list(BASE_OBSERVATION)
         if self.preview_steps > 0:
             blocks.append(("preview", 3 * self.preview_steps))
-        out: dict[str, slice] = {}
-        start = 0
-        for name, size in blocks:
-            out[name] = slice(start, start + size)
-            start += size
-        return out
+        return _columns(*blocks)
 
     @property
     def observation_size(self) -> int:
@@ -166,15 +171,6 @@ class SimulationConfig:
 
 
 # --- per-step results ----------------------------------------------------------------------
-
-
-def _columns(*blocks: tuple[str, int]) -> dict[str, slice]:
-    out: dict[str, slice] = {}
-    start = 0
-    for name, size in blocks:
-        out[name] = slice(start, start + size)
-        start += size
-    return out
 
 
 #: Float results of a step, columns of ``StepResult.out``: name → slice (units in CSPREnv's docstring).
@@ -554,14 +550,16 @@ def _observe(
     vel: FloatArray,
     work: FloatArray,
     obs: NDArray[np.float32],
+    clipped: NDArray[np.bool_],
 ) -> None:
     """The flat observations of robots ``lo`` to ``hi - 1`` (see ``observation_structure``): the
     pose from the encoder readings ``angles``/``speeds`` through the nominal robot's forward
     kinematics, the readings, the reference now and its preview. A value outside the Box (e.g.
-    the forward kinematics of a slack cable's encoder) is clipped to it, NaN read as 0.
-    ``work[thread]`` is this thread's scratch."""
+    the forward kinematics of a slack cable's encoder) is clipped to it, NaN read as 0, and
+    ``clipped[n]`` says so. ``work[thread]`` is this thread's scratch."""
     w = work[thread]
     for n in range(lo, hi):
+        clipped[n] = False
         physics.encoder_pose(angles, speeds, nominal, n, pos, vel, w)
         row = table_start[n] + step_index[n]
         for a in range(3):
@@ -579,10 +577,13 @@ def _observe(
             v = obs[n, c]
             if v != v:
                 obs[n, c] = 0.0
+                clipped[n] = True
             elif v > high[c]:
                 obs[n, c] = high[c]
+                clipped[n] = True
             elif v < -high[c]:
                 obs[n, c] = -high[c]
+                clipped[n] = True
 
 
 class Simulation:
@@ -715,7 +716,11 @@ class Simulation:
         return self._tables.data[self._table_start + self.step_index]
 
     def observe(self) -> NDArray[np.float32]:
-        """The flat observation of every robot (see ``observation_structure``)."""
+        """The flat observation of every robot (see ``observation_structure``).
+
+        ``observation_clipped`` (N,) then says which robots' observation had a value outside the
+        Box (clipped to it) or NaN (read as 0), e.g. the encoders' pose while a cable is slack.
+        """
         cfg = self.config
         if self.sensors is None:
             angles = self.state[:, physics.S_ANGLE]
@@ -739,7 +744,9 @@ class Simulation:
             self._pose[1],
             self._work,
             obs,
+            clipped := np.empty(self.num_envs, dtype=np.bool_),
         )
+        self.observation_clipped = clipped
         return obs
 
     def _for_robots(self, kernel: Callable[..., None], *args: Any) -> None:

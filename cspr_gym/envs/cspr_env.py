@@ -27,33 +27,31 @@ TERMINATED = STEP_FLAGS["terminated"].start
 TRUNCATED = STEP_FLAGS["truncated"].start
 
 
-def env_config(
-    params: RobotParams | None = None,
-    nominal_params: RobotParams | None = None,
-    preview_steps: int = 0,
-    preview_stride: int = 1,
-    frame_skip: int = 1,
-    substeps: int | None = None,
-    reward_weights: RewardWeights | None = None,
-    sensors: SensorConfig | None = None,
-    torque_delay: int = 0,
-    disturbances: DisturbanceConfig | None = None,
-    randomization: RandomizationConfig | None = None,
-) -> SimulationConfig:
-    """The world of an env from its constructor arguments (see :class:`CSPREnv`), defaults filled in."""
-    return SimulationConfig(
-        params=params or RobotParams(),
-        nominal_params=nominal_params,
-        preview_steps=preview_steps,
-        preview_stride=preview_stride,
-        frame_skip=frame_skip,
-        substeps=substeps,
-        reward_weights=reward_weights or RewardWeights(),
-        sensors=sensors or SensorConfig(),
-        torque_delay=torque_delay,
-        disturbances=disturbances or DisturbanceConfig(),
-        randomization=randomization,
-    )
+class ConfigView:
+    """What users and controllers may read of an env built on a :class:`SimulationConfig`
+    (shared by the single and the vector env)."""
+
+    config: SimulationConfig
+
+    @property
+    def params(self) -> RobotParams:
+        """The true robot (the base of the draws under randomization; the episode's is ``true_params``)."""
+        return self.config.params
+
+    @property
+    def nominal_params(self) -> RobotParams:
+        """The robot as controllers know it."""
+        return self.config.nominal
+
+    @property
+    def observation_structure(self) -> dict[str, slice]:
+        """Name → slice of a robot's flat observation."""
+        return self.config.observation_structure
+
+    @property
+    def dt(self) -> float:
+        """Agent period (s)."""
+        return self.config.agent_period
 
 
 def check_reference(reference: object, params: RobotParams) -> str | Reference:
@@ -99,7 +97,7 @@ def reset_info(sim: Simulation, i: int) -> dict[str, Any]:
     }
 
 
-class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     r"""
     ## Description
 
@@ -130,7 +128,10 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     A flat float32 `Box`; `env.unwrapped.observation_structure` maps names to slices. The bounds
     (±10 m, ±100 m/s, ±1e4 rad, ±1e5 rad/s, ±1e4 m/s²) lie far beyond anything physical.
     Position and velocity are what the encoders give through forward kinematics (exact by
-    default); there is no tension measurement (the paper uses none).
+    default); there is no tension measurement (the paper uses none). A value outside the Box
+    (e.g. the forward kinematics of the encoders while a cable is slack) is clipped to it, and
+    NaN reads 0, so the observation is always in the space; `info["observation_clipped"]` flags
+    every step where that happened.
 
     | Slice   | Name                     | Unit   |
     |---------|--------------------------|--------|
@@ -221,18 +222,18 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         disturbances: DisturbanceConfig | None = None,
         randomization: RandomizationConfig | None = None,
     ) -> None:
-        self.config = env_config(
-            params,
-            nominal_params,
-            preview_steps,
-            preview_stride,
-            frame_skip,
-            substeps,
-            reward_weights,
-            sensors,
-            torque_delay,
-            disturbances,
-            randomization,
+        self.config = SimulationConfig(
+            params=params or RobotParams(),
+            nominal_params=nominal_params,
+            preview_steps=preview_steps,
+            preview_stride=preview_stride,
+            frame_skip=frame_skip,
+            substeps=substeps,
+            reward_weights=reward_weights or RewardWeights(),
+            sensors=sensors or SensorConfig(),
+            torque_delay=torque_delay,
+            disturbances=disturbances or DisturbanceConfig(),
+            randomization=randomization,
         )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
@@ -246,31 +247,11 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._renderer: Any = None
         self._trace: list[NDArray[np.float64]] = []
 
-    # --- what users and controllers may read -----------------------------------------------
-    @property
-    def params(self) -> RobotParams:
-        """The true robot (the base of the draws under randomization; the episode's is ``true_params``)."""
-        return self.config.params
-
-    @property
-    def nominal_params(self) -> RobotParams:
-        """The robot as controllers know it."""
-        return self.config.nominal
-
-    @property
-    def observation_structure(self) -> dict[str, slice]:
-        """Name → slice of the flat observation."""
-        return self.config.observation_structure
-
+    # --- what users and controllers may read (and ConfigView's params, nominal_params, ...) --
     @property
     def reference(self) -> Reference | None:
         """The reference of the current episode."""
         return self._sim.references[0]
-
-    @property
-    def dt(self) -> float:
-        """Agent period (s)."""
-        return self.config.agent_period
 
     # --- Gymnasium API ---------------------------------------------------------------------
     def reset(
@@ -301,6 +282,7 @@ class CSPREnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         info["tension_min"] = self.params.tension_min
         info["tension_max"] = self.params.tension_max
         info["termination_reason"] = termination_reason(out, 0)
+        info["observation_clipped"] = bool(self._sim.observation_clipped[0])
         if self.render_mode is not None:
             self._trace.append(self._sim.state[0, :3].copy())
             if self.render_mode == "human":

@@ -12,37 +12,34 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from cspr_gym.disturbances import DisturbanceConfig, RandomizationConfig
 from cspr_gym.envs.core import (
     INFO_FLAG_VECTORS,
     INFO_FLOAT_SCALARS,
     INFO_FLOAT_VECTORS,
     STEP_FLAGS,
     STEP_FLOATS,
-    RewardWeights,
     Simulation,
     StepResult,
     termination_reason,
 )
-from cspr_gym.envs.cspr_env import check_options, check_reference, env_config, episode_reference, reset_info
-from cspr_gym.params import RobotParams
+from cspr_gym.envs.cspr_env import ConfigView, CSPREnv, check_options, episode_reference, reset_info
 from cspr_gym.references import Reference
-from cspr_gym.sensors import SensorConfig
 
 _REWARD = STEP_FLOATS["reward"].start
 _TERMINATED = STEP_FLAGS["terminated"].start
 _TRUNCATED = STEP_FLAGS["truncated"].start
 _ENDED = (STEP_FLAGS["left_workspace"].start, STEP_FLAGS["non_finite"].start)
 _AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
+_FLOAT_COLUMNS = [*INFO_FLOAT_SCALARS, *INFO_FLOAT_VECTORS]
+_NONE = np.zeros(0, dtype=np.int64)  # no robot
 
 
-class CSPRVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[Any]]):
+class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[Any]]):
     r"""
     ## Description
 
@@ -71,10 +68,11 @@ class CSPRVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[
 
     ## Arguments
 
-    `num_envs` (N >= 1), `autoreset_mode`, and the single env's arguments: `reference`, `params`,
-    `nominal_params`, `preview_steps`, `preview_stride`, `frame_skip`, `substeps`,
-    `reward_weights`, `sensors`, `torque_delay`, `disturbances`, `randomization`. Rendering is
-    not supported (`render_mode` must be None; render a single `CSPREnv`).
+    `num_envs` (N >= 1), `autoreset_mode`, `num_threads` (robots are split into that many ranges
+    stepped in parallel threads; default: one thread below 256 robots, else one per CPU up to 8;
+    the results do not depend on it), and, by keyword, every argument of `CSPREnv` (`reference`,
+    `params`, `nominal_params`, `preview_steps`, ..., `randomization`), checked by it. Rendering
+    is not supported (`render_mode` must be None; render a single `CSPREnv`).
 
     ## Seeding
 
@@ -88,87 +86,46 @@ class CSPRVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[
     def __init__(
         self,
         num_envs: int = 1,
-        reference: str | Reference = "circle",
-        params: RobotParams | None = None,
-        nominal_params: RobotParams | None = None,
-        preview_steps: int = 0,
-        preview_stride: int = 1,
-        frame_skip: int = 1,
-        substeps: int | None = None,
-        reward_weights: RewardWeights | None = None,
-        render_mode: str | None = None,
-        sensors: SensorConfig | None = None,
-        torque_delay: int = 0,
-        disturbances: DisturbanceConfig | None = None,
-        randomization: RandomizationConfig | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        num_threads: int | None = None,
+        **env_args: Any,
     ) -> None:
         if not isinstance(num_envs, (int, np.integer)) or isinstance(num_envs, bool) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-        if render_mode is not None:
-            raise ValueError(f"the vector env does not render (render_mode must be None), got {render_mode!r}")
+        if env_args.get("render_mode") is not None:
+            shown = env_args["render_mode"]
+            raise ValueError(f"the vector env does not render (render_mode must be None), got {shown!r}")
         try:
             mode = AutoresetMode(autoreset_mode)
         except ValueError:
+            mode = None
+        if mode not in _AUTORESET_MODES:
             raise ValueError(
                 f"autoreset_mode must be one of {[m.value for m in _AUTORESET_MODES]}, got {autoreset_mode!r}"
-            ) from None
-        if mode not in _AUTORESET_MODES:
-            raise ValueError(f"autoreset_mode must be one of {[m.value for m in _AUTORESET_MODES]}, got {mode.value!r}")
-        self.config = env_config(
-            params,
-            nominal_params,
-            preview_steps,
-            preview_stride,
-            frame_skip,
-            substeps,
-            reward_weights,
-            sensors,
-            torque_delay,
-            disturbances,
-            randomization,
-        )
+            )
+        try:  # the single env checks the arguments and builds the world once
+            single = CSPREnv(**env_args)
+        except TypeError as exc:
+            raise ValueError(f"unknown argument of CSPR-v0 ({exc}); see CSPREnv for the arguments") from None
+        self.config = single.config
+        self.default_reference = single.default_reference
+        self.single_action_space = single.action_space
+        self.single_observation_space = single.observation_space
         self.num_envs = int(num_envs)
         self.autoreset_mode = mode
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self.render_mode = None
-        self.default_reference = check_reference(reference, self.params)
-        self._sim = Simulation(self.config, self.num_envs)
-        limit = np.full(3, self.params.motor_torque_limit, dtype=np.float32)
-        self.single_action_space = spaces.Box(-limit, limit, dtype=np.float32)
-        high = self.config.observation_high
-        self.single_observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self._sim = Simulation(self.config, self.num_envs, num_threads)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._obs: NDArray[np.float32] | None = None
 
-    # --- what users and controllers may read (as on CSPREnv) ------------------------------
-    @property
-    def params(self) -> RobotParams:
-        """The true robot (the base of the draws under randomization)."""
-        return self.config.params
-
-    @property
-    def nominal_params(self) -> RobotParams:
-        """The robot as controllers know it."""
-        return self.config.nominal
-
-    @property
-    def observation_structure(self) -> dict[str, slice]:
-        """Name → slice of a robot's flat observation."""
-        return self.config.observation_structure
-
     @property
     def references(self) -> list[Reference | None]:
         """The reference of each robot's current episode."""
         return list(self._sim.references)
-
-    @property
-    def dt(self) -> float:
-        """Agent period (s)."""
-        return self.config.agent_period
 
     # --- Gymnasium vector API -------------------------------------------------------------
     def _rng(self, i: int) -> np.random.Generator:
@@ -230,7 +187,7 @@ class CSPRVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[
             raise RuntimeError("call reset() before step()")
         result = self._sim.step(actions)
         next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
-        resetting = np.flatnonzero(self._autoreset) if next_step else np.zeros(0, dtype=np.int64)
+        resetting = np.flatnonzero(self._autoreset) if next_step and self._autoreset.any() else _NONE
         stepped = np.ones(self.num_envs, dtype=bool)
         reset_infos = []
         for i in resetting:
@@ -244,6 +201,9 @@ class CSPRVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[
         for i, info in zip(resetting, reset_infos, strict=True):
             infos = self._add_info(infos, info, int(i))
         self._obs = self._sim.observe()
+        if stepped.any():  # as the single env's step info: robots that reset have no such entry
+            infos["observation_clipped"] = self._sim.observation_clipped & stepped
+            infos["_observation_clipped"] = stepped.copy()
         rewards = result.out[:, _REWARD].copy()
         terminated = result.flags[:, _TERMINATED].copy()
         truncated = result.flags[:, _TRUNCATED].copy()
@@ -254,28 +214,22 @@ class CSPRVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[
         """The step's info entries of the robots that stepped, each with its ``_key`` mask."""
         if not stepped.any():
             return {}
-        mask = stepped
-        mask.flags.writeable = separate_masks  # one shared read-only mask unless resets add to some
-        infos: dict[str, Any] = {}
-
-        def add(name: str, value: NDArray[Any]) -> None:
-            infos[name] = value
-            infos[f"_{name}"] = mask.copy() if separate_masks else mask
-
         out, flags = result.out, result.flags
-        for name, column in INFO_FLOAT_SCALARS:
-            add(name, out[:, column])
-        for name, sl in INFO_FLOAT_VECTORS:
-            add(name, out[:, sl])
-        for name, sl in INFO_FLAG_VECTORS:
-            add(name, flags[:, sl])
         n = self.num_envs
-        add("tension_min", np.full(n, self.params.tension_min))
-        add("tension_max", np.full(n, self.params.tension_max))
+        ended = flags[:, _ENDED[0]] | flags[:, _ENDED[1]]
         reasons = np.full(n, None, dtype=object)
-        for i in np.flatnonzero(flags[:, _ENDED[0]] | flags[:, _ENDED[1]]):
+        for i in np.flatnonzero(ended) if ended.any() else _NONE:
             reasons[i] = termination_reason(result, int(i))
-        add("termination_reason", reasons)
+        infos: dict[str, Any] = {name: out[:, column] for name, column in _FLOAT_COLUMNS}
+        infos.update({name: flags[:, sl] for name, sl in INFO_FLAG_VECTORS})
+        infos["tension_min"] = np.full(n, self.params.tension_min)
+        infos["tension_max"] = np.full(n, self.params.tension_max)
+        infos["termination_reason"] = reasons
+        if separate_masks:  # resets will add to some masks
+            infos.update({f"_{name}": stepped.copy() for name in list(infos)})
+        else:  # one shared read-only mask
+            stepped.flags.writeable = False
+            infos.update(dict.fromkeys([f"_{name}" for name in infos], stepped))
         return infos
 
     def __repr__(self) -> str:

@@ -9,11 +9,14 @@ CSPR-v0:
     reference: random
     frame_skip: 5
   env_wrapper:
-    # the agent corrects the nominal inverse-dynamics feed-forward with a force on the mass, |dF| <= 30 N per
+    # the agent corrects the nominal inverse-dynamics feed-forward with a force on the mass, |dF| <= 20 N per
     # axis, clipped so that the nominal commanded tensions stay in [T_min, T_max]
-    - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 30.0, bound_tensions: true}
-    # it observes p_ref - p, v_ref - v, their clamped integral, the position and the reference acceleration
-    - cspr_gym.wrappers.TrackingErrorObservation: {integral: true, error_limit: 0.05, velocity_error_limit: 0.5, integral_limit: 0.01}
+    - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 20.0, bound_tensions: true}
+    # it observes only p_ref - p, v_ref - v and their clamped integral (a nonlinear PID: with zero errors
+    # its output is a constant that the integral removes), each as symlog with 1 mm, 1 cm/s, 0.1 mm·s resolution
+    - cspr_gym.wrappers.TrackingErrorObservation:
+        {integral: true, keep: [], error_limit: 0.1, velocity_error_limit: 1.0, integral_limit: 0.02,
+         resolution: [0.001, 0.01, 0.0001]}
     # +1 per step alive, -300 for leaving the workspace (the env's reward is never positive)
     - cspr_gym.wrappers.AliveBonus: {bonus: 1.0, termination_penalty: 300.0}
   normalize: "{'norm_obs': True, 'norm_reward': False}"

@@ -9,8 +9,10 @@ CSPR-v0:
     reference: random
     frame_skip: 5
   env_wrapper:
-    - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 20.0}
-    - cspr_gym.wrappers.TrackingErrorObservation: {integral: true, error_limit: 0.05, velocity_error_limit: 0.5, integral_limit: 0.01}
+    - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 20.0, bound_tensions: true}
+    - cspr_gym.wrappers.TrackingErrorObservation:
+        {integral: true, keep: [], error_limit: 0.1, velocity_error_limit: 1.0, integral_limit: 0.02,
+         resolution: [0.001, 0.01, 0.0001]}
     - cspr_gym.wrappers.AliveBonus: {bonus: 1.0, termination_penalty: 300.0}
   normalize: "{'norm_obs': True, 'norm_reward': False}"
   noise_type: normal
