@@ -15,10 +15,13 @@ Everything that does not depend on the pose is computed once. The continuous inp
 factors as ``B_c(p) = Ḡ_c·V(p)`` with ``Ḡ_c = [-I/m; 0]`` constant, so ``B(p) = B̄·V(p)`` and
 ``Φ(p) = Φ̄·blockdiag(V(p), …, V(p))``: the Hessian ``Φᵀ R_Y Φ + R_ΔT`` and the linear term come
 from the precomputed ``Φ̄ᵀ R_Y Φ̄``, ``Φ̄ᵀ R_Y F`` and ``Φ̄ᵀ R_Y F_des`` with a few 3×3 products.
+Those products, the bounds, the first move's checks and Eq. 15 run as compiled kernels on
+buffers kept between steps; the QP goes to the named backend through ``qpsolvers.solve_problem``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -149,6 +152,93 @@ def _horizon(value: int, name: str) -> int:
 
 
 # =========================================================================================
+# Compiled kernels of one control step (no allocation; numba when installed)
+# =========================================================================================
+
+
+@physics.njit_noalloc_using(physics)
+def _qp_terms(
+    position: FloatArray,
+    state: FloatArray,
+    reference: FloatArray,
+    prm: FloatArray,
+    quadratic: FloatArray,
+    change_weight: FloatArray,
+    free_response: FloatArray,
+    target_map: FloatArray,
+    previous: FloatArray,
+    bounds: FloatArray,
+    hessian: FloatArray,
+    linear: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+    w: FloatArray,
+) -> None:
+    """The normalized QP of Eq. 13 at the pose ``position`` (m), into ``hessian``, ``linear``,
+    ``lower``/``upper`` (the tension bounds minus T(k-1), tiled over N_c).
+
+    With ``D = blockdiag(V(p))`` (Φ(p) = Φ̄·D): ``H = sym(Dᵀ·quadratic·D) + change_weight``,
+    ``q = -Dᵀ·(target_map·reference - free_response·state)``. ``w``: (5 + N_c, 3) scratch.
+    """
+    for r in range(3):
+        w[0, r] = position[r]
+    physics._geometry(w, 0, prm, w, 1)  # u_i (column i of V) in row 2 + i
+    m = linear.shape[0]
+    n_c = m // 3
+    for k in range(m):  # target - F·χ, block a in row 5 + a
+        target = 0.0
+        for j in range(reference.shape[0]):
+            target += target_map[k, j] * reference[j]
+        free = 0.0
+        for j in range(state.shape[0]):
+            free += free_response[k, j] * state[j]
+        w[5 + k // 3, k % 3] = target - free
+    for a in range(n_c):
+        for i in range(3):
+            linear[3 * a + i] = -(w[2 + i, 0] * w[5 + a, 0] + w[2 + i, 1] * w[5 + a, 1] + w[2 + i, 2] * w[5 + a, 2])
+    for a in range(n_c):
+        for b in range(n_c):
+            for i in range(3):
+                for j in range(3):
+                    total = 0.0
+                    for r in range(3):
+                        row = 0.0
+                        for c in range(3):
+                            row += quadratic[3 * a + r, 3 * b + c] * w[2 + j, c]
+                        total += w[2 + i, r] * row
+                    hessian[3 * a + i, 3 * b + j] = total + change_weight[3 * a + i, 3 * b + j]
+    for k in range(m):  # exact symmetry for the backends that assume it
+        for j in range(k + 1, m):
+            mean = 0.5 * (hessian[k, j] + hessian[j, k])
+            hessian[k, j] = mean
+            hessian[j, k] = mean
+    for k in range(m):
+        lower[k] = bounds[0] - previous[k % 3]
+        upper[k] = bounds[1] - previous[k % 3]
+
+
+@physics.njit_noalloc_using(physics)
+def _first_move(moves: FloatArray, previous: FloatArray, bounds: FloatArray, tensions: FloatArray) -> float:
+    """T(k) = T(k-1) + ΔT(k) (N) into ``tensions``, projected on [T_min, T_max] (``bounds``).
+
+    Returns how far the unprojected tensions lay outside the bounds (N), or -1 (and
+    ``tensions`` = T(k-1)) when a move is not finite or they lie beyond ``bounds[2]`` (N).
+    """
+    violation = 0.0
+    finite = True
+    for i in range(3):
+        t = previous[i] + moves[i]
+        finite = finite and math.isfinite(t)
+        violation = max(violation, bounds[0] - t, t - bounds[1])
+        tensions[i] = min(max(t, bounds[0]), bounds[1])  # removes the solver's tolerance only
+    if not finite or violation > bounds[2]:
+        for i in range(3):
+            tensions[i] = previous[i]  # the last feasible tensions
+        return -1.0
+    return violation
+
+
+# =========================================================================================
 # The controller (Sections 3.3–3.4)
 # =========================================================================================
 
@@ -242,6 +332,20 @@ class MPC(Controller):
         self._sparse = solver not in _DENSE_SOLVERS
         self._g_ineq_csc = scipy.sparse.csc_matrix(self._g_ineq)
         self._t_min, self._t_max = params.tension_min, params.tension_max
+        # --- what the compiled kernels read (C-contiguous float64) ---------------------------
+        self._prm = physics.pack_params(params)
+        self._kernel_terms = [
+            np.ascontiguousarray(m) for m in (self._phi_r_phi, self._r_dt, self._phi_r_f, self._phi_r_fdes)
+        ]
+        #: Φ̄ᵀ R_Y (normalized): the map of a reference per predicted sample (preview).
+        self._phi_r_horizon = np.ascontiguousarray(self._phi_r * self._scale)
+        #: T_min, T_max (N) and the tolerance beyond which a solution counts as failed (N).
+        self._bounds = np.array([self._t_min, self._t_max, _BOUND_TOLERANCE])
+        self._scratch = np.empty((5 + n_c, 3))
+        #: The QP of each control step, refilled in place (qpsolvers keeps the arrays it is given).
+        self._step_arrays = self._qp_arrays()
+        self._step_problem = self._problem(self._step_arrays)
+        self._motion_scratch = np.empty((4, 3))
         self.reset()
 
     # --- episode state ----------------------------------------------------------------------
@@ -261,6 +365,61 @@ class MPC(Controller):
         return {"steps": self._steps, "qp_failures": self.qp_failures, "solver": self.solver}
 
     # --- the QP (Section 3.3) ---------------------------------------------------------------
+    def _qp_arrays(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Fresh buffers of the QP: Hessian, linear term, lower and upper bounds on the moves."""
+        m = 3 * self.control_horizon
+        return np.empty((m, m)), np.empty(m), np.empty(m), np.empty(m)
+
+    def _problem(self, arrays: tuple[FloatArray, FloatArray, FloatArray, FloatArray]) -> qpsolvers.Problem:
+        """The qpsolvers problem on the buffers (CSC matrices for the sparse backends)."""
+        hessian, linear, lower, upper = arrays
+        p_mat: Any = scipy.sparse.csc_matrix(hessian) if self._sparse else hessian
+        if self.control_horizon == 1:  # the constraints are bounds on ΔT(k) itself
+            return qpsolvers.Problem(p_mat, linear, lb=lower, ub=upper)
+        g_mat = self._g_ineq_csc if self._sparse else self._g_ineq
+        return qpsolvers.Problem(p_mat, linear, G=g_mat, h=np.concatenate([upper, -lower]))
+
+    def _fill_qp(
+        self,
+        arrays: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+        state: FloatArray,
+        position: FloatArray,
+        reference: FloatArray,
+        previous_tensions: FloatArray,
+    ) -> None:
+        """Eq. 13 at the pose ``position`` into ``arrays`` (see :meth:`qp`)."""
+        ref = np.asarray(reference, dtype=float)
+        if ref.shape == (3,):
+            target_map = self._kernel_terms[3]  # Φ̄ᵀ R_Y F_des (Eq. 14)
+        elif ref.shape == (self.prediction_horizon, 3):
+            target_map = self._phi_r_horizon
+            ref = ref.reshape(-1)
+        else:
+            raise ValueError(f"reference must have shape (3,) or ({self.prediction_horizon}, 3) (m), got {ref.shape}")
+        pos = np.asarray(position, dtype=float)
+        chi = np.asarray(state, dtype=float)
+        prev = np.asarray(previous_tensions, dtype=float)
+        if pos.shape != (3,) or chi.shape != (9,) or prev.shape != (3,):
+            raise ValueError(
+                f"position (m) and previous_tensions (N) must have shape (3,) and state shape (9,), "
+                f"got {pos.shape}, {prev.shape} and {chi.shape}"
+            )
+        quadratic, change_weight, free_response, _ = self._kernel_terms
+        _qp_terms(
+            pos,
+            chi,
+            ref,
+            self._prm,
+            quadratic,
+            change_weight,
+            free_response,
+            target_map,
+            prev,
+            self._bounds,
+            *arrays,
+            self._scratch,
+        )
+
     def augmented_state(self, position: FloatArray, velocity: FloatArray) -> FloatArray:
         """χ(k) = [Δχ_c(k); y_c(k)] (Eq. 6, 8) from the measured pose; Δ = 0 at the first step."""
         chi_c = np.concatenate([velocity, position])
@@ -280,27 +439,9 @@ class MPC(Controller):
         over the horizon (Eq. 14) or one reference per predicted sample ``(N_p, 3)``, and
         ``previous_tensions`` T(k-1) (N).
         """
-        structure = physics.structure_matrix(position, self.params)
-        n_c = self.control_horizon
-        d = structure if n_c == 1 else np.kron(np.eye(n_c), structure)  # Φ(p) = Φ̄·D
-        hessian = d.T @ self._phi_r_phi @ d + self._r_dt
-        hessian = 0.5 * (hessian + hessian.T)
-        ref = np.asarray(reference, dtype=float)
-        if ref.shape == (3,):
-            target = self._phi_r_fdes @ ref
-        elif ref.shape == (self.prediction_horizon, 3):
-            target = (self._phi_r @ ref.reshape(-1)) * self._scale
-        else:
-            raise ValueError(f"reference must have shape (3,) or ({self.prediction_horizon}, 3) (m), got {ref.shape}")
-        linear = -d.T @ (target - self._phi_r_f @ state)
-        low = self._t_min - previous_tensions
-        high = self._t_max - previous_tensions
-        p_mat: Any = scipy.sparse.csc_matrix(hessian) if self._sparse else hessian
-        if n_c == 1:  # the constraints are bounds on ΔT(k) itself
-            return qpsolvers.Problem(p_mat, linear, lb=low, ub=high)
-        h = np.concatenate([np.tile(high, n_c), -np.tile(low, n_c)])
-        g_mat = self._g_ineq_csc if self._sparse else self._g_ineq
-        return qpsolvers.Problem(p_mat, linear, G=g_mat, h=h)
+        arrays = self._qp_arrays()
+        self._fill_qp(arrays, state, position, reference, previous_tensions)
+        return self._problem(arrays)
 
     def solve(self, problem: qpsolvers.Problem) -> FloatArray | None:
         """The optimal ΔT_{N_c} (N), or None when the backend finds no finite solution."""
@@ -311,8 +452,8 @@ class MPC(Controller):
         if solution is None or not solution.found or solution.x is None:
             return None
         x = np.asarray(solution.x, dtype=float)
-        if x.shape != (3 * self.control_horizon,) or not np.all(np.isfinite(x)):
-            return None
+        if x.shape != (3 * self.control_horizon,) or not math.isfinite(float(np.dot(x, x))):
+            return None  # (a sum of squares is finite only if every entry is: no NaN, no inf)
         return x
 
     def optimal_tensions(self, position: FloatArray, velocity: FloatArray, reference: FloatArray) -> FloatArray:
@@ -321,17 +462,22 @@ class MPC(Controller):
         previous = self.last_tensions
         if previous is None:  # first step: the mass at rest, held by the static tensions (nominal model)
             previous = np.minimum(np.maximum(physics.static_tensions(position, self.params), self._t_min), self._t_max)
-        moves = self.solve(self.qp(state, position, reference, previous))
-        lo, hi = self._t_min, self._t_max
-        tensions = None if moves is None else previous + moves[:3]
-        if tensions is None or tensions.min() < lo - _BOUND_TOLERANCE or tensions.max() > hi + _BOUND_TOLERANCE:
+        self._fill_qp(self._step_arrays, state, position, reference, previous)
+        problem = self._step_problem
+        if self._sparse:
+            problem.P = scipy.sparse.csc_matrix(self._step_arrays[0])
+        if self.control_horizon > 1:
+            problem.h = np.concatenate([self._step_arrays[3], -self._step_arrays[2]])
+        moves = self.solve(problem)
+        tensions = np.empty(3)
+        violation = -1.0 if moves is None else _first_move(moves, previous, self._bounds, tensions)
+        if violation < 0.0:
             self.qp_failures += 1
             self.last_solve_failed = True
-            tensions = previous  # the last feasible tensions
+            tensions[:] = previous  # the last feasible tensions
         else:
             self.last_solve_failed = False
-            self.last_bound_violation = max(lo - float(tensions.min()), float(tensions.max()) - hi, 0.0)
-            tensions = np.minimum(np.maximum(tensions, lo), hi)  # removes the solver's tolerance only
+            self.last_bound_violation = violation
         self._previous_state = np.concatenate([velocity, position])
         self.last_tensions = tensions
         self._steps += 1
@@ -349,8 +495,14 @@ class MPC(Controller):
             obs["preview"].reshape(self.prediction_horizon, 3) if self.preview else obs["reference_position"]
         )  # Eq. 14, or the previewed reference
         tensions = self.optimal_tensions(obs["position"], obs["velocity"], target)
-        _, speeds, accels = physics.inverse_kinematics(
-            obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], self.params
+        torques = np.empty((1, 3))
+        physics.motion_torques_rows(  # Eq. 15 with the reference's motor speeds and accelerations
+            tensions.reshape(1, 3),
+            obs["reference_position"].reshape(1, 3),
+            obs["reference_velocity"].reshape(1, 3),
+            obs["reference_acceleration"].reshape(1, 3),
+            self._prm,
+            torques,
+            self._motion_scratch,
         )
-        return physics.motor_torques(tensions, speeds, accels, self.params)  # Eq. 15
-
+        return torques.reshape(3)

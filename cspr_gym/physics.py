@@ -735,16 +735,30 @@ def _inverse_kinematics_rows(
     """Rows n of motor angles, speeds, accelerations for the mass motion ``p[n], v[n], a[n]``."""
     for n in range(p.shape[0]):
         _geometry(p, n, prm, w, 0)
-        vx, vy, vz = v[n, 0], v[n, 1], v[n, 2]
-        v2 = vx * vx + vy * vy + vz * vz
         for i in range(3):
-            u = 1 + i
-            uv = w[u, 0] * vx + w[u, 1] * vy + w[u, 2] * vz
-            ua = w[u, 0] * a[n, 0] + w[u, 1] * a[n, 1] + w[u, 2] * a[n, 2]
-            r = prm[23 + i]
-            angles[n, i] = (prm[26 + i] - w[0, i]) / r
-            speeds[n, i] = -uv / r
-            accels[n, i] = -(ua + (v2 - uv * uv) / w[0, i]) / r
+            angles[n, i], speeds[n, i], accels[n, i] = _motor_motion(v, a, n, prm, w, i)
+
+
+@njit_noalloc
+def _motor_motion(
+    v: FloatArray, a: FloatArray, n: int, prm: FloatArray, w: FloatArray, i: int
+) -> tuple[float, float, float]:
+    """Angle (rad), speed (rad/s), acceleration (rad/s²) of motor i for the mass motion ``v[n], a[n]``,
+    with the cable geometry of the pose already in ``w`` (:func:`_geometry` at offset 0)."""
+    vx, vy, vz = v[n, 0], v[n, 1], v[n, 2]
+    v2 = vx * vx + vy * vy + vz * vz
+    u = 1 + i
+    uv = w[u, 0] * vx + w[u, 1] * vy + w[u, 2] * vz
+    ua = w[u, 0] * a[n, 0] + w[u, 1] * a[n, 1] + w[u, 2] * a[n, 2]
+    r = prm[23 + i]
+    return (prm[26 + i] - w[0, i]) / r, -uv / r, -(ua + (v2 - uv * uv) / w[0, i]) / r
+
+
+@njit_noalloc
+def _motor_torque(i: int, tension: float, speed: float, accel: float, prm: FloatArray) -> float:
+    """Eq. 15 for motor i: C_m = J·θ̈ + r·T + f_v·θ̇ + C·tanh(θ̇/ω_s) (N·m)."""
+    coulomb = prm[19 + i] * math.tanh(speed / prm[22])
+    return prm[13 + i] * accel + prm[23 + i] * tension + prm[16 + i] * speed + coulomb
 
 
 @njit_noalloc
@@ -752,8 +766,20 @@ def _motor_torques_rows(t: FloatArray, w: FloatArray, wd: FloatArray, prm: Float
     """Rows n of Eq. 15: C_m = J·θ̈ + r·T + f_v·θ̇ + C·tanh(θ̇/ω_s)."""
     for n in range(t.shape[0]):
         for i in range(3):
-            coulomb = prm[19 + i] * math.tanh(w[n, i] / prm[22])
-            out[n, i] = prm[13 + i] * wd[n, i] + prm[23 + i] * t[n, i] + prm[16 + i] * w[n, i] + coulomb
+            out[n, i] = _motor_torque(i, t[n, i], w[n, i], wd[n, i], prm)
+
+
+@njit_noalloc
+def motion_torques_rows(
+    t: FloatArray, p: FloatArray, v: FloatArray, a: FloatArray, prm: FloatArray, out: FloatArray, w: FloatArray
+) -> None:
+    """Rows n of Eq. 15 with the motor motion from inverse kinematics of ``p[n], v[n], a[n]``:
+    :func:`inverse_kinematics` and :func:`motor_torques` in one compiled call; ``w``: 4 scratch rows."""
+    for n in range(p.shape[0]):
+        _geometry(p, n, prm, w, 0)
+        for i in range(3):
+            _, speed, accel = _motor_motion(v, a, n, prm, w, i)
+            out[n, i] = _motor_torque(i, t[n, i], speed, accel, prm)
 
 
 def inverse_dynamics_tensions(p: ArrayLike, acceleration: ArrayLike, params: RobotParams) -> FloatArray:
@@ -807,10 +833,25 @@ def holding_torques(p: ArrayLike, params: RobotParams) -> FloatArray:
     return motor_torques(static_tensions(p, params), zeros, zeros, params)
 
 
+def motion_torques(
+    tensions: ArrayLike, p: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike, params: RobotParams
+) -> FloatArray:
+    """Eq. 15 (N·m) for tensions (N) and the motor motion of the mass motion (p, ṗ, p̈) (m, m/s, m/s²):
+    :func:`motor_torques` of the speeds and accelerations of :func:`inverse_kinematics`."""
+    shape, (t, pts, vel, acc) = _rows(
+        _as_points(tensions, "tensions"),
+        _as_points(p),
+        _as_points(velocity, "velocity"),
+        _as_points(acceleration, "acceleration"),
+    )
+    out = np.empty_like(pts)
+    motion_torques_rows(t, pts, vel, acc, _packed(params), out, np.empty((4, 3)))
+    return out.reshape(shape)
+
+
 def feedforward_torques(p: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike, params: RobotParams) -> FloatArray:
     """Full inverse dynamics of a reference motion: tensions by Eq. 1, then torques by Eq. 15."""
-    _, speeds, accels = inverse_kinematics(p, velocity, acceleration, params)
-    return motor_torques(inverse_dynamics_tensions(p, acceleration, params), speeds, accels, params)
+    return motion_torques(inverse_dynamics_tensions(p, acceleration, params), p, velocity, acceleration, params)
 
 
 def forward_kinematics(angles: ArrayLike, params: RobotParams) -> FloatArray:

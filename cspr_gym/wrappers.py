@@ -113,9 +113,7 @@ class Residual:
             extra_tensions = np.linalg.solve(physics.structure_matrix(p, self.params), -self.limit * a)  # Eq. 1
         if self.bound_tensions:
             t_ff = physics.inverse_dynamics_tensions(p, acc, self.params)
-            extra_tensions = np.clip(
-                extra_tensions, self.params.tension_min - t_ff, self.params.tension_max - t_ff
-            )
+            extra_tensions = np.clip(extra_tensions, self.params.tension_min - t_ff, self.params.tension_max - t_ff)
         return torque, self.radius * extra_tensions  # r·ΔT (Eq. 15)
 
 
@@ -202,9 +200,8 @@ class TrackingFeatures:
         else:
             if len(resolution) != 3:
                 raise ValueError(f"resolution must be 3 numbers (m, m/s, m·s), got {resolution!r}")
-            self.resolution = tuple(
-                _positive(r, f"resolution[{i}]", u) for i, (r, u) in enumerate(zip(resolution, ("m", "m/s", "m·s")))
-            )
+            units = ("m", "m/s", "m·s")
+            self.resolution = tuple(_positive(r, f"resolution[{i}]", units[i]) for i, r in enumerate(resolution))
         self.error_limit = _positive(error_limit, "error_limit", "m")
         self.velocity_error_limit = _positive(velocity_error_limit, "velocity_error_limit", "m/s")
         self.integral_limit = _positive(integral_limit, "integral_limit", "m·s")

@@ -88,7 +88,9 @@ def test_residual_keeps_commanded_tensions_in_bounds(mode: str) -> None:
     hit_bound = False
     for _ in range(300):
         ff, correction = res.torques(obs, rng.choice([-1.0, 1.0], size=3))
-        t_ff = physics.inverse_dynamics_tensions(obs[s["reference_position"]], obs[s["reference_acceleration"]], u.params)
+        t_ff = physics.inverse_dynamics_tensions(
+            obs[s["reference_position"]], obs[s["reference_acceleration"]], u.params
+        )
         commanded = t_ff + correction / np.asarray(u.params.drum_radius)
         assert np.all(commanded >= u.params.tension_min - 1e-9) and np.all(commanded <= u.params.tension_max + 1e-9)
         hit_bound |= bool(np.any(np.isclose(commanded, u.params.tension_min)))
@@ -329,8 +331,9 @@ def test_shipped_agent_meets_its_target_on_the_circle(tmp_path: Path, scenario: 
 
 def test_evaluate_policy_runs_the_rl_controller() -> None:
     from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
 
-    env = _env(reference="hold")
+    env = Monitor(_env(reference="hold"))
     u = env.unwrapped
     ctrl = RLController(u.nominal_params, u.observation_structure)
     mean, _std = evaluate_policy(ctrl, env, n_eval_episodes=1, deterministic=True)  # type: ignore[arg-type,misc]
@@ -355,7 +358,7 @@ def test_agent_report_is_reproduced_by_its_command() -> None:
     row = next(
         r
         for r in shipped["results"]
-        if r == r and r["controller"] == "rl" and r["reference"] == "circle" and r["scenario"] == "nominal"
+        if r["controller"] == "rl" and r["reference"] == "circle" and r["scenario"] == "nominal"
     )
     from cspr_gym.evaluation import evaluate
 
@@ -363,4 +366,24 @@ def test_agent_report_is_reproduced_by_its_command() -> None:
     u = env.unwrapped
     _, metrics = evaluate(RLController(u.nominal_params, u.observation_structure), "circle", seed=row["seed"])
     assert metrics["contour_error_rms_m"] == pytest.approx(row["metrics"]["contour_error_rms_m"], rel=1e-6)
-    assert callable(agent_report)
+
+
+@pytest.mark.slow
+def test_agent_report_covers_the_four_paths_in_both_scenarios(tmp_path: Path) -> None:
+    import shutil
+
+    agent = tmp_path / "agent"
+    shutil.copytree(DEFAULT_AGENT, agent)
+    report = agent_report(agent)
+    cells = {(r["scenario"], r["reference"], r["controller"]) for r in report["results"]}
+    assert cells == {
+        (s, p, c)
+        for s in ("nominal", "realistic")
+        for p in ("step", "circle", "lemniscate", "line")
+        for c in ("rl", "feedforward")
+    }
+    assert json.loads((agent / "metrics.json").read_text()) == report
+    shipped = json.loads((DEFAULT_AGENT / "metrics.json").read_text())
+    assert [r["metrics"]["contour_error_rms_m"] for r in shipped["results"]] == pytest.approx(
+        [r["metrics"]["contour_error_rms_m"] for r in report["results"]], rel=1e-6
+    )

@@ -299,3 +299,25 @@ def test_cli_evaluate_takes_a_scenario(tmp_path: Path) -> None:
     assert out["realistic"]["metrics"]["tracking_error_max_m"] > 100 * out["nominal"]["metrics"]["tracking_error_max_m"]
     with pytest.raises(SystemExit):
         main(["evaluate", "--controller", "feedforward", "--reference", "hold", "--scenario", "ideal"])
+
+
+def test_scenario_argument_of_the_env() -> None:
+    import gymnasium as gym
+
+    import cspr_gym  # noqa: F401
+    from cspr_gym.params import RobotParams
+    from cspr_gym.scenarios import make_env
+
+    named = gym.make("CSPR-v0", reference="circle", scenario="realistic")
+    assert named.unwrapped.params == make_env("circle", scenario="realistic").unwrapped.params
+    assert named.unwrapped.nominal_params == RobotParams()
+    assert named.unwrapped.params.mass == pytest.approx(1.2 * 2.94)
+    a = named.reset(seed=3)[0]
+    b = make_env("circle", scenario="realistic").reset(seed=3)[0]
+    np.testing.assert_array_equal(a, b)
+    vec = gym.make_vec("CSPR-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario="realistic")
+    assert vec.unwrapped.config.params.mass == pytest.approx(1.2 * 2.94)
+    with pytest.raises(ValueError, match="unknown scenario 'moon'"):
+        gym.make("CSPR-v0", scenario="moon")
+    with pytest.raises(ValueError, match=r"scenario='realistic' sets \['params'\]"):
+        gym.make("CSPR-v0", scenario="realistic", params=RobotParams())

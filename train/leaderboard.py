@@ -19,12 +19,11 @@ import argparse
 import csv
 import json
 import math
+import os
 import platform
-import subprocess
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +34,7 @@ from cspr_gym.evaluation import evaluate
 from cspr_gym.metrics import METRIC_KEYS
 from cspr_gym.references import PAPER_REFERENCES
 from cspr_gym.scenarios import SCENARIOS, scenario_env_kwargs
+from train.provenance import git_commit, package_versions
 
 #: The controllers of the table, in display order.
 DEFAULT_CONTROLLERS = ("mpc", "mpc-preview", "pid", "pid-antiwindup", "rl", "feedforward")
@@ -165,35 +165,12 @@ def aggregate(results: list[EpisodeResult]) -> list[dict[str, Any]]:
 
 def provenance(config: LeaderboardConfig, elapsed_s: float) -> dict[str, Any]:
     """Seeds, package versions, commit and machine of a run."""
-    packages = ("cspr-gym", "numpy", "scipy", "numba", "gymnasium", "qpsolvers", "daqp", "stable-baselines3", "torch")
-    versions: dict[str, str | None] = {}
-    for pkg in packages:
-        try:
-            versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            versions[pkg] = None
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
-        ).stdout.strip()
-        dirty = bool(
-            subprocess.run(
-                ["git", "status", "--porcelain", "--untracked-files=no"],
-                capture_output=True,
-                text=True,
-                check=True,
-                cwd=Path(__file__).parent,
-            ).stdout.strip()
-        )
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = None, None
-    import os
-
+    commit = git_commit()
     return {
         "config": asdict(config),
-        "commit": commit,
-        "uncommitted_changes": dirty,
-        "packages": versions,
+        "commit": commit.removesuffix("-dirty"),
+        "uncommitted_changes": commit.endswith("-dirty"),
+        "packages": package_versions(),
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),

@@ -26,9 +26,7 @@ import dataclasses
 import inspect
 import itertools
 import json
-import platform
 import shlex
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -38,6 +36,8 @@ from typing import Any
 import numpy as np
 import yaml
 from numpy.typing import NDArray
+
+from train.provenance import git_commit, package_versions
 
 ENV_ID = "CSPR-v0"
 ALGOS = ("sac", "td3", "ppo")
@@ -223,30 +223,6 @@ def make_envs(
 
 
 # --- provenance -------------------------------------------------------------------------------
-
-
-def git_commit() -> str:
-    """``git rev-parse HEAD`` of the repository, with ``-dirty`` if there are local changes."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, check=True)
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-
-
-def package_versions() -> dict[str, str]:
-    """Versions of Python and of the packages that shape a run."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version(), "platform": platform.platform()}
-    for name in ("cspr-gym", "stable-baselines3", "torch", "gymnasium", "numpy", "numba", "scipy"):
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = "not installed"
-    return out
 
 
 def read_monitor(directory: Path) -> NDArray[np.float64]:

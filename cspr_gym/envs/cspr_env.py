@@ -192,7 +192,10 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       reset from `np_random`. None by default.
     - `randomization`: a `RandomizationConfig`: ranges of the true robot's mass, motor inertias,
       frictions, drum radii, anchors and cable stiffness, drawn at every reset from `np_random`.
-    - Named sets of these options: `cspr_gym.scenarios` (`nominal`, `realistic`, `randomized`).
+    - `scenario`: a name of `cspr_gym.scenarios.SCENARIOS` (`nominal`, `realistic`,
+      `randomized`) that sets the six options above at once, e.g.
+      `gym.make("CSPR-v0", scenario="realistic")` (and so rl-zoo's `env_kwargs`); passing it
+      together with any of them is a `ValueError`.
     - `preview_steps`, `preview_stride`: future reference positions in the observation.
     - `frame_skip`: control periods (2 ms each) per agent step.
     - `substeps`: RK4 sub-steps per control period (default 1 rigid, 20 elastic cables).
@@ -221,7 +224,26 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         torque_delay: int = 0,
         disturbances: DisturbanceConfig | None = None,
         randomization: RandomizationConfig | None = None,
+        scenario: str | None = None,
     ) -> None:
+        if scenario is not None:  # a named world of cspr_gym.scenarios sets these six arguments
+            world = {
+                "params": params,
+                "nominal_params": nominal_params,
+                "sensors": sensors,
+                "disturbances": disturbances,
+                "randomization": randomization,
+            }
+            given = sorted(k for k, v in world.items() if v is not None) + (["torque_delay"] if torque_delay else [])
+            if given:
+                raise ValueError(f"scenario={scenario!r} sets {given}; pass either the scenario or these arguments")
+            from cspr_gym.scenarios import scenario_env_kwargs  # scenarios builds on this module's config
+
+            named = scenario_env_kwargs(scenario)
+            params, nominal_params, sensors = named["params"], named["nominal_params"], named["sensors"]
+            torque_delay, disturbances = named["torque_delay"], named["disturbances"]
+            randomization = named["randomization"]
+        self.scenario = scenario
         self.config = SimulationConfig(
             params=params or RobotParams(),
             nominal_params=nominal_params,
