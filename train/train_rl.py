@@ -70,7 +70,7 @@ class Args:
     """number of training envs (default: n_envs of the hyperparameter file)"""
     eval_freq: int = 20_000
     """evaluate every this many agent steps (summed over the training envs)"""
-    eval_episodes: int = 6
+    eval_episodes: int = 4
     """held-out random paths per evaluation"""
     eval_seed: int = DEFAULT_EVAL_SEED
     """first seed of the held-out evaluation paths random-<eval_seed + k>"""
