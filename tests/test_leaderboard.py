@@ -105,3 +105,28 @@ def test_unknown_scenario_or_reference() -> None:
         LeaderboardConfig(scenarios=("moon",))
     with pytest.raises(ValueError, match="unknown reference"):
         run_leaderboard(_tiny(references=("spiral",)))
+
+
+@pytest.mark.slow
+def test_quick_leaderboard_every_controller_every_row(tmp_path) -> None:
+    """`cspr leaderboard --quick` as CI runs it: every default controller, the paper's four paths,
+    nominal and realistic; every row present, none failed, the main metrics finite."""
+    from train.leaderboard import DEFAULT_CONTROLLERS, DEFAULT_SCENARIOS
+
+    assert main(["leaderboard", "--quick", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "leaderboard.json").read_text())["rows"]
+    expected = {
+        (c, r, s)
+        for c in DEFAULT_CONTROLLERS
+        for r in ("step", "circle", "lemniscate", "line")
+        for s in DEFAULT_SCENARIOS
+    }
+    assert {(r["controller"], r["reference"], r["scenario"]) for r in rows} == expected
+    for r in rows:
+        assert r["failed"] == 0, (r["controller"], r["reference"], r["error"])
+        for key in ("contour_error_rms_m_mean", "contour_error_max_m_mean", "tension_min_n_mean", "torque_max_nm_mean"):
+            assert math.isfinite(r[key]), (r["controller"], r["reference"], key)
+    # the paper's MPC keeps its tensions within the bounds on every path in both conditions
+    for r in rows:
+        if r["controller"] == "mpc" and r["reference"] != "step":
+            assert r["time_outside_bounds_s_mean"] == 0.0 and r["time_slack_s_mean"] == 0.0
