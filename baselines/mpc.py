@@ -452,8 +452,8 @@ class MPC(Controller):
         if solution is None or not solution.found or solution.x is None:
             return None
         x = np.asarray(solution.x, dtype=float)
-        if x.shape != (3 * self.control_horizon,) or not math.isfinite(float(np.dot(x, x))):
-            return None  # (a sum of squares is finite only if every entry is: no NaN, no inf)
+        if x.shape != (3 * self.control_horizon,) or not all(map(math.isfinite, x.tolist())):
+            return None
         return x
 
     def optimal_tensions(self, position: FloatArray, velocity: FloatArray, reference: FloatArray) -> FloatArray:

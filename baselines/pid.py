@@ -182,7 +182,7 @@ class PID(Controller):
         self.saturated_steps += clipped
         self.last_desired_tensions = desired
         self.last_tensions = tensions
-        _, speeds, accels = physics.inverse_kinematics(
-            obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], prm
+        # Eq. 15 with the reference's motor speeds and accelerations (inverse kinematics)
+        return physics.motion_torques(
+            tensions, obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], prm
         )
-        return physics.motor_torques(tensions, speeds, accels, prm)  # Eq. 15

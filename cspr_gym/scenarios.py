@@ -64,6 +64,12 @@ class Scenario:
             "randomization": self.randomization,
         }
 
+    @property
+    def stochastic(self) -> bool:
+        """True if the env's seed changes the episode: sensor noise, disturbances or randomization."""
+        noise = self.sensors.angle_noise_std > 0.0 or self.sensors.speed_noise_std > 0.0
+        return noise or self.disturbances.active or self.randomization is not None
+
     def simulation_config(self, **changes: Any) -> SimulationConfig:
         """The ``SimulationConfig`` of this scenario with ``changes`` (e.g. ``frame_skip``) applied."""
         return SimulationConfig(**{**self.env_kwargs(), **changes})

@@ -45,7 +45,7 @@ def test_every_row_present_finite_and_reproducible() -> None:
     assert len(keys) == 8
     for r in rows:
         assert r["failed"] == 0, r["error"]
-        assert r["episodes"] == 2
+        assert r["episodes"] == (2 if r["scenario"] == "realistic" else 1)  # nominal: the seed changes nothing
         for key in ("contour_error_rms_m_mean", "tracking_error_max_m_mean", "tension_min_n_mean"):
             assert math.isfinite(r[key])
     # the realistic scenario is stochastic across seeds, the nominal one is not

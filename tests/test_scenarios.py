@@ -321,3 +321,10 @@ def test_scenario_argument_of_the_env() -> None:
         gym.make("CSPR-v0", scenario="moon")
     with pytest.raises(ValueError, match=r"scenario='realistic' sets \['params'\]"):
         gym.make("CSPR-v0", scenario="realistic", params=RobotParams())
+
+
+def test_which_scenarios_the_seed_changes() -> None:
+    from cspr_gym.scenarios import SCENARIOS
+
+    assert not SCENARIOS["nominal"].stochastic
+    assert SCENARIOS["realistic"].stochastic and SCENARIOS["randomized"].stochastic

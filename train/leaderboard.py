@@ -125,12 +125,15 @@ def run_leaderboard(config: LeaderboardConfig) -> list[EpisodeResult]:
     _check_controllers(config.controllers)
     for ref in config.references:
         make_reference(ref)  # a bad name or an infeasible path fails here, before any episode
+    # A scenario the seed cannot change (no noise, disturbance or randomization: `nominal`) runs
+    # once per path, with the first seed: the other seeds would repeat it exactly.
+    seeds = {s: config.seeds if SCENARIOS[s].stochastic else config.seeds[:1] for s in config.scenarios}
     tasks = [
         (c, r, s, seed)
         for c in config.controllers
         for s in config.scenarios
         for r in config.references
-        for seed in config.seeds
+        for seed in seeds[s]
     ]
     with joblib.parallel_config(backend=config.backend, n_jobs=config.jobs):
         results = joblib.Parallel()(joblib.delayed(run_one)(*task) for task in tasks)
@@ -200,7 +203,8 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
         f"Seeds {cfg['seeds']}; commit `{(info['commit'] or 'unknown')[:10]}`"
         f"{' (with uncommitted changes)' if info['uncommitted_changes'] else ''}; "
         f"{info['machine']['cpus']} CPUs, {info['machine']['processor']}, Python {info['machine']['python']}; "
-        f"{info['elapsed_s']} s. Mean over seeds (± std where it is not 0).",
+        f"{info['elapsed_s']} s. Mean over seeds (± std where it is not 0); a scenario the seed cannot "
+        "change (`nominal`) runs once per path.",
         "",
     ]
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
@@ -396,8 +400,7 @@ def run(args: argparse.Namespace) -> int:
     config = LeaderboardConfig.quick(**changes) if args.quick else LeaderboardConfig(**changes)
     if args.backend in ("ray", "dask"):
         _register_cluster_backend(args.backend)
-    n = len(config.controllers) * len(config.references) * len(config.scenarios) * len(config.seeds)
-    print(f"leaderboard: {n} episodes ({len(config.controllers)} controllers), backend {config.backend}")
+    print(f"leaderboard: {len(config.controllers)} controllers, backend {config.backend}")
     t0 = time.perf_counter()
     results = run_leaderboard(config)
     elapsed = time.perf_counter() - t0
@@ -408,7 +411,7 @@ def run(args: argparse.Namespace) -> int:
     failed = [r for r in rows if r["failed"]]
     for r in failed:
         print(f"FAILED {r['controller']} on {r['reference']} ({r['scenario']}): {r['error']}")
-    print(f"{n} episodes in {elapsed:.1f} s; wrote " + ", ".join(str(f) for f in files))
+    print(f"{len(results)} episodes in {elapsed:.1f} s; wrote " + ", ".join(str(f) for f in files))
     return 0
 
 
