@@ -43,6 +43,8 @@ class Controller:
 
     #: Name under which the controller appears in tables.
     name: str = "controller"
+    #: Reject observations with NaN or inf (a controller that handles them itself sets False).
+    require_finite: bool = True
 
     def __init__(self, params: RobotParams, observation_structure: dict[str, slice]) -> None:
         if not isinstance(params, RobotParams):
@@ -82,7 +84,7 @@ class Controller:
                 f"observation must have shape ({self.observation_size},) or (N, {self.observation_size}), "
                 f"got {obs.shape}"
             )
-        if not np.all(np.isfinite(obs)):
+        if self.require_finite and not np.all(np.isfinite(obs)):
             raise ValueError("observation contains NaN or inf")
         return obs
 

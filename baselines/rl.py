@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 import yaml
-from numpy.typing import NDArray
 
 from baselines.base import Controller, FloatArray
 from cspr_gym.params import RobotParams
@@ -41,6 +40,9 @@ class RLController(Controller):
     """
 
     name = "rl"
+    #: A reading forward kinematics could not resolve (a slack cable) may be non-finite; the
+    #: features handle it, as they did in training.
+    require_finite = False
 
     def __init__(
         self,
@@ -127,16 +129,6 @@ class RLController(Controller):
         twin.reset()
         return twin
 
-    def _check(self, observation: NDArray[Any]) -> NDArray[np.float64]:
-        # A reading that forward kinematics could not resolve (a slack cable) is not finite;
-        # the features handle it, as they did in training. Only the shape is checked here.
-        obs = np.asarray(observation, dtype=np.float64)
-        if obs.shape[-1:] != (self.observation_size,) or obs.ndim > 2:
-            raise ValueError(
-                f"observation must have shape ({self.observation_size},) or (N, {self.observation_size}), "
-                f"got {obs.shape}"
-            )
-        return obs
 
     def control(self, obs: dict[str, FloatArray]) -> FloatArray:
         """Motor torques (N·m): a new decision every ``hold`` calls, held in between."""
