@@ -4,7 +4,7 @@ args:
   seed: 0
   total_timesteps: 1000000
   hyperparams: null
-  out: runs/exploreP
+  out: runs/ppo-seed0
   scenario: randomized
   resume: null
   n_envs: null
