@@ -221,23 +221,29 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
         for c in controllers:
             sub = [r for r in rows if r["controller"] == c and r["scenario"] == scenario and r["reference"] in paths]
             vals = [r["contour_error_rms_m_mean"] for r in sub if r["contour_error_rms_m_mean"] is not None]
+            tracking = [r["tracking_error_rms_m_mean"] for r in sub if r["tracking_error_rms_m_mean"] is not None]
             failed = sum(r["failed"] for r in sub)
             early = sum(r["terminated_mean"] or 0.0 for r in sub)
             outside = sum(r["time_outside_bounds_s_mean"] or 0.0 for r in sub)
             slack = sum(r["time_slack_s_mean"] or 0.0 for r in sub)
             p99 = max((r["compute_time_p99_us_mean"] or 0.0 for r in sub), default=0.0)
             score = float(np.mean(vals)) if vals else math.inf
-            ranking.append((failed + early > 0, score, c, outside, slack, p99, failed, early))
+            track = float(np.mean(tracking)) if tracking else math.inf
+            groups = []
+            for names in (set(PAPER_REFERENCES), set(HELD_OUT_REFERENCES)):
+                part = [r["contour_error_rms_m_mean"] for r in sub if r["reference"] in names]
+                groups.append(float(np.mean(part)) if part and None not in part else None)
+            ranking.append((failed + early > 0, score, c, *groups, track, outside, slack, p99, failed, early))
         ranking.sort(key=lambda item: (item[0], item[1], item[2]))
         lines += [
-            "| rank | controller | contour RMS (mm) | time outside bounds (s) | time slack (s) "
-            "| worst p99 step (µs) | failed | ended early |",
-            "|---|---|---|---|---|---|---|---|",
+            "| rank | controller | contour RMS (mm) | paper's paths | held-out paths | tracking RMS (mm) "
+            "| time outside bounds (s) | time slack (s) | worst p99 step (µs) | failed | ended early |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for i, (_, score, c, outside, slack, p99, failed, early) in enumerate(ranking, 1):
+        for i, (_, score, c, paper, held, track, outside, slack, p99, failed, early) in enumerate(ranking, 1):
             lines.append(
-                f"| {i} | {c} | {_fmt(score, 1e3)} | {_fmt(outside)} | {_fmt(slack)} | {_fmt(p99, 1, 4)} "
-                f"| {failed} | {_fmt(early)} |"
+                f"| {i} | {c} | {_fmt(score, 1e3)} | {_fmt(paper, 1e3)} | {_fmt(held, 1e3)} | {_fmt(track, 1e3)} "
+                f"| {_fmt(outside)} | {_fmt(slack)} | {_fmt(p99, 1, 4)} | {failed} | {_fmt(early)} |"
             )
         lines += [""]
     if "step" in cfg["references"]:
