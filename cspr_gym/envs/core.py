@@ -229,7 +229,10 @@ _TRUNCATED = STEP_FLAGS["truncated"].start
 _LEFT = STEP_FLAGS["left_workspace"].start
 _NON_FINITE = STEP_FLAGS["non_finite"].start
 #: From this many robots on, a Simulation steps them in threads by default (at most MAX_THREADS).
-PARALLEL_MIN_ROBOTS = 256
+#: Measured on this project's 2-core machines (random actions, robot-steps/s, 1 vs 2 threads):
+#: 256 robots 1.00 M vs 0.53 M; 1024 robots 1.02 M vs 0.90-0.98 M (three runs). Threads do not pay
+#: off there, so they start only for very large batches; ``num_threads=`` chooses explicitly.
+PARALLEL_MIN_ROBOTS = 4096
 MAX_THREADS = 8
 #: Keys of a step's results that are not ``info`` entries (they are the step's other returns).
 NOT_INFO = frozenset(("reward", "terminated", "truncated", "left_workspace", "non_finite"))
