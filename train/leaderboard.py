@@ -428,7 +428,9 @@ def _register_cluster_backend(name: str) -> None:
             from ray.util.joblib import register_ray  # type: ignore[import-not-found]
 
             register_ray()
-        else:
-            import dask.distributed  # type: ignore[import-not-found]  # noqa: F401  (registers "dask")
+        else:  # joblib's "dask" backend needs a client: the scheduler at DASK_SCHEDULER_ADDRESS or a local one
+            from dask.distributed import Client  # type: ignore[import-not-found]
+
+            Client(os.environ.get("DASK_SCHEDULER_ADDRESS"))
     except ImportError as exc:
         raise ValueError(f"backend {name!r} needs its package installed ({exc})") from exc
