@@ -91,7 +91,12 @@ class RLController(Controller):
             else:
                 raise ValueError(f"RLController cannot reproduce the training wrapper {name!r}")
 
-        from stable_baselines3 import PPO, SAC, TD3
+        try:
+            from stable_baselines3 import PPO, SAC, TD3
+        except ImportError as exc:
+            raise ImportError(
+                f"the RL controller needs Stable-Baselines3 and torch: pip install 'cspr-gym[rl]' ({exc})"
+            ) from exc
 
         algo = str(config.get("args", {}).get("algo", "sac"))
         algos: dict[str, Any] = {"sac": SAC, "td3": TD3, "ppo": PPO}

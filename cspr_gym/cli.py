@@ -38,6 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # bad input: a clear message, no traceback
         print(f"cspr {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except ImportError as exc:  # an optional dependency (extra) is missing
+        print(f"cspr {args.command}: error: {exc}", file=sys.stderr)
+        return 3
     return int(result or 0)
 
 
