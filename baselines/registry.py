@@ -7,6 +7,8 @@ constructed as ``ClassName(params, observation_structure)``. Add a controller in
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -81,6 +83,8 @@ ENV_REQUIREMENTS: dict[str, dict[str, Any]] = {
 def _load_class(name: str) -> Any:
     """The class named ``package.module:ClassName``; ValueError if it cannot be imported."""
     module_name, _, class_name = name.partition(":")
+    if "" not in sys.path and os.getcwd() not in sys.path:  # as `python -m`: the current folder is importable
+        sys.path.insert(0, os.getcwd())
     try:
         return getattr(importlib.import_module(module_name), class_name)
     except (ImportError, AttributeError) as exc:

@@ -524,7 +524,8 @@ def make_reference(reference: str | Reference, params: RobotParams | None = None
         if reference in REFERENCES:
             return REFERENCES[reference](ws)
     raise ValueError(
-        f"unknown reference {reference!r}; expected a Reference or one of {sorted(REFERENCES)} or 'random-<seed>'"
+        f"unknown reference {reference!r}; expected a Reference or one of {sorted(REFERENCES)} or 'random-<seed>' "
+        "(and, as an env's reference, 'random': a new random path every reset)"
     )
 
 

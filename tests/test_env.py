@@ -173,6 +173,7 @@ def test_pickle_round_trip_mid_episode(reference: str) -> None:
         (np.zeros(4), r"^action must be motor torques of shape \(3,\) \(N·m\), got shape \(4,\)"),
         (np.zeros((3, 1)), r"^action must be motor torques of shape \(3,\) \(N·m\), got shape \(3, 1\)"),
         (np.zeros((2, 3)), r"^action must be motor torques of shape \(3,\) \(N·m\), got shape \(2, 3\)"),
+        (np.zeros((1, 3)), r"^action must be motor torques of shape \(3,\) \(N·m\), got shape \(1, 3\)"),
         (np.float32(1.0), r"^action must be motor torques of shape \(3,\) \(N·m\), got shape \(\)"),
     ],
 )

@@ -130,3 +130,22 @@ def test_quick_leaderboard_every_controller_every_row(tmp_path) -> None:
     for r in rows:
         if r["controller"] == "mpc" and r["reference"] != "step":
             assert r["time_outside_bounds_s_mean"] == 0.0 and r["time_slack_s_mean"] == 0.0
+
+
+def test_a_user_controller_in_the_current_folder(tmp_path, monkeypatch) -> None:
+    (tmp_path / "my_controller_mod.py").write_text(
+        "import numpy as np\n"
+        "from cspr_gym import physics\n"
+        "class Hold:\n"
+        "    def __init__(self, params, observation_structure):\n"
+        "        self.params, self.s = params, observation_structure\n"
+        "    def predict(self, observation, state=None, episode_start=None, deterministic=True):\n"
+        "        p = np.asarray(observation, dtype=float)[self.s['reference_position']]\n"
+        "        return physics.holding_torques(p, self.params).astype(np.float32), None\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    rows = aggregate(
+        run_leaderboard(_tiny(controllers=("my_controller_mod:Hold",), references=("hold",), scenarios=("nominal",)))
+    )
+    assert rows[0]["failed"] == 0, rows[0]["error"]
+    assert rows[0]["contour_error_max_m_mean"] < 1e-5  # holding torques from the float32 observation

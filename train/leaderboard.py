@@ -433,4 +433,4 @@ def _register_cluster_backend(name: str) -> None:
 
             Client(os.environ.get("DASK_SCHEDULER_ADDRESS"))
     except ImportError as exc:
-        raise ValueError(f"backend {name!r} needs its package installed ({exc})") from exc
+        raise ImportError(f"backend {name!r} needs its package installed ({exc})") from exc

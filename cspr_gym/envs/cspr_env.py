@@ -297,6 +297,8 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """Advance one agent step (Gymnasium API)."""
         if self._sim.references[0] is None:
             raise RuntimeError("call reset() before step()")
+        if np.shape(action) != (3,):
+            raise ValueError(f"action must be motor torques of shape (3,) (N·m), got shape {np.shape(action)}")
         out = self._sim.step(action)
         obs = self._sim.observe()[0]
         flags = out.flags[0]
