@@ -134,7 +134,6 @@ class RLController(Controller):
         twin.reset()
         return twin
 
-
     def control(self, obs: dict[str, FloatArray]) -> FloatArray:
         """Motor torques (N·m): a new decision every ``hold`` calls, held in between."""
         if self._count % self.hold == 0:

@@ -35,9 +35,7 @@ def _assert_infos_equal(a: dict[str, Any], b: dict[str, Any], where: str) -> Non
             assert np.array_equal(x, y), (where, key, x, y)
 
 
-def _run_both(
-    kwargs: dict[str, Any], num_envs: int, n_steps: int, seed: int, actions: np.ndarray
-) -> tuple[int, int]:
+def _run_both(kwargs: dict[str, Any], num_envs: int, n_steps: int, seed: int, actions: np.ndarray) -> tuple[int, int]:
     """Step the native vector env and SyncVectorEnv of single envs side by side; compare everything."""
     native = CSPRVectorEnv(num_envs, **kwargs)
     sync = SyncVectorEnv([lambda: CSPREnv(**kwargs) for _ in range(num_envs)])
