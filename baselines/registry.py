@@ -83,8 +83,8 @@ ENV_REQUIREMENTS: dict[str, dict[str, Any]] = {
 def _load_class(name: str) -> Any:
     """The class named ``package.module:ClassName``; ValueError if it cannot be imported."""
     module_name, _, class_name = name.partition(":")
-    if "" not in sys.path and os.getcwd() not in sys.path:  # as `python -m`: the current folder is importable
-        sys.path.insert(0, os.getcwd())
+    if os.getcwd() not in sys.path:  # the current folder is importable too, after everything installed
+        sys.path.append(os.getcwd())
     try:
         return getattr(importlib.import_module(module_name), class_name)
     except (ImportError, AttributeError) as exc:

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import platform
+import sys
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -94,8 +95,14 @@ class EpisodeResult:
     error: str | None = None
 
 
-def run_one(controller: str, reference: str, scenario: str, seed: int) -> EpisodeResult:
-    """One episode; any exception of the controller (or its construction) becomes ``error``."""
+def run_one(controller: str, reference: str, scenario: str, seed: int, import_path: str = "") -> EpisodeResult:
+    """One episode; any exception of the controller (or its construction) becomes ``error``.
+
+    ``import_path``: a folder to import a user's ``package.module:ClassName`` from (the caller's
+    current folder: a worker process may have started elsewhere).
+    """
+    if import_path and import_path not in sys.path:
+        sys.path.append(import_path)
     result = EpisodeResult(controller, reference, scenario, seed)
     try:
         _, metrics = evaluate(controller, reference, seed=seed, **scenario_env_kwargs(scenario))
@@ -136,7 +143,8 @@ def run_leaderboard(config: LeaderboardConfig) -> list[EpisodeResult]:
         for seed in seeds[s]
     ]
     with joblib.parallel_config(backend=config.backend, n_jobs=config.jobs):
-        results = joblib.Parallel()(joblib.delayed(run_one)(*task) for task in tasks)
+        here = os.getcwd()
+        results = joblib.Parallel()(joblib.delayed(run_one)(*task, import_path=here) for task in tasks)
     return list(results)
 
 
