@@ -102,15 +102,24 @@ def controller_env_kwargs(name: str) -> dict[str, Any]:
     return {}
 
 
-def make_controller(name: str, params: RobotParams, observation_structure: dict[str, slice]) -> Any:
-    """Build a controller by name (see ``CONTROLLERS``) or by ``package.module:ClassName``."""
+def check_controller(name: str) -> None:
+    """ValueError for a name that is neither in ``CONTROLLERS`` nor a loadable ``package.module:ClassName``."""
     if name in CONTROLLERS:
-        return CONTROLLERS[name](params, observation_structure)
+        return
     if ":" in name:
-        controller = _load_class(name)(params, observation_structure)
-        if not callable(getattr(controller, "predict", None)):
-            raise ValueError(f"controller {name!r} has no predict(observation, state, episode_start, deterministic)")
-        return controller
+        _load_class(name)
+        return
     raise ValueError(
         f"unknown controller {name!r}; expected one of {sorted(CONTROLLERS)} or 'package.module:ClassName'"
     )
+
+
+def make_controller(name: str, params: RobotParams, observation_structure: dict[str, slice]) -> Any:
+    """Build a controller by name (see ``CONTROLLERS``) or by ``package.module:ClassName``."""
+    check_controller(name)
+    if name in CONTROLLERS:
+        return CONTROLLERS[name](params, observation_structure)
+    controller = _load_class(name)(params, observation_structure)
+    if not callable(getattr(controller, "predict", None)):
+        raise ValueError(f"controller {name!r} has no predict(observation, state, episode_start, deterministic)")
+    return controller

@@ -115,14 +115,10 @@ def run_one(controller: str, reference: str, scenario: str, seed: int, import_pa
 
 def _check_controllers(names: tuple[str, ...]) -> None:
     """Unknown controller names are an error before anything runs."""
-    from baselines.registry import CONTROLLERS, controller_env_kwargs
+    from baselines.registry import check_controller
 
     for name in names:
-        if name not in CONTROLLERS and ":" not in name:
-            raise ValueError(
-                f"unknown controller {name!r}; expected one of {sorted(CONTROLLERS)} or 'package.module:ClassName'"
-            )
-        controller_env_kwargs(name)  # imports a user's class: a bad module or class name fails here
+        check_controller(name)  # also imports a user's class: a bad module or class name fails here
 
 
 def run_leaderboard(config: LeaderboardConfig) -> list[EpisodeResult]:

@@ -37,6 +37,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from cspr_gym.scenarios import scenario_env_kwargs
 from train.provenance import git_commit, package_versions
 
 ENV_ID = "CSPR-v0"
@@ -148,13 +149,6 @@ def load_hyperparams(path: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict) or ENV_ID not in data:
         raise ValueError(f"hyperparameter file {str(p)!r} has no entry {ENV_ID!r} (rl-zoo layout: keyed by env id)")
     return dict(data[ENV_ID])
-
-
-def scenario_env_kwargs(name: str) -> dict[str, Any]:
-    """``gym.make`` keyword arguments of a named scenario (``cspr_gym.scenarios``)."""
-    from cspr_gym.scenarios import scenario_env_kwargs as kwargs_of
-
-    return dict(kwargs_of(name))
 
 
 def _normalize_kwargs(hp: dict[str, Any]) -> dict[str, Any] | None:
@@ -452,15 +446,14 @@ def agent_report(agent_dir: str | Path, seed: int = 0) -> dict[str, Any]:
     (``cspr_gym.evaluation.evaluate``); written to ``<agent_dir>/metrics.json``."""
     from baselines.rl import RLController
     from cspr_gym.evaluation import evaluate, make_env
-    from cspr_gym.scenarios import scenario_env_kwargs as kwargs_of
 
     results: list[dict[str, Any]] = []
     for scenario in REPORT_SCENARIOS:
-        kwargs = kwargs_of(scenario)
+        kwargs = scenario_env_kwargs(scenario)
+        env = make_env(PAPER_PATHS[0], **kwargs)  # the agent sees the scenario's nominal robot, whatever the path
+        agent = RLController(env.unwrapped.nominal_params, env.unwrapped.observation_structure, agent_dir)  # type: ignore[attr-defined]
+        env.close()
         for reference in PAPER_PATHS:
-            env = make_env(reference, **kwargs)
-            agent = RLController(env.unwrapped.nominal_params, env.unwrapped.observation_structure, agent_dir)  # type: ignore[attr-defined]
-            env.close()
             for name, controller in (("rl", agent), ("feedforward", "feedforward")):
                 episode, metrics = evaluate(controller, reference, seed=seed, **kwargs)
                 results.append(
