@@ -39,6 +39,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 try:  # numba is a dependency; the fallback keeps the package importable without it.
     from numba import njit as _njit
+    from numba import prange
 
     HAVE_NUMBA = True
 
@@ -58,8 +59,19 @@ try:  # numba is a dependency; the fallback keeps the package importable without
         options: dict[str, Any] = {"_nrt": False}  # a private numba option, stable since numba 0.3x
         return _njit(cache=True, fastmath=False, error_model="numpy", nogil=True, **options)(fn)  # type: ignore[no-any-return]
 
+    def njit_parallel_noalloc(fn: F) -> F:
+        """:func:`njit_noalloc` with numba's parallel loops: the iterations of a ``prange`` loop
+        in ``fn`` run in numba's threads (its threading layer; OpenMP where present, which hands
+        work to its threads in about 2 µs, against ~90 µs for a Python thread pool on these
+        machines, measured)."""
+        options: dict[str, Any] = {"_nrt": False}
+        return _njit(  # type: ignore[no-any-return]
+            cache=True, fastmath=False, error_model="numpy", nogil=True, parallel=True, **options
+        )(fn)
+
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
+    prange = range  # type: ignore[misc]
 
     def njit(fn: F) -> F:
         """Compile with numba (cached), or return the function unchanged without numba."""
@@ -69,8 +81,12 @@ except ImportError:  # pragma: no cover - exercised only without numba
         """Compile with numba (cached), or return the function unchanged without numba."""
         return fn
 
+    def njit_parallel_noalloc(fn: F) -> F:
+        """Compile with numba (cached), or return the function unchanged without numba."""
+        return fn
 
-def njit_noalloc_using(*modules: ModuleType) -> Callable[[F], F]:
+
+def njit_noalloc_using(*modules: ModuleType, parallel: bool = False) -> Callable[[F], F]:
     """:func:`njit_noalloc` for a kernel that calls kernels of ``modules`` (other files).
 
     numba's cache only checks the kernel's own file: after an edit of a called module the cached
@@ -82,7 +98,7 @@ def njit_noalloc_using(*modules: ModuleType) -> Callable[[F], F]:
 
     def wrap(fn: F) -> F:
         fn.__qualname__ = f"{fn.__qualname__}_{tag}"
-        return njit_noalloc(fn)
+        return njit_parallel_noalloc(fn) if parallel else njit_noalloc(fn)
 
     return wrap
 

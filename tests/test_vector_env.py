@@ -1,3 +1,5 @@
+import multiprocessing
+import os
 import pickle
 import re
 from typing import Any
@@ -9,7 +11,7 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import cspr_gym  # noqa: F401
 from cspr_gym.envs import CSPREnv, CSPRVectorEnv
-from cspr_gym.envs.core import Simulation
+from cspr_gym.envs.core import MAX_THREADS, PARALLEL_MIN_ROBOTS, Simulation
 from cspr_gym.references import Hold
 from cspr_gym.scenarios import scenario_env_kwargs
 
@@ -175,8 +177,16 @@ def test_disabled_autoreset_and_reset_mask() -> None:
     assert infos["_contour_error"].all()
 
 
-def test_threads_do_not_change_results() -> None:
-    kwargs = {"reference": "random", "preview_steps": 2}
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"reference": "random", "preview_steps": 2},
+        # per-period hooks (delays, sensors, disturbances) split the agent step: several parallel calls
+        {"reference": "random", "frame_skip": 2, **scenario_env_kwargs("realistic")},
+    ],
+    ids=["nominal", "realistic"],
+)
+def test_threads_do_not_change_results(kwargs: dict[str, Any]) -> None:
     one = CSPRVectorEnv(7, num_threads=1, **kwargs)
     three = CSPRVectorEnv(7, num_threads=3, **kwargs)
     assert one._sim.num_threads == 1 and three._sim.num_threads == 3
@@ -186,8 +196,35 @@ def test_threads_do_not_change_results() -> None:
         for u, v in zip(x[:4], y[:4], strict=True):
             np.testing.assert_array_equal(u, v)
         _assert_infos_equal(x[4], y[4], "threads")
-    assert Simulation(one.config, 1024).num_threads >= 1
-    assert Simulation(one.config, 10).num_threads == 1
+
+
+def _step_in_child(queue: Any) -> None:
+    env = CSPRVectorEnv(PARALLEL_MIN_ROBOTS)
+    env.reset(seed=0)
+    obs = env.step(np.zeros((PARALLEL_MIN_ROBOTS, 3)))[0]
+    queue.put(obs.sum())
+
+
+def test_threads_in_a_forked_child() -> None:
+    # numba kills a child forked after GNU OpenMP started; such a child steps in one thread instead
+    env = CSPRVectorEnv(PARALLEL_MIN_ROBOTS)
+    env.reset(seed=0)
+    expected = env.step(np.zeros((PARALLEL_MIN_ROBOTS, 3)))[0].sum()
+    assert env._sim.num_threads > 1 or (os.cpu_count() or 1) == 1
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_step_in_child, args=(queue,))
+    child.start()
+    child.join(60)
+    assert child.exitcode == 0
+    assert queue.get(timeout=5) == expected
+
+
+def test_default_thread_count() -> None:
+    config = CSPRVectorEnv(1).config
+    assert Simulation(config, PARALLEL_MIN_ROBOTS - 1).num_threads == 1
+    assert Simulation(config, PARALLEL_MIN_ROBOTS).num_threads == min(os.cpu_count() or 1, MAX_THREADS)
+    assert Simulation(config, 1, num_threads=4).num_threads == 1  # never more ranges than robots
 
 
 @pytest.mark.parametrize(

@@ -7,11 +7,9 @@ arrays. :class:`~cspr_gym.envs.cspr_env.CSPREnv` runs it with N = 1; the vector 
 
 from __future__ import annotations
 
-import itertools
 import math
 import os
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 from cspr_gym import physics, references
 from cspr_gym.disturbances import DisturbanceConfig, ForceProfiles, RandomizationConfig, randomize_params
 from cspr_gym.params import RobotParams
-from cspr_gym.physics import njit_noalloc, njit_noalloc_using
+from cspr_gym.physics import njit_noalloc, njit_noalloc_using, prange
 from cspr_gym.references import Reference, polyline_distance
 from cspr_gym.sensors import DelayLine, EncoderSensors, SensorConfig, check_count
 
@@ -229,10 +227,8 @@ _TRUNCATED = STEP_FLAGS["truncated"].start
 _LEFT = STEP_FLAGS["left_workspace"].start
 _NON_FINITE = STEP_FLAGS["non_finite"].start
 #: From this many robots on, a Simulation steps them in threads by default (at most MAX_THREADS).
-#: Measured on this project's 2-core machines (random actions, robot-steps/s, 1 vs 2 threads):
-#: 256 robots 1.00 M vs 0.53 M; 1024 robots 1.02 M vs 0.90-0.98 M (three runs). Threads do not pay
-#: off there, so they start only for very large batches; ``num_threads=`` chooses explicitly.
-PARALLEL_MIN_ROBOTS = 4096
+#: Measured on this project's 2-core machines: see the README's Speed section.
+PARALLEL_MIN_ROBOTS = 64
 MAX_THREADS = 8
 #: Keys of a step's results that are not ``info`` entries (they are the step's other returns).
 NOT_INFO = frozenset(("reward", "terminated", "truncated", "left_workspace", "non_finite"))
@@ -589,6 +585,75 @@ def _observe(
                 clipped[n] = True
 
 
+@njit_noalloc_using(physics, references, parallel=True)
+def _advance_ranges(bounds: NDArray[np.int64], *args: Any) -> None:
+    """:func:`_advance` on the robot ranges ``bounds[k]`` to ``bounds[k + 1] - 1``, in numba's threads."""
+    for k in prange(bounds.shape[0] - 1):
+        _advance(bounds[k], bounds[k + 1], k, *args)
+
+
+@njit_noalloc_using(physics, references, parallel=True)
+def _evaluate_ranges(bounds: NDArray[np.int64], *args: Any) -> None:
+    """:func:`_evaluate` on the robot ranges ``bounds[k]`` to ``bounds[k + 1] - 1``, in numba's threads."""
+    for k in prange(bounds.shape[0] - 1):
+        _evaluate(bounds[k], bounds[k + 1], k, *args)
+
+
+@njit_noalloc_using(physics, references, parallel=True)
+def _observe_ranges(bounds: NDArray[np.int64], *args: Any) -> None:
+    """:func:`_observe` on the robot ranges ``bounds[k]`` to ``bounds[k + 1] - 1``, in numba's threads."""
+    for k in prange(bounds.shape[0] - 1):
+        _observe(bounds[k], bounds[k + 1], k, *args)
+
+
+#: Bytes kept free between two threads' scratch: two cache lines (a line and its prefetched
+#: neighbour). Without it the threads' writes to shared lines cost about half the gain of a
+#: second thread in the physics (1024 robots: 0.42 ms with one thread; 0.34 ms with two, 0.21 ms
+#: with the gap; measured).
+SCRATCH_GAP_BYTES = 128
+
+
+def _thread_scratch(threads: int, rows: int, cols: int) -> FloatArray:
+    """Float scratch of ``rows`` × ``cols`` per thread (block ``[thread]``), with unused rows
+    after each block so that the blocks lie ``SCRATCH_GAP_BYTES`` apart (C-contiguous, as the
+    kernels are compiled for)."""
+    gap_rows = -(-SCRATCH_GAP_BYTES // (8 * cols))
+    return np.empty((threads, rows + gap_rows, cols))
+
+
+class _ParallelState:
+    """Whether this process started numba's threads, and whether it may use them.
+
+    GNU OpenMP (numba's ``omp`` layer) cannot run in a child forked after it started: numba
+    kills such a child. A process forked from one that ran the parallel kernels with that layer
+    therefore steps its robots in one thread (the results are the same, only slower).
+    """
+
+    started = False
+    forbidden = False
+
+    @classmethod
+    def after_fork_in_child(cls) -> None:
+        if cls.started and physics.HAVE_NUMBA:
+            import numba
+
+            try:
+                cls.forbidden = numba.threading_layer() == "omp"
+            except ValueError:  # no parallel kernel ran to the end: no layer chosen yet
+                cls.forbidden = False
+
+
+os.register_at_fork(after_in_child=_ParallelState.after_fork_in_child)
+
+
+#: Each kernel of one agent step and its multi-threaded form.
+_IN_RANGES: dict[Callable[..., None], Callable[..., None]] = {
+    _advance: _advance_ranges,
+    _evaluate: _evaluate_ranges,
+    _observe: _observe_ranges,
+}
+
+
 class Simulation:
     """N robots tracking their references. All arrays have the robots along axis 0."""
 
@@ -598,12 +663,10 @@ class Simulation:
         if num_threads is None:  # threads pay off from a few hundred robots
             num_threads = 1 if num_envs < PARALLEL_MIN_ROBOTS else min(os.cpu_count() or 1, MAX_THREADS)
         check_count("num_threads", num_threads, 1)
-        #: The robots are split into this many contiguous ranges, stepped by as many threads;
-        #: the results do not depend on it.
+        #: The robots are split into this many contiguous ranges, stepped in parallel by numba's
+        #: threads (``prange``); the results do not depend on it.
         self.num_threads = min(num_threads, num_envs)
-        bounds = np.linspace(0, num_envs, self.num_threads + 1).round().astype(int)
-        self._ranges = [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
-        self._pool: ThreadPoolExecutor | None = None
+        self._range_bounds = np.linspace(0, num_envs, self.num_threads + 1).round().astype(np.int64)
         self.config = config
         self.num_envs = num_envs
         p = config.params
@@ -633,8 +696,8 @@ class Simulation:
         self._obs_high = config.observation_high
         self._substeps = config.physics_substeps
         # Scratch of the compiled kernels, one per thread.
-        self._work = np.empty((self.num_threads, physics.WORK_ROWS, 3))
-        self._stages = np.empty((self.num_threads, physics.N_STAGES, physics.N_STATE))
+        self._work = _thread_scratch(self.num_threads, physics.WORK_ROWS, 3)
+        self._stages = _thread_scratch(self.num_threads, physics.N_STAGES, physics.N_STATE)
         self._pose = np.empty((2, num_envs, 3))
         #: The true robot of each robot's current episode (``params`` unless randomized).
         self.true_params: list[RobotParams] = [p] * num_envs
@@ -753,22 +816,14 @@ class Simulation:
         return obs
 
     def _for_robots(self, kernel: Callable[..., None], *args: Any) -> None:
-        """``kernel(lo, hi, thread, *args)`` on every robot range, each range in its own thread."""
-        if len(self._ranges) == 1:
+        """``kernel(lo, hi, thread, *args)`` on every robot range: one call for one range (or in
+        a child forked after OpenMP started, see :class:`_ParallelState`), else the ranges in
+        parallel (the kernel's form in ``_IN_RANGES``)."""
+        if self.num_threads == 1 or _ParallelState.forbidden:
             kernel(0, self.num_envs, 0, *args)
-            return
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(len(self._ranges) - 1, thread_name_prefix="cspr-sim")
-        futures = [self._pool.submit(kernel, lo, hi, k, *args) for k, (lo, hi) in enumerate(self._ranges) if k > 0]
-        lo, hi = self._ranges[0]
-        kernel(lo, hi, 0, *args)
-        for future in futures:
-            future.result()
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_pool"] = None  # threads are not picklable; started again on demand
-        return state
+        else:
+            _ParallelState.started = True
+            _IN_RANGES[kernel](self._range_bounds, *args)
 
     # --- one agent step ------------------------------------------------------------------
     def _shaped_actions(self, actions: object) -> FloatArray:
