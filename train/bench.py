@@ -8,7 +8,8 @@ Measures, on this machine and in this run:
   actions drawn beforehand from each action space, reset when an episode ends; steps/s and
   their ratio (the issue's target: CSPR-v0 >= 0.5 × Pendulum-v1);
 * the native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``) at
-  N = 1, 64, 1024 robots: robot-steps/s (target >= 1,000,000 at N = 1024);
+  N = 1, 64, 1024 robots: robot-steps/s (target >= 1,000,000 at N = 1024), with its default
+  threads and, where that is more than one, with one thread too;
 * the MPC and PID control step over one closed-loop episode on the circle: median and p99 of
   the time of ``predict`` (µs), and how many times they fit in the 2 ms control period.
 
@@ -101,9 +102,12 @@ def env_steps_per_s(env_id: str, steps: int, repeats: int, seed: int) -> float:
     return steps / elapsed
 
 
-def vector_steps_per_s(num_envs: int, robot_steps: int, repeats: int, seed: int) -> tuple[float, int]:
-    """Robot-steps/s of the native vector env with ``num_envs`` robots (random actions), and its threads."""
-    env = gym.make_vec("CSPR-v0", num_envs=num_envs, vectorization_mode="vector_entry_point")
+def vector_steps_per_s(
+    num_envs: int, robot_steps: int, repeats: int, seed: int, num_threads: int | None = None
+) -> tuple[float, int]:
+    """Robot-steps/s of the native vector env with ``num_envs`` robots (random actions), and its
+    threads (``num_threads``; ``None``: the env's default)."""
+    env = gym.make_vec("CSPR-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", num_threads=num_threads)
     steps = max(robot_steps // num_envs, 10)
     env.action_space.seed(seed)
     actions = [env.action_space.sample() for _ in range(steps)]
@@ -178,11 +182,16 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     )
     record["vector_steps_per_s"] = {}
     record["vector_threads"] = {}
+    record["vector_steps_per_s_one_thread"] = {}  # where the default is several threads
     robot_steps = _positive(args.vector_robot_steps, "--vector-robot-steps")
     for n in sizes:
         rate, threads = vector_steps_per_s(n, robot_steps, repeats, args.seed)
         record["vector_steps_per_s"][str(n)] = rate
         record["vector_threads"][str(n)] = threads
+        if threads > 1:
+            record["vector_steps_per_s_one_thread"][str(n)] = vector_steps_per_s(n, robot_steps, repeats, args.seed, 1)[
+                0
+            ]
     record["controller_reference"] = args.reference
     record["controllers_skipped"] = {}
     for name in [c for c in args.controllers.split(",") if c]:
@@ -217,7 +226,9 @@ def format_report(record: dict[str, Any]) -> str:
     ]
     for n, rate in record["vector_steps_per_s"].items():
         threads = record["vector_threads"][n]
-        lines.append(f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  ({threads} thread{'s' * (threads > 1)})")
+        line = f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  ({threads} thread{'s' * (threads > 1)}"
+        one = record["vector_steps_per_s_one_thread"].get(n)
+        lines.append(line + (f"; one thread: {one:,.0f})" if one is not None else ")"))
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")
     for key in [k[: -len("_step_median_us")] for k in record if k.endswith("_step_median_us")]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,6 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cspr_gym import physics, references
 from cspr_gym.disturbances import DisturbanceConfig, ForceProfiles, RandomizationConfig, randomize_params
+from cspr_gym.envs.threads import ParallelState, ThreadChoice, thread_scratch
 from cspr_gym.params import RobotParams
 from cspr_gym.physics import njit_noalloc, njit_noalloc_using, prange
 from cspr_gym.references import Reference, polyline_distance
@@ -606,46 +608,6 @@ def _observe_ranges(bounds: NDArray[np.int64], *args: Any) -> None:
         _observe(bounds[k], bounds[k + 1], k, *args)
 
 
-#: Bytes kept free between two threads' scratch: two cache lines (a line and its prefetched
-#: neighbour). Without it the threads' writes to shared lines cost about half the gain of a
-#: second thread in the physics (1024 robots: 0.42 ms with one thread; 0.34 ms with two, 0.21 ms
-#: with the gap; measured).
-SCRATCH_GAP_BYTES = 128
-
-
-def _thread_scratch(threads: int, rows: int, cols: int) -> FloatArray:
-    """Float scratch of ``rows`` × ``cols`` per thread (block ``[thread]``), with unused rows
-    after each block so that the blocks lie ``SCRATCH_GAP_BYTES`` apart (C-contiguous, as the
-    kernels are compiled for)."""
-    gap_rows = -(-SCRATCH_GAP_BYTES // (8 * cols))
-    return np.empty((threads, rows + gap_rows, cols))
-
-
-class _ParallelState:
-    """Whether this process started numba's threads, and whether it may use them.
-
-    GNU OpenMP (numba's ``omp`` layer) cannot run in a child forked after it started: numba
-    kills such a child. A process forked from one that ran the parallel kernels with that layer
-    therefore steps its robots in one thread (the results are the same, only slower).
-    """
-
-    started = False
-    forbidden = False
-
-    @classmethod
-    def after_fork_in_child(cls) -> None:
-        if cls.started and physics.HAVE_NUMBA:
-            import numba
-
-            try:
-                cls.forbidden = numba.threading_layer() == "omp"
-            except ValueError:  # no parallel kernel ran to the end: no layer chosen yet
-                cls.forbidden = False
-
-
-os.register_at_fork(after_in_child=_ParallelState.after_fork_in_child)
-
-
 #: Each kernel of one agent step and its multi-threaded form.
 _IN_RANGES: dict[Callable[..., None], Callable[..., None]] = {
     _advance: _advance_ranges,
@@ -660,13 +622,17 @@ class Simulation:
     def __init__(self, config: SimulationConfig, num_envs: int, num_threads: int | None = None) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if num_threads is None:  # threads pay off from a few hundred robots
+        adaptive = num_threads is None
+        if num_threads is None:  # threads pay off from a few dozen robots, on an idle machine
             num_threads = 1 if num_envs < PARALLEL_MIN_ROBOTS else min(os.cpu_count() or 1, MAX_THREADS)
         check_count("num_threads", num_threads, 1)
         #: The robots are split into this many contiguous ranges, stepped in parallel by numba's
         #: threads (``prange``); the results do not depend on it.
         self.num_threads = min(num_threads, num_envs)
         self._range_bounds = np.linspace(0, num_envs, self.num_threads + 1).round().astype(np.int64)
+        #: Whether each step runs in one thread or in ``num_threads`` (chosen by the measured speed
+        #: when ``num_threads`` was not given, see :class:`~cspr_gym.envs.threads.ThreadChoice`).
+        self.threads = ThreadChoice(self.num_threads > 1, adaptive)
         self.config = config
         self.num_envs = num_envs
         p = config.params
@@ -696,8 +662,8 @@ class Simulation:
         self._obs_high = config.observation_high
         self._substeps = config.physics_substeps
         # Scratch of the compiled kernels, one per thread.
-        self._work = _thread_scratch(self.num_threads, physics.WORK_ROWS, 3)
-        self._stages = _thread_scratch(self.num_threads, physics.N_STAGES, physics.N_STATE)
+        self._work = thread_scratch(self.num_threads, physics.WORK_ROWS, 3)
+        self._stages = thread_scratch(self.num_threads, physics.N_STAGES, physics.N_STATE)
         self._pose = np.empty((2, num_envs, 3))
         #: The true robot of each robot's current episode (``params`` unless randomized).
         self.true_params: list[RobotParams] = [p] * num_envs
@@ -816,14 +782,21 @@ class Simulation:
         return obs
 
     def _for_robots(self, kernel: Callable[..., None], *args: Any) -> None:
-        """``kernel(lo, hi, thread, *args)`` on every robot range: one call for one range (or in
-        a child forked after OpenMP started, see :class:`_ParallelState`), else the ranges in
-        parallel (the kernel's form in ``_IN_RANGES``)."""
-        if self.num_threads == 1 or _ParallelState.forbidden:
+        """``kernel(lo, hi, thread, *args)`` on every robot range: one call for all robots when
+        the step runs in one thread (``self.threads``; always in a child forked after OpenMP
+        started, see :class:`~cspr_gym.envs.threads.ParallelState`), else the ranges in parallel
+        (the kernel's form in ``_IN_RANGES``)."""
+        if not self.threads.parallel or ParallelState.forbidden:
+            if self.num_threads == 1:
+                kernel(0, self.num_envs, 0, *args)
+                return
+            t0 = time.perf_counter()
             kernel(0, self.num_envs, 0, *args)
         else:
-            _ParallelState.started = True
+            ParallelState.started = True
+            t0 = time.perf_counter()
             _IN_RANGES[kernel](self._range_bounds, *args)
+        self.threads.add(time.perf_counter() - t0)
 
     # --- one agent step ------------------------------------------------------------------
     def _shaped_actions(self, actions: object) -> FloatArray:
@@ -855,6 +828,7 @@ class Simulation:
         n = self.num_envs
         if self._unset:
             raise RuntimeError("every robot needs reset_robot() before step()")
+        self.threads.begin_step()
         out = np.zeros((n, N_STEP_FLOATS))
         flags = np.zeros((n, N_STEP_FLAGS), dtype=bool)
         commanded = np.empty((n, 3))

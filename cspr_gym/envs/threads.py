@@ -1,0 +1,134 @@
+"""How a :class:`~cspr_gym.envs.core.Simulation` spreads its robots over threads.
+
+The robots are split into contiguous ranges, one per thread; the compiled kernels run the ranges
+in numba's parallel loops (``prange``). The results never depend on the thread count: each robot
+is stepped by the same code whatever range it is in. Measured on this project's 2-core machines
+(README, Speed): with numba's OpenMP layer a second thread almost doubles the robot-steps/s from a
+few hundred robots on while the machine is otherwise idle, but when another process keeps a core
+busy a parallel step waits for the thread that lost its core and is up to 10× *slower* than one
+thread. :class:`ThreadChoice` therefore measures both while the simulation runs and keeps the
+faster one.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cspr_gym import physics
+
+#: Bytes kept free between two threads' scratch: two cache lines (a line and its prefetched
+#: neighbour). Without it the threads' writes to shared lines cost about half the gain of a
+#: second thread in the physics (1024 robots: 0.42 ms with one thread; 0.34 ms with two, 0.21 ms
+#: with the gap; measured).
+SCRATCH_GAP_BYTES = 128
+
+
+def thread_scratch(threads: int, rows: int, cols: int) -> NDArray[np.float64]:
+    """Float scratch of ``rows`` × ``cols`` per thread (block ``[thread]``), with unused rows
+    after each block so that the blocks lie ``SCRATCH_GAP_BYTES`` apart (C-contiguous, as the
+    kernels are compiled for)."""
+    gap_rows = -(-SCRATCH_GAP_BYTES // (8 * cols))
+    return np.empty((threads, rows + gap_rows, cols))
+
+
+class ParallelState:
+    """Whether this process started numba's threads, and whether it may use them.
+
+    GNU OpenMP (numba's ``omp`` layer) cannot run in a child forked after it started: numba
+    kills such a child. A process forked from one that ran the parallel kernels with that layer
+    therefore steps its robots in one thread (the results are the same, only slower).
+    """
+
+    started = False
+    forbidden = False
+
+    @classmethod
+    def after_fork_in_child(cls) -> None:
+        """Run in a forked child (``os.register_at_fork``): forbid numba's threads if OpenMP ran."""
+        if cls.started and physics.HAVE_NUMBA:
+            import numba
+
+            try:
+                cls.forbidden = numba.threading_layer() == "omp"
+            except ValueError:  # no parallel kernel ran to the end: no layer chosen yet
+                cls.forbidden = False
+
+
+os.register_at_fork(after_in_child=ParallelState.after_fork_in_child)
+
+
+class ThreadChoice:
+    """One thread or all of a simulation's threads, whichever steps its robots faster.
+
+    The kernel time of each step (``add``) is averaged per choice (exponential average, weight
+    ``SMOOTHING`` for the newest step; the first ``WARM_UP`` steps of a choice, where its threads
+    start, do not count). Now and then the other choice runs instead (a probe: one step, or
+    ``WARM_UP + 1`` for a choice not measured yet; its time replaces the other choice's older
+    figure, which conditions may have changed since): after ``FIRST_PROBE`` steps, then at
+    intervals that double from ``PROBE_MIN`` to ``PROBE_MAX`` steps while the probes confirm the
+    choice, and from ``PROBE_MIN`` again when the choice changes. With ``adaptive=False`` the
+    choice stays ``parallel``.
+    """
+
+    SMOOTHING = 0.25
+    WARM_UP = 2
+    FIRST_PROBE = 4
+    PROBE_MIN = 16
+    PROBE_MAX = 1024
+
+    def __init__(self, parallel: bool, adaptive: bool) -> None:
+        #: Run the current step in parallel.
+        self.parallel = parallel
+        self.adaptive = adaptive and parallel
+        self._preferred = parallel
+        self._average: dict[bool, float | None] = {True: None, False: None}
+        self._seen = {True: 0, False: 0}
+        self._spent = 0.0
+        self._timed = False
+        self._interval = self.PROBE_MIN
+        self._until_probe = self.FIRST_PROBE
+        self._probe_left = 0
+
+    def add(self, seconds: float) -> None:
+        """Kernel time (s) spent in the current step."""
+        self._spent += seconds
+        self._timed = True
+
+    def averages(self) -> dict[str, float | None]:
+        """The averaged kernel time per step (s) of each choice measured so far."""
+        return {"parallel": self._average[True], "one_thread": self._average[False]}
+
+    def begin_step(self) -> None:
+        """Book the time of the step that ended and choose how to run the next one."""
+        if not self.adaptive:
+            return
+        mode = self.parallel
+        if self._timed:
+            self._seen[mode] += 1
+            if self._seen[mode] > self.WARM_UP:
+                old = self._average[mode]
+                self._average[mode] = self._spent if old is None else old + self.SMOOTHING * (self._spent - old)
+        self._spent, self._timed = 0.0, False
+        if mode != self._preferred:  # in a probe
+            self._probe_left -= 1
+            if self._probe_left > 0:
+                return
+            par, one = self._average[True], self._average[False]
+            if par is not None and one is not None:
+                if (par <= one) == self._preferred:
+                    self._interval = min(2 * self._interval, self.PROBE_MAX)
+                else:
+                    self._preferred = par <= one
+                    self._interval = self.PROBE_MIN
+            self._until_probe = self._interval
+            self.parallel = self._preferred
+            return
+        self._until_probe -= 1
+        if self._until_probe <= 0:
+            other = not self._preferred
+            self._probe_left = 1 if self._seen[other] > self.WARM_UP else self.WARM_UP + 1
+            self._average[other] = None  # what the probe measures replaces the old figure
+            self.parallel = other

@@ -1,0 +1,57 @@
+"""The choice between one thread and several (cspr_gym.envs.threads), on synthetic timings."""
+
+import numpy as np
+
+from cspr_gym.envs import CSPRVectorEnv
+from cspr_gym.envs.core import PARALLEL_MIN_ROBOTS
+from cspr_gym.envs.threads import ThreadChoice, thread_scratch
+
+
+def _run(choice: ThreadChoice, steps: int, cost: dict[bool, float]) -> list[bool]:
+    """Step ``steps`` times, each step costing ``cost[parallel]`` seconds; the modes used."""
+    modes = []
+    for _ in range(steps):
+        choice.begin_step()
+        modes.append(choice.parallel)
+        choice.add(cost[choice.parallel])
+    return modes
+
+
+def test_keeps_parallel_when_it_is_faster_and_probes_less_and_less() -> None:
+    choice = ThreadChoice(parallel=True, adaptive=True)
+    modes = _run(choice, 5000, {True: 0.5e-3, False: 1.0e-3})
+    serial = [k for k, m in enumerate(modes) if not m]
+    assert modes[0] and 0 < len(serial) < 20  # a handful of probes in 5000 steps
+    gaps = np.diff(serial)
+    assert gaps[-1] >= ThreadChoice.PROBE_MAX  # the probes back off
+    assert choice.averages() == {"parallel": 0.5e-3, "one_thread": 1.0e-3}
+
+
+def test_switches_to_one_thread_when_parallel_is_slower_and_back() -> None:
+    choice = ThreadChoice(parallel=True, adaptive=True)
+    busy = _run(choice, 3000, {True: 16e-3, False: 1.0e-3})  # another process holds a core
+    assert not any(busy[20:]) or sum(busy[20:]) < 15  # rare parallel probes only
+    assert not busy[-1]
+    quiet = _run(choice, 2 * ThreadChoice.PROBE_MAX + 50, {True: 0.5e-3, False: 1.0e-3})
+    assert all(quiet[-40:])  # the core came back: parallel again
+
+
+def test_not_adaptive_keeps_the_given_choice() -> None:
+    # an explicit thread count, and one thread (nothing to choose from), never change
+    for choice in (ThreadChoice(parallel=True, adaptive=False), ThreadChoice(parallel=False, adaptive=True)):
+        expected = choice.parallel
+        assert _run(choice, 200, {True: 1.0, False: 0.001}) == [expected] * 200
+
+
+def test_simulations_adapt_only_without_an_explicit_thread_count() -> None:
+    assert CSPRVectorEnv(PARALLEL_MIN_ROBOTS)._sim.threads.adaptive == (
+        CSPRVectorEnv(PARALLEL_MIN_ROBOTS)._sim.num_threads > 1
+    )
+    assert not CSPRVectorEnv(PARALLEL_MIN_ROBOTS, num_threads=2)._sim.threads.adaptive
+    assert not CSPRVectorEnv(4)._sim.threads.adaptive
+
+
+def test_thread_scratch_blocks_are_apart() -> None:
+    a = thread_scratch(3, 5, 3)
+    assert a.flags.c_contiguous and a.shape[1] >= 5
+    assert a.strides[0] - 5 * 3 * 8 >= 128
