@@ -19,21 +19,43 @@ def _run(choice: ThreadChoice, steps: int, cost: dict[bool, float]) -> list[bool
 
 def test_keeps_parallel_when_it_is_faster_and_probes_less_and_less() -> None:
     choice = ThreadChoice(parallel=True, adaptive=True)
-    modes = _run(choice, 5000, {True: 0.5e-3, False: 1.0e-3})
+    modes = _run(choice, 3 * ThreadChoice.PROBE_MAX, {True: 0.5e-3, False: 1.0e-3})
     serial = [k for k, m in enumerate(modes) if not m]
-    assert modes[0] and 0 < len(serial) < 20  # a handful of probes in 5000 steps
-    gaps = np.diff(serial)
-    assert gaps[-1] >= ThreadChoice.PROBE_MAX  # the probes back off
+    assert modes[0] and 0 < len(serial) < 10 * ThreadChoice.PROBE_STEPS  # a handful of probes
+    starts = [k for k in serial if modes[k - 1]]
+    assert all(not modes[k] for s in starts for k in range(s, s + ThreadChoice.PROBE_STEPS))
+    assert np.diff(starts)[-1] >= ThreadChoice.PROBE_MAX  # the probes back off
     assert choice.averages() == {"parallel": 0.5e-3, "one_thread": 1.0e-3}
 
 
 def test_switches_to_one_thread_when_parallel_is_slower_and_back() -> None:
     choice = ThreadChoice(parallel=True, adaptive=True)
-    busy = _run(choice, 3000, {True: 16e-3, False: 1.0e-3})  # another process holds a core
-    assert not any(busy[20:]) or sum(busy[20:]) < 15  # rare parallel probes only
+    cost = {True: 16e-3, False: 1.0e-3}  # another process holds a core: parallel steps wait for it
+    busy = _run(choice, 3000, cost)
     assert not busy[-1]
+    spent = sum(cost[m] for m in busy[100:])
+    assert spent <= 1.03 * cost[False] * len(busy[100:])  # the probes cost at most ~2 %
     quiet = _run(choice, 2 * ThreadChoice.PROBE_MAX + 50, {True: 0.5e-3, False: 1.0e-3})
     assert all(quiet[-40:])  # the core came back: parallel again
+
+
+def test_a_stalled_parallel_step_goes_back_to_one_thread_at_once() -> None:
+    choice = ThreadChoice(parallel=True, adaptive=True)
+    _run(choice, 500, {True: 0.5e-3, False: 1.0e-3})
+    assert choice.parallel
+    choice.begin_step()
+    choice.add(50e-3)  # one stall (a hiccup of the machine) keeps the choice
+    choice.begin_step()
+    assert choice.parallel
+    choice.add(5e-3)  # a second one within the window: a thread is waiting for a core
+    choice.begin_step()
+    assert not choice.parallel
+    jitter = ThreadChoice(parallel=True, adaptive=True)
+    _run(jitter, 500, {True: 0.05e-3, False: 0.1e-3})
+    jitter.begin_step()
+    jitter.add(0.5e-3)  # 5x, but only 0.4 ms more: scheduling jitter, not a lost core
+    jitter.begin_step()
+    assert jitter.parallel
 
 
 def test_not_adaptive_keeps_the_given_choice() -> None:

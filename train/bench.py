@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
 import time
@@ -61,6 +62,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("--repeats", type=int, default=3, help="runs per timing; the best counts (default: 3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the actions and resets (default: 0)")
+    p.add_argument(
+        "--busy-cores",
+        type=int,
+        default=0,
+        help="keep this many cores busy with spinning processes during the whole run, to see the "
+        "envs and controllers on a shared machine (default: 0)",
+    )
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the results as JSON here")
     p.set_defaults(func=run)
 
@@ -104,9 +112,9 @@ def env_steps_per_s(env_id: str, steps: int, repeats: int, seed: int) -> float:
 
 def vector_steps_per_s(
     num_envs: int, robot_steps: int, repeats: int, seed: int, num_threads: int | None = None
-) -> tuple[float, int]:
-    """Robot-steps/s of the native vector env with ``num_envs`` robots (random actions), and its
-    threads (``num_threads``; ``None``: the env's default)."""
+) -> tuple[float, int, float]:
+    """Robot-steps/s of the native vector env with ``num_envs`` robots (random actions), its
+    threads (``num_threads``; ``None``: the env's default) and the share of steps run in them."""
     env = gym.make_vec("CSPR-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", num_threads=num_threads)
     steps = max(robot_steps // num_envs, 10)
     env.action_space.seed(seed)
@@ -122,9 +130,9 @@ def vector_steps_per_s(
             env.step(a)
 
     elapsed = _best_time(run_once, repeats)
-    threads = int(env.unwrapped._sim.num_threads)  # type: ignore[attr-defined]
+    sim = env.unwrapped._sim  # type: ignore[attr-defined]
     env.close()
-    return num_envs * steps / elapsed, threads
+    return num_envs * steps / elapsed, int(sim.num_threads), sim.threads.parallel_steps / sim.threads.steps
 
 
 def controller_step_times(name: str, reference: str, max_steps: int | None, seed: int) -> np.ndarray:
@@ -150,8 +158,31 @@ def controller_step_times(name: str, reference: str, max_steps: int | None, seed
     return np.asarray(times)
 
 
+def _spin() -> None:  # pragma: no cover - runs in a child process until it is terminated
+    while True:
+        pass
+
+
 def measure(args: argparse.Namespace) -> dict[str, Any]:
-    """Every measurement of ``cspr bench``, as the JSON record."""
+    """Every measurement of ``cspr bench``, as the JSON record (with ``--busy-cores`` spinning
+    processes alive throughout)."""
+    if args.busy_cores < 0:
+        raise ValueError(f"--busy-cores must be >= 0, got {args.busy_cores}")
+    context = multiprocessing.get_context("spawn")
+    spinners = [context.Process(target=_spin, daemon=True) for _ in range(args.busy_cores)]
+    for process in spinners:
+        process.start()
+    try:
+        record = _measure(args)
+    finally:
+        for process in spinners:
+            process.terminate()
+            process.join()
+    record["busy_cores"] = args.busy_cores
+    return record
+
+
+def _measure(args: argparse.Namespace) -> dict[str, Any]:
     steps = _positive(args.steps, "--steps")
     repeats = _positive(args.repeats, "--repeats")
     try:
@@ -184,10 +215,12 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     record["vector_threads"] = {}
     record["vector_steps_per_s_one_thread"] = {}  # where the default is several threads
     robot_steps = _positive(args.vector_robot_steps, "--vector-robot-steps")
+    record["vector_parallel_share"] = {}
     for n in sizes:
-        rate, threads = vector_steps_per_s(n, robot_steps, repeats, args.seed)
+        rate, threads, share = vector_steps_per_s(n, robot_steps, repeats, args.seed)
         record["vector_steps_per_s"][str(n)] = rate
         record["vector_threads"][str(n)] = threads
+        record["vector_parallel_share"][str(n)] = share
         if threads > 1:
             record["vector_steps_per_s_one_thread"][str(n)] = vector_steps_per_s(n, robot_steps, repeats, args.seed, 1)[
                 0
@@ -218,7 +251,8 @@ def format_report(record: dict[str, Any]) -> str:
     m = record["machine"]
     lines = [
         f"machine: {m['cpu_count']} CPUs, load average {m['load_average_before'][0]:.2f} before, "
-        f"{m['load_average_after'][0]:.2f} after (1 min)",
+        f"{m['load_average_after'][0]:.2f} after (1 min)"
+        + (f"; {record['busy_cores']} core(s) kept busy by spinning processes" if record.get("busy_cores") else ""),
         f"gym.make('CSPR-v0')     {record['env_steps_per_s']:>12,.0f} steps/s  ({record['env_step_us']:.1f} µs/step)",
         f"gym.make('Pendulum-v1') {record['pendulum_steps_per_s']:>12,.0f} steps/s  "
         f"({record['pendulum_step_us']:.1f} µs/step)",
@@ -226,9 +260,14 @@ def format_report(record: dict[str, Any]) -> str:
     ]
     for n, rate in record["vector_steps_per_s"].items():
         threads = record["vector_threads"][n]
-        line = f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  ({threads} thread{'s' * (threads > 1)}"
-        one = record["vector_steps_per_s_one_thread"].get(n)
-        lines.append(line + (f"; one thread: {one:,.0f})" if one is not None else ")"))
+        if threads == 1:
+            lines.append(f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  (1 thread)")
+            continue
+        share = record["vector_parallel_share"][n]
+        lines.append(
+            f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  ({threads} threads on {100 * share:.0f} % of "
+            f"the steps, the rest in one; one thread only: {record['vector_steps_per_s_one_thread'][n]:,.0f})"
+        )
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")
     for key in [k[: -len("_step_median_us")] for k in record if k.endswith("_step_median_us")]:

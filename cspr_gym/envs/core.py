@@ -230,7 +230,7 @@ _LEFT = STEP_FLAGS["left_workspace"].start
 _NON_FINITE = STEP_FLAGS["non_finite"].start
 #: From this many robots on, a Simulation steps them in threads by default (at most MAX_THREADS).
 #: Measured on this project's 2-core machines: see the README's Speed section.
-PARALLEL_MIN_ROBOTS = 64
+PARALLEL_MIN_ROBOTS = 256
 MAX_THREADS = 8
 #: Keys of a step's results that are not ``info`` entries (they are the step's other returns).
 NOT_INFO = frozenset(("reward", "terminated", "truncated", "left_workspace", "non_finite"))

@@ -12,6 +12,7 @@ faster one.
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -63,21 +64,36 @@ os.register_at_fork(after_in_child=ParallelState.after_fork_in_child)
 class ThreadChoice:
     """One thread or all of a simulation's threads, whichever steps its robots faster.
 
-    The kernel time of each step (``add``) is averaged per choice (exponential average, weight
-    ``SMOOTHING`` for the newest step; the first ``WARM_UP`` steps of a choice, where its threads
-    start, do not count). Now and then the other choice runs instead (a probe: one step, or
-    ``WARM_UP + 1`` for a choice not measured yet; its time replaces the other choice's older
-    figure, which conditions may have changed since): after ``FIRST_PROBE`` steps, then at
-    intervals that double from ``PROBE_MIN`` to ``PROBE_MAX`` steps while the probes confirm the
-    choice, and from ``PROBE_MIN`` again when the choice changes. With ``adaptive=False`` the
-    choice stays ``parallel``.
+    The kernel time of each step (``add``) is averaged for the current choice (exponential
+    average, weight ``SMOOTHING`` for the newest step; the first ``WARM_UP`` steps of a choice,
+    where its threads start, do not count). Now and then the other choice runs instead for
+    ``PROBE_STEPS`` steps (a probe), after one more step that does not count (threads that slept
+    wake up; ``WARM_UP`` steps for a choice not measured yet), and the probe's mean time replaces
+    that choice's older figure: after ``FIRST_PROBE`` steps, then at intervals
+    that double from ``PROBE_MIN`` to ``PROBE_MAX`` steps while the probes confirm the choice,
+    and from ``PROBE_MIN`` again when the choice changes. A probe that confirms the choice and
+    was k times slower puts the next one at least ``PROBE_STEPS`` · (k - 1) / ``OVERHEAD`` steps
+    later, so that probing costs at most that share of the time (a parallel step on a busy
+    machine can take 16 times a one-thread step). The choice leans to one thread, whose worst case
+    is mild: parallel is chosen only if it took less than ``MARGIN`` times one thread's time, and
+    two of the last ``STALL_WINDOW`` parallel steps slower than ``STALL`` times one thread's time
+    and by more than ``STALL_SECONDS`` (a thread waited for a core: that takes a time slice of the
+    OS scheduler, milliseconds) go back to one thread at once. One such step alone does not: on
+    these virtual machines a parallel step stalls for ~50 ms now and then even when idle.
+    With ``adaptive=False`` the choice stays ``parallel``.
     """
 
-    SMOOTHING = 0.25
+    SMOOTHING = 0.1
     WARM_UP = 2
     FIRST_PROBE = 4
+    PROBE_STEPS = 3
     PROBE_MIN = 16
-    PROBE_MAX = 1024
+    PROBE_MAX = 4096
+    OVERHEAD = 0.02
+    MARGIN = 0.8
+    STALL = 4.0
+    STALL_SECONDS = 1e-3
+    STALL_WINDOW = 8
 
     def __init__(self, parallel: bool, adaptive: bool) -> None:
         #: Run the current step in parallel.
@@ -91,6 +107,12 @@ class ThreadChoice:
         self._interval = self.PROBE_MIN
         self._until_probe = self.FIRST_PROBE
         self._probe_left = 0
+        self._probe_sum = 0.0
+        self._probe_count = 0
+        self._stalls = 0  # bit k: the k-th last parallel step stalled
+        #: Steps begun, and those of them run in parallel.
+        self.steps = 0
+        self.parallel_steps = 0
 
     def add(self, seconds: float) -> None:
         """Kernel time (s) spent in the current step."""
@@ -98,37 +120,68 @@ class ThreadChoice:
         self._timed = True
 
     def averages(self) -> dict[str, float | None]:
-        """The averaged kernel time per step (s) of each choice measured so far."""
+        """The kernel time per step (s) of each choice, as last measured."""
         return {"parallel": self._average[True], "one_thread": self._average[False]}
 
     def begin_step(self) -> None:
         """Book the time of the step that ended and choose how to run the next one."""
+        self._choose()
+        self.steps += 1
+        self.parallel_steps += self.parallel
+
+    def _choose(self) -> None:
         if not self.adaptive:
             return
         mode = self.parallel
+        probing = mode != self._preferred
         if self._timed:
             self._seen[mode] += 1
             if self._seen[mode] > self.WARM_UP:
-                old = self._average[mode]
-                self._average[mode] = self._spent if old is None else old + self.SMOOTHING * (self._spent - old)
+                if probing:
+                    if self._probe_left <= self.PROBE_STEPS:  # not the probe's first step
+                        self._probe_sum += self._spent
+                        self._probe_count += 1
+                else:
+                    old = self._average[mode]
+                    self._average[mode] = self._spent if old is None else old + self.SMOOTHING * (self._spent - old)
+                    one = self._average[False]
+                    if mode and one is not None:
+                        # a thread waited for a core (jitter is shorter)
+                        lost = self._spent > max(self.STALL * one, one + self.STALL_SECONDS)
+                        self._stalls = ((self._stalls << 1) | lost) & ((1 << self.STALL_WINDOW) - 1)
+                        if self._stalls.bit_count() >= 2:
+                            self._preferred = self.parallel = False
+                            self._stalls = 0
+                            self._interval = min(2 * self._interval, self.PROBE_MAX)
+                            self._until_probe = self._interval
         self._spent, self._timed = 0.0, False
-        if mode != self._preferred:  # in a probe
+        if probing:
             self._probe_left -= 1
             if self._probe_left > 0:
                 return
-            par, one = self._average[True], self._average[False]
-            if par is not None and one is not None:
-                if (par <= one) == self._preferred:
-                    self._interval = min(2 * self._interval, self.PROBE_MAX)
-                else:
-                    self._preferred = par <= one
-                    self._interval = self.PROBE_MIN
+            if self._probe_count:
+                self._average[mode] = self._probe_sum / self._probe_count
+            self._judge()
             self._until_probe = self._interval
             self.parallel = self._preferred
             return
         self._until_probe -= 1
         if self._until_probe <= 0:
             other = not self._preferred
-            self._probe_left = 1 if self._seen[other] > self.WARM_UP else self.WARM_UP + 1
-            self._average[other] = None  # what the probe measures replaces the old figure
+            self._probe_left = self.PROBE_STEPS + (1 if self._seen[other] > self.WARM_UP else self.WARM_UP)
+            self._probe_sum, self._probe_count = 0.0, 0
             self.parallel = other
+
+    def _judge(self) -> None:
+        """After a probe: keep or change the choice, and space the next probe."""
+        par, one = self._average[True], self._average[False]
+        if par is None or one is None:
+            return
+        parallel = par < self.MARGIN * one
+        if parallel == self._preferred:
+            ratio = max(par, one) / max(min(par, one), 1e-12)
+            spaced = math.ceil(self.PROBE_STEPS * (ratio - 1.0) / self.OVERHEAD)
+            self._interval = min(max(2 * self._interval, spaced), self.PROBE_MAX)
+        else:
+            self._preferred = parallel
+            self._interval = self.PROBE_MIN
