@@ -382,3 +382,20 @@ def test_bench_cli_smoke(tmp_path: Any) -> None:
     assert record["no_such_controller_step_median_us"] is None
     assert "no-such-controller" in record["controllers_skipped"]
     assert main(["bench", "--steps", "0"]) == 2  # bad input: a clear error, exit code 2
+
+
+def test_bench_threads_and_busy_cores(tmp_path: Any) -> None:
+    import json
+
+    from cspr_gym.cli import main
+
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--steps", "20", "--vector-sizes", "3", "--vector-robot-steps", "30", "--repeats", "1"]
+    assert main([*argv, "--controllers", "", "--threads", "2", "--busy-cores", "1", "--json", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["busy_cores"] == 1 and record["vector_num_threads_argument"] == 2
+    assert record["vector_threads"] == {"3": 2}
+    assert record["vector_parallel_share"] == {"3": 1.0}  # a given thread count is kept on every step
+    assert set(record["vector_steps_per_s_one_thread"]) == {"3"}
+    assert main([*argv, "--threads", "0"]) == 2
+    assert main([*argv, "--busy-cores", "-1"]) == 2

@@ -55,6 +55,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         default=200_000,
         help="robot-steps per vector env measurement (at least 10 steps each; default: 200000)",
     )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="num_threads of the vector env (default: its own choice, measured while it runs)",
+    )
     p.add_argument("--controllers", default="mpc,pid", help="controllers to time, comma-separated (default: mpc,pid)")
     p.add_argument("--reference", default="circle", help="reference of the closed-loop episodes (default: circle)")
     p.add_argument(
@@ -215,9 +221,12 @@ def _measure(args: argparse.Namespace) -> dict[str, Any]:
     record["vector_threads"] = {}
     record["vector_steps_per_s_one_thread"] = {}  # where the default is several threads
     robot_steps = _positive(args.vector_robot_steps, "--vector-robot-steps")
+    if args.threads is not None:
+        _positive(args.threads, "--threads")
+    record["vector_num_threads_argument"] = args.threads
     record["vector_parallel_share"] = {}
     for n in sizes:
-        rate, threads, share = vector_steps_per_s(n, robot_steps, repeats, args.seed)
+        rate, threads, share = vector_steps_per_s(n, robot_steps, repeats, args.seed, args.threads)
         record["vector_steps_per_s"][str(n)] = rate
         record["vector_threads"][str(n)] = threads
         record["vector_parallel_share"][str(n)] = share
