@@ -273,9 +273,10 @@ def format_report(record: dict[str, Any]) -> str:
             lines.append(f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  (1 thread)")
             continue
         share = record["vector_parallel_share"][n]
+        where = "" if share == 1.0 else f" on {100 * share:.0f} % of the steps, the rest in one"
         lines.append(
-            f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  ({threads} threads on {100 * share:.0f} % of "
-            f"the steps, the rest in one; one thread only: {record['vector_steps_per_s_one_thread'][n]:,.0f})"
+            f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  ({threads} threads{where}; "
+            f"one thread only: {record['vector_steps_per_s_one_thread'][n]:,.0f})"
         )
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")

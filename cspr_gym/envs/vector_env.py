@@ -69,10 +69,12 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
     ## Arguments
 
     `num_envs` (N >= 1), `autoreset_mode`, `num_threads` (robots are split into that many ranges
-    stepped in parallel threads; default: one thread below 4096 robots, else one per CPU up to 8;
-    the results do not depend on it), and, by keyword, every argument of `CSPREnv` (`reference`,
-    `params`, `nominal_params`, `preview_steps`, ..., `randomization`), checked by it. Rendering
-    is not supported (`render_mode` must be None; render a single `CSPREnv`).
+    stepped in parallel by numba's threads; default: one thread below 256 robots, else one per CPU
+    up to 8, used only while they are measured to be faster than one, see
+    `cspr_gym.envs.threads.ThreadChoice`; the results do not depend on it), and, by keyword,
+    every argument of `CSPREnv` (`reference`, `params`, `nominal_params`, `preview_steps`, ...,
+    `randomization`), checked by it. Rendering is not supported (`render_mode` must be None;
+    render a single `CSPREnv`).
 
     ## Seeding
 
