@@ -99,18 +99,21 @@ class Residual:
 
     def torques(self, observation: NDArray[Any], action: NDArray[Any]) -> tuple[FloatArray, FloatArray]:
         """(feed-forward, correction) motor torques (N·m) for one raw observation and one action in
-        [-1, 1]³; the command is their sum."""
+        [-1, 1]³, or for (N, ·) rows of both (a batch of robots, row by row the same numbers); the
+        command is their sum."""
         obs = np.asarray(observation, dtype=np.float64)
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(3), -1.0, 1.0)
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(obs.shape[:-1] + (3,)), -1.0, 1.0)
         s = self.structure
-        p, v, acc = obs[s["reference_position"]], obs[s["reference_velocity"]], obs[s["reference_acceleration"]]
+        p = obs[..., s["reference_position"]]
+        v, acc = obs[..., s["reference_velocity"]], obs[..., s["reference_acceleration"]]
         torque = physics.feedforward_torques(p, v, acc, self.params)
         if self.mode == "torque":
             extra_tensions = self.limit * a / self.radius
         else:
             # the structure matrix at the reference pose: always inside the workspace and well
             # conditioned, unlike the measured pose of a robot that went astray
-            extra_tensions = np.linalg.solve(physics.structure_matrix(p, self.params), -self.limit * a)  # Eq. 1
+            matrix = physics.structure_matrix(p, self.params)
+            extra_tensions = np.linalg.solve(matrix, (-self.limit * a)[..., None])[..., 0]  # Eq. 1
         if self.bound_tensions:
             t_ff = physics.inverse_dynamics_tensions(p, acc, self.params)
             extra_tensions = np.clip(extra_tensions, self.params.tension_min - t_ff, self.params.tension_max - t_ff)
@@ -181,6 +184,9 @@ class TrackingFeatures:
     sign(x)·log(1 + |x|/r) ("symlog"): millimetre errors stay visible next to decimetre ones,
     which a linear scaling (or ``VecNormalize`` alone, whose statistics the early large errors
     dominate) hides. ``dt`` is the agent period (s), the time between two calls.
+
+    ``num_envs``: None for one robot (an observation is a vector), else the number of robots of
+    a batch (observations are rows; each robot has its own integral, and ``rows`` selects some).
     """
 
     def __init__(
@@ -193,8 +199,12 @@ class TrackingFeatures:
         velocity_error_limit: float = 0.5,
         integral_limit: float = 0.01,
         resolution: Sequence[float] | None = None,
+        num_envs: int | None = None,
     ) -> None:
         self.dt = _positive(dt, "dt", "s")
+        if num_envs is not None and not (isinstance(num_envs, int) and num_envs >= 1):
+            raise ValueError(f"num_envs must be None or an integer >= 1, got {num_envs!r}")
+        self._shape = (3,) if num_envs is None else (num_envs, 3)
         if resolution is None:
             self.resolution: tuple[float, ...] | None = None
         else:
@@ -221,29 +231,38 @@ class TrackingFeatures:
             self.structure[name] = slice(start, start + size)
             start += size
         self.size = start
-        self._integral = np.zeros(3)
+        self._integral = np.zeros(self._shape)
 
-    def reset(self) -> None:
-        """Zero the integral (start of an episode)."""
-        self._integral = np.zeros(3)
+    def reset(self, rows: NDArray[np.bool_] | None = None) -> None:
+        """Zero the integral (start of an episode): of every robot, or of the batch's ``rows``."""
+        if rows is None:
+            self._integral = np.zeros(self._shape)
+        else:
+            self._integral[rows] = 0.0
 
-    def __call__(self, observation: NDArray[Any]) -> NDArray[np.float32]:
-        """Features of one raw observation; advances the integral by one agent period."""
+    def __call__(self, observation: NDArray[Any], rows: NDArray[np.bool_] | None = None) -> NDArray[np.float32]:
+        """Features of a raw observation (or of the batch's observation rows, or of the ``rows``
+        given, ``observation`` then holding only those); advances the integrals by one agent period."""
         # a reading that forward kinematics could not resolve (e.g. a slack cable) is not finite:
         # it becomes 0 here, and the clipping below bounds the rest
         obs = np.nan_to_num(np.asarray(observation, dtype=np.float64), nan=0.0)
         s = self.source
-        error = obs[s["reference_position"]] - obs[s["position"]]
-        velocity_error = obs[s["reference_velocity"]] - obs[s["velocity"]]
+        error = obs[..., s["reference_position"]] - obs[..., s["position"]]
+        velocity_error = obs[..., s["reference_velocity"]] - obs[..., s["velocity"]]
         parts = [np.clip(error, -self.error_limit, self.error_limit)]
         parts.append(np.clip(velocity_error, -self.velocity_error_limit, self.velocity_error_limit))
         if self.integral:
-            self._integral = np.clip(self._integral + error * self.dt, -self.integral_limit, self.integral_limit)
-            parts.append(self._integral.copy())
+            before = self._integral if rows is None else self._integral[rows]
+            after = np.clip(before + error * self.dt, -self.integral_limit, self.integral_limit)
+            if rows is None:
+                self._integral = after
+            else:
+                self._integral[rows] = after
+            parts.append(after.copy())
         if self.resolution is not None:
             parts = [np.sign(x) * np.log1p(np.abs(x) / r) for x, r in zip(parts, self.resolution, strict=False)]
-        parts += [np.clip(obs[s[k]], -_KEEP_LIMIT, _KEEP_LIMIT) for k in self.keep]
-        return np.concatenate(parts).astype(np.float32)
+        parts += [np.clip(obs[..., s[k]], -_KEEP_LIMIT, _KEEP_LIMIT) for k in self.keep]
+        return np.concatenate(parts, axis=-1).astype(np.float32)
 
 
 class TrackingErrorObservation(gym.Wrapper[NDArray[np.float32], Any, NDArray[np.float32], Any]):
@@ -323,6 +342,14 @@ class FixedReferences(gym.Wrapper[Any, Any, Any, Any]):
 # --- reward shaping -------------------------------------------------------------------------
 
 
+def check_alive_bonus(bonus: float, termination_penalty: float) -> None:
+    """ValueError unless both are finite numbers >= 0 (the arguments of :class:`AliveBonus`)."""
+    for name, value in (("bonus", bonus), ("termination_penalty", termination_penalty)):
+        v = float(value)
+        if not (math.isfinite(v) and v >= 0.0):
+            raise ValueError(f"{name} must be a finite number >= 0 (reward), got {value!r}")
+
+
 class AliveBonus(gym.Wrapper[Any, Any, Any, Any]):
     """Add ``bonus`` to the reward of every step, and ``-termination_penalty`` when the episode terminates.
 
@@ -337,10 +364,7 @@ class AliveBonus(gym.Wrapper[Any, Any, Any, Any]):
 
     def __init__(self, env: gym.Env[Any, Any], bonus: float = 1.0, termination_penalty: float = 0.0) -> None:
         super().__init__(env)
-        for name, value in (("bonus", bonus), ("termination_penalty", termination_penalty)):
-            v = float(value)
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"{name} must be a finite number >= 0 (reward), got {value!r}")
+        check_alive_bonus(bonus, termination_penalty)
         self.bonus = float(bonus)
         self.termination_penalty = float(termination_penalty)
 

@@ -387,3 +387,33 @@ def test_agent_report_covers_the_four_paths_in_both_scenarios(tmp_path: Path) ->
     assert [r["metrics"]["contour_error_rms_m"] for r in shipped["results"]] == pytest.approx(
         [r["metrics"]["contour_error_rms_m"] for r in report["results"]], rel=1e-6
     )
+
+
+@pytest.mark.slow
+def test_native_vec_env_trains_the_same_agent(tmp_path: Path) -> None:
+    # one batched simulation (--vec-env native) gives the agent DummyVecEnv's numbers: same weights
+    data = yaml.safe_load((HYPERPARAMS / "ppo.yml").read_text())
+    data["CSPR-v0"].update(n_envs=3, n_steps=64, batch_size=64, n_epochs=2, policy_kwargs="dict(net_arch=[16, 16])")
+    hp = tmp_path / "ppo_small.yml"
+    hp.write_text(yaml.safe_dump(data))
+    common: dict[str, Any] = dict(
+        algo="ppo",
+        seed=5,
+        total_timesteps=384,
+        hyperparams=str(hp),
+        scenario="randomized",
+        eval_freq=192,
+        eval_episodes=1,
+        checkpoint_freq=10_000,
+        progress_bar=False,
+    )
+    from stable_baselines3 import PPO
+
+    runs = {kind: train(Args(**common, vec_env=kind, out=str(tmp_path / kind)), "test") for kind in ("dummy", "native")}
+    weights = {kind: PPO.load(out / "final_model.zip").policy.state_dict() for kind, out in runs.items()}
+    assert all(np.array_equal(weights["dummy"][k].numpy(), weights["native"][k].numpy()) for k in weights["dummy"])
+    assert list((runs["native"] / "monitor").glob("*.monitor.csv"))
+    assert yaml.safe_load((runs["native"] / "config.yml").read_text())["args"]["vec_env"] == "native"
+    with pytest.raises(SystemExit) as exc:  # argparse: unknown choice
+        main(["train", "--vec-env", "subproc", "--out", str(tmp_path / "z")])
+    assert exc.value.code == 2

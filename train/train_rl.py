@@ -26,6 +26,7 @@ import dataclasses
 import inspect
 import itertools
 import json
+import os
 import shlex
 import sys
 import time
@@ -42,6 +43,8 @@ from train.provenance import git_commit, package_versions
 
 ENV_ID = "CSPR-v0"
 ALGOS = ("sac", "td3", "ppo")
+#: Kinds of training VecEnv: `--vec-env`.
+VEC_ENVS = ("dummy", "native")
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 #: Keys of the YAML that configure the pipeline rather than the algorithm (rl-zoo's meaning).
 PIPELINE_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "env_kwargs", "noise_type", "noise_std")
@@ -69,6 +72,9 @@ class Args:
     """continue training from this model .zip (its VecNormalize .pkl is looked up beside it)"""
     n_envs: int | None = None
     """number of training envs (default: n_envs of the hyperparameter file)"""
+    vec_env: str = "dummy"
+    """training envs: dummy (SB3's DummyVecEnv of single envs, as rl-zoo) or native (one batched
+    simulation, cspr_gym.envs.sb3.CSPRVecEnv with cspr_gym.vec_wrappers; the same episodes)"""
     eval_freq: int = 20_000
     """evaluate every this many agent steps (summed over the training envs)"""
     eval_episodes: int = 4
@@ -116,6 +122,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
         elif f.name == "algo":
             parser.add_argument(flag, choices=ALGOS, default=default, help=help_text)
+        elif f.name == "vec_env":
+            parser.add_argument(flag, choices=VEC_ENVS, default=default, help=help_text)
         else:
             kind = int if "int" in str(f.type) else str
             parser.add_argument(flag, type=kind, default=default, help=help_text)
@@ -126,6 +134,8 @@ def args_from_namespace(ns: argparse.Namespace) -> Args:
     args = Args(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(Args)})
     if args.algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {args.algo!r}")
+    if args.vec_env not in VEC_ENVS:
+        raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {args.vec_env!r}")
     for name in ("eval_freq", "eval_episodes", "checkpoint_freq", "threads"):
         if getattr(args, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(args, name)}")
@@ -187,16 +197,37 @@ def make_envs(
     seed: int,
     monitor_dir: str | None,
     references: list[str] | None,
+    vec_env: str = "dummy",
 ) -> Any:
     """A ``DummyVecEnv`` of ``n_envs`` CSPR-v0 envs: Monitor then the ``env_wrapper`` chain
     (SB3's and rl-zoo's order), optionally cycling through fixed ``references`` (episode k
-    seeded ``seed + k``, so the scenario's random draws repeat at every evaluation)."""
+    seeded ``seed + k``, so the scenario's random draws repeat at every evaluation).
+
+    ``vec_env="native"``: the same robots as one batched simulation (``CSPRVecEnv``), then
+    ``VecMonitor`` and the ``VecEnv`` forms of the wrappers (:mod:`cspr_gym.vec_wrappers`);
+    robot i is seeded ``seed + i`` as env i of the ``DummyVecEnv`` (not with ``references``).
+    """
     import gymnasium as gym
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
     import cspr_gym  # noqa: F401  (registers CSPR-v0)
     from cspr_gym.wrappers import FixedReferences, apply_wrappers
+
+    if vec_env == "native":
+        from cspr_gym.envs.sb3 import CSPRVecEnv
+        from cspr_gym.vec_wrappers import apply_vec_wrappers
+
+        if references:
+            raise ValueError("fixed references need single envs: use vec_env='dummy'")
+        if monitor_dir is not None:
+            os.makedirs(monitor_dir, exist_ok=True)
+        native = CSPRVecEnv.make(n_envs, reward_dtype=np.float64, **env_kwargs)  # cast after the wrappers
+        native.seed(seed)
+        monitor = os.path.join(monitor_dir, "native") if monitor_dir is not None else None
+        return apply_vec_wrappers(VecMonitor(native, filename=monitor), wrappers)
+    if vec_env != "dummy":
+        raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {vec_env!r}")
 
     def wrap(env: gym.Env[Any, Any]) -> gym.Env[Any, Any]:
         return apply_wrappers(env, wrappers)
@@ -329,7 +360,7 @@ def train(args: Args, command: str) -> Path:
         json.dumps({**package_versions(), "git_commit": git_commit(), "seed": args.seed}, indent=2) + "\n"
     )
 
-    venv = make_envs(env_kwargs, wrappers, n_envs, args.seed, str(out / "monitor"), None)
+    venv = make_envs(env_kwargs, wrappers, n_envs, args.seed, str(out / "monitor"), None, args.vec_env)
     eval_env = make_envs(env_kwargs, wrappers, 1, args.eval_seed, None, eval_references)
     if args.resume:
         resume = Path(args.resume)

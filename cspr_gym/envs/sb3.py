@@ -29,21 +29,38 @@ class CSPRVecEnv(VecEnv):
     ``info_keys``: the per-step info entries copied into each robot's info dict (default: all of
     them, as ``DummyVecEnv`` would; ``()`` for speed when nothing reads them). The attributes
     that ``get_attr``/``env_method`` reach are those of the (unwrapped) vector env, the same for
-    every robot (``nominal_params``, ``observation_structure``, ``dt``, ...).
+    every robot (``nominal_params``, ``observation_structure``, ``dt``, ...). ``reward_dtype``:
+    float32 as ``DummyVecEnv`` gives, or the env's float64 for wrappers that add to the reward
+    (then cast it at the end, as :func:`cspr_gym.vec_wrappers.apply_vec_wrappers` does, to get
+    ``DummyVecEnv``'s numbers).
     """
 
-    def __init__(self, env: VectorEnv[Any, Any, Any], info_keys: Sequence[str] | None = None) -> None:
+    def __init__(
+        self,
+        env: VectorEnv[Any, Any, Any],
+        info_keys: Sequence[str] | None = None,
+        reward_dtype: type[np.floating[Any]] = np.float32,
+    ) -> None:
         if not isinstance(env, VectorEnv):
             raise ValueError(f"env must be a gymnasium VectorEnv (e.g. CSPRVectorEnv), got {type(env).__name__}")
+        if reward_dtype not in (np.float32, np.float64):
+            raise ValueError(f"reward_dtype must be numpy.float32 or numpy.float64, got {reward_dtype!r}")
         self.venv = env
         self.info_keys = None if info_keys is None else tuple(info_keys)
+        self.reward_dtype = reward_dtype
         self._actions: NDArray[Any] | None = None
         super().__init__(env.num_envs, env.single_observation_space, env.single_action_space)
 
     @classmethod
-    def make(cls, num_envs: int, info_keys: Sequence[str] | None = None, **env_kwargs: Any) -> CSPRVecEnv:
+    def make(
+        cls,
+        num_envs: int,
+        info_keys: Sequence[str] | None = None,
+        reward_dtype: type[np.floating[Any]] = np.float32,
+        **env_kwargs: Any,
+    ) -> CSPRVecEnv:
         """The adapter over a new ``CSPRVectorEnv(num_envs, **env_kwargs)`` (its arguments: see it)."""
-        return cls(CSPRVectorEnv(num_envs, **env_kwargs), info_keys)
+        return cls(CSPRVectorEnv(num_envs, **env_kwargs), info_keys, reward_dtype)
 
     # --- SB3 VecEnv API -------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
@@ -81,7 +98,7 @@ class CSPRVecEnv(VecEnv):
             obs[dones] = np.asarray(reset_obs)[dones]
             for i, info in zip(np.flatnonzero(dones), _info_list(reset_infos, self.num_envs, None, dones), strict=True):
                 self.reset_infos[i] = info
-        return obs, np.asarray(rewards, dtype=np.float32), dones, info_list
+        return obs, np.asarray(rewards, dtype=self.reward_dtype), dones, info_list
 
     def close(self) -> None:
         """Close the vector env."""

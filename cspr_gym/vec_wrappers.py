@@ -1,0 +1,256 @@
+"""Stable-Baselines3 ``VecEnv`` forms of :mod:`cspr_gym.wrappers`, for the native vector env.
+
+``cspr train --vec-env native`` trains on one batched simulation
+(:class:`cspr_gym.envs.sb3.CSPRVecEnv`) instead of a ``DummyVecEnv`` of single envs. The
+training wrappers then act on all robots at once, with the same transforms
+(:class:`~cspr_gym.wrappers.Residual`, :class:`~cspr_gym.wrappers.TrackingFeatures`) and the
+same numbers, row by row, as the single-env wrappers give each robot: a test steps both
+pipelines side by side and compares them bit for bit. SB3's semantics hold: a robot whose
+episode ends is reset in the same step, its last observation in ``infos[i]["terminal_observation"]``.
+
+:func:`apply_vec_wrappers` reads rl-zoo's ``env_wrapper`` specification, as
+:func:`cspr_gym.wrappers.apply_wrappers` does for one env. Needs the ``rl`` extra.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+from cspr_gym.params import RobotParams
+from cspr_gym.wrappers import Residual, TrackingFeatures, check_alive_bonus, wrapper_specs
+
+
+def _attr(venv: VecEnv, name: str, kind: type) -> Any:
+    """An attribute shared by every robot of ``venv`` (the CSPR env's ``nominal_params``, ...)."""
+    try:
+        value = venv.get_attr(name, [0])[0]
+    except AttributeError:
+        value = None
+    if not isinstance(value, kind):
+        raise ValueError(f"the wrapped VecEnv must provide {name} (a CSPR-v0 VecEnv such as CSPRVecEnv)")
+    return value
+
+
+class VecResidualFeedForward(VecEnvWrapper):
+    """:class:`cspr_gym.wrappers.ResidualFeedForward` for every robot of a ``VecEnv``.
+
+    Action: (N, 3) in [-1, 1], each row a correction of that robot's nominal feed-forward (see
+    :class:`~cspr_gym.wrappers.Residual`); ``infos[i]["residual_torque"]`` is the correction
+    added (N·m). Wrap it directly around the CSPR VecEnv (it needs the raw observations).
+    """
+
+    def __init__(self, venv: VecEnv, mode: str = "force", limit: float = 10.0, bound_tensions: bool = True) -> None:
+        structure = _attr(venv, "observation_structure", dict)
+        self.residual = Residual(_attr(venv, "nominal_params", RobotParams), structure, mode, limit, bound_tensions)
+        super().__init__(venv, action_space=spaces.Box(-1.0, 1.0, (3,), dtype=np.float32))
+        self._last_obs: NDArray[Any] | None = None
+        self._correction: NDArray[np.float64] | None = None
+
+    def reset(self) -> VecEnvObs:
+        """Reset every robot; remember the observations the next actions are based on."""
+        obs = self.venv.reset()
+        self._last_obs = np.asarray(obs)
+        return obs
+
+    def step_async(self, actions: NDArray[Any]) -> None:
+        """Feed-forward plus correction of each robot; ValueError for non-finite or misshapen actions."""
+        if self._last_obs is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, 3) or not np.all(np.isfinite(a)):
+            raise ValueError(f"actions must be finite numbers in [-1, 1] of shape ({self.num_envs}, 3), got {a!r}")
+        feedforward, self._correction = self.residual.torques(self._last_obs, a)
+        self.venv.step_async((feedforward + self._correction).astype(np.float32))
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step; the observations (reset ones for robots that ended) base the next actions."""
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self._last_obs = np.asarray(obs)
+        assert self._correction is not None
+        for info, correction in zip(infos, self._correction, strict=True):
+            info["residual_torque"] = correction
+        return obs, rewards, dones, infos
+
+
+class VecTrackingErrorObservation(VecEnvWrapper):
+    """:class:`cspr_gym.wrappers.TrackingErrorObservation` for every robot of a ``VecEnv``.
+
+    Each robot has its own integral, zeroed when its episode starts; the terminal observation
+    of an ended episode is turned into features too (with the integral of that episode).
+    Place it outside :class:`VecResidualFeedForward`.
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        integral: bool = True,
+        keep: Sequence[str] = ("position", "reference_acceleration"),
+        error_limit: float = 0.05,
+        velocity_error_limit: float = 0.5,
+        integral_limit: float = 0.01,
+        resolution: Sequence[float] | None = None,
+    ) -> None:
+        structure = _attr(venv, "observation_structure", dict)
+        dt = _attr(venv, "dt", float)
+        self.features = TrackingFeatures(
+            structure,
+            dt,
+            integral,
+            keep,
+            error_limit,
+            velocity_error_limit,
+            integral_limit,
+            resolution,
+            num_envs=venv.num_envs,
+        )
+        self.observation_structure = dict(self.features.structure)
+        space = spaces.Box(-np.inf, np.inf, (self.features.size,), dtype=np.float32)
+        super().__init__(venv, observation_space=space)
+
+    def reset(self) -> VecEnvObs:
+        """Reset every robot and its integral."""
+        obs = self.venv.reset()
+        self.features.reset()
+        return self.features(np.asarray(obs))
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step; robots that ended get the features of their terminal observation, then a new integral."""
+        obs, rewards, dones, infos = self.venv.step_wait()
+        raw = np.array(obs)
+        ended = np.flatnonzero(dones)
+        for i in ended:  # the step that ended the episode, as the single wrapper sees it
+            raw[i] = infos[i]["terminal_observation"]
+        features = self.features(raw)
+        if len(ended):
+            for i in ended:
+                infos[i]["terminal_observation"] = features[i].copy()
+            rows = np.asarray(dones, dtype=bool)
+            self.features.reset(rows)
+            features[rows] = self.features(np.asarray(obs)[rows], rows)  # the reset observations
+        return features, rewards, dones, infos
+
+
+class VecAliveBonus(VecEnvWrapper):
+    """:class:`cspr_gym.wrappers.AliveBonus` for every robot of a ``VecEnv``: ``bonus`` per step,
+    ``-termination_penalty`` instead when the robot's episode terminated (not when truncated)."""
+
+    def __init__(self, venv: VecEnv, bonus: float = 1.0, termination_penalty: float = 0.0) -> None:
+        check_alive_bonus(bonus, termination_penalty)
+        super().__init__(venv)
+        self.bonus = float(bonus)
+        self.termination_penalty = float(termination_penalty)
+
+    def reset(self) -> VecEnvObs:
+        """Reset every robot."""
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step and add the bonus or the penalty."""
+        obs, rewards, dones, infos = self.venv.step_wait()
+        terminated = np.array(
+            [bool(d) and not info.get("TimeLimit.truncated", False) for d, info in zip(dones, infos, strict=True)]
+        )
+        extra = np.where(terminated, -self.termination_penalty, self.bonus)
+        return obs, np.asarray(rewards) + extra, dones, infos
+
+
+class VecFloat32Rewards(VecEnvWrapper):
+    """Rewards as float32, cast once at the end of the chain, as ``DummyVecEnv`` stores a single
+    env's (float64) reward: so that a chain over float64 rewards gives ``DummyVecEnv``'s numbers."""
+
+    def reset(self) -> VecEnvObs:
+        """Reset every robot."""
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step and cast the rewards."""
+        obs, rewards, dones, infos = self.venv.step_wait()
+        return obs, np.asarray(rewards, dtype=np.float32), dones, infos
+
+
+class Sealed(VecEnv):
+    """A chain of ``VecEnv`` wrappers presented as one base ``VecEnv``.
+
+    SB3's ``EvalCallback`` copies ``VecNormalize`` statistics by walking the training and the
+    evaluation env's wrappers side by side and requires the same depth; the evaluation env of
+    ``cspr train`` is a ``DummyVecEnv`` of wrapped single envs (their wrappers are ``gym``
+    wrappers, not ``VecEnv`` ones). Sealing the native chain gives both the same structure.
+    Every call goes to the chain's outermost wrapper.
+    """
+
+    def __init__(self, venv: VecEnv) -> None:
+        self.inner = venv
+        super().__init__(venv.num_envs, venv.observation_space, venv.action_space)
+
+    def reset(self) -> VecEnvObs:
+        """Reset the chain."""
+        return self.inner.reset()
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Seed the chain (its base env takes the seeds at the next reset)."""
+        return self.inner.seed(seed)
+
+    def set_options(self, options: list[dict[str, Any]] | dict[str, Any] | None = None) -> None:
+        """Set the chain's reset options."""
+        self.inner.set_options(options)
+
+    def step_async(self, actions: NDArray[Any]) -> None:
+        """Pass the actions down the chain."""
+        self.inner.step_async(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step the chain."""
+        return self.inner.step_wait()
+
+    def close(self) -> None:
+        """Close the chain."""
+        self.inner.close()
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        """The chain's ``get_attr``."""
+        return self.inner.get_attr(attr_name, indices)
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        """The chain's ``set_attr``."""
+        self.inner.set_attr(attr_name, value, indices)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
+        """The chain's ``env_method``."""
+        return self.inner.env_method(method_name, *method_args, indices=indices, **method_kwargs)
+
+    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        """The chain's ``env_is_wrapped``."""
+        return self.inner.env_is_wrapped(wrapper_class, indices)
+
+    def get_images(self) -> Sequence[NDArray[Any] | None]:
+        """The chain's images."""
+        return self.inner.get_images()
+
+
+#: The ``VecEnv`` form of each single-env wrapper of :mod:`cspr_gym.wrappers`, by its dotted name.
+VEC_FORMS: dict[str, type[VecEnvWrapper]] = {
+    "cspr_gym.wrappers.ResidualFeedForward": VecResidualFeedForward,
+    "cspr_gym.wrappers.TrackingErrorObservation": VecTrackingErrorObservation,
+    "cspr_gym.wrappers.AliveBonus": VecAliveBonus,
+}
+
+
+def apply_vec_wrappers(venv: VecEnv, spec: object) -> VecEnv:
+    """Wrap ``venv`` with the ``VecEnv`` forms of rl-zoo's ``env_wrapper`` specification
+    (innermost first), then :class:`VecFloat32Rewards`, and seal the chain (:class:`Sealed`);
+    ValueError for a wrapper that has none."""
+    for name, kwargs in wrapper_specs(spec):
+        if name not in VEC_FORMS:
+            raise ValueError(
+                f"env_wrapper {name!r} has no VecEnv form for the native vector env (those with one: "
+                f"{sorted(VEC_FORMS)}); train with --vec-env dummy"
+            )
+        venv = VEC_FORMS[name](venv, **kwargs)
+    return Sealed(VecFloat32Rewards(venv))
