@@ -5,8 +5,12 @@
 training wrappers then act on all robots at once, with the same transforms
 (:class:`~cspr_gym.wrappers.Residual`, :class:`~cspr_gym.wrappers.TrackingFeatures`) and the
 same numbers, row by row, as the single-env wrappers give each robot: a test steps both
-pipelines side by side and compares them bit for bit. SB3's semantics hold: a robot whose
-episode ends is reset in the same step, its last observation in ``infos[i]["terminal_observation"]``.
+pipelines side by side and compares them bit for bit. (Bit for bit in the rewards too when
+the base env gives float64 rewards, ``CSPRVecEnv(..., reward_dtype=numpy.float64)``, as
+``cspr train`` makes it: the chain casts them to float32 once at its end, as ``DummyVecEnv``
+stores a single env's reward; over float32 rewards the alive bonus is added after a rounding.)
+SB3's semantics hold: a robot whose episode ends is reset in the same step, its last
+observation in ``infos[i]["terminal_observation"]``.
 
 :func:`apply_vec_wrappers` reads rl-zoo's ``env_wrapper`` specification, as
 :func:`cspr_gym.wrappers.apply_wrappers` does for one env. Needs the ``rl`` extra.
@@ -20,7 +24,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from cspr_gym.params import RobotParams
@@ -114,6 +119,13 @@ class VecTrackingErrorObservation(VecEnvWrapper):
         space = spaces.Box(-np.inf, np.inf, (self.features.size,), dtype=np.float32)
         super().__init__(venv, observation_space=space)
 
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        """``observation_structure`` is this wrapper's (the features'), as the single wrapper's;
+        the rest comes from the wrapped env."""
+        if attr_name == "observation_structure":
+            return [dict(self.observation_structure) for _ in self._get_indices(indices)]
+        return self.venv.get_attr(attr_name, indices)
+
     def reset(self) -> VecEnvObs:
         """Reset every robot and its integral."""
         obs = self.venv.reset()
@@ -191,7 +203,15 @@ class Sealed(VecEnv):
 
     def reset(self) -> VecEnvObs:
         """Reset the chain."""
-        return self.inner.reset()
+        obs = self.inner.reset()
+        self.reset_infos = self._innermost().reset_infos
+        return obs
+
+    def _innermost(self) -> VecEnv:
+        env = self.inner
+        while isinstance(env, VecEnvWrapper):
+            env = env.venv
+        return env
 
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """Seed the chain (its base env takes the seeds at the next reset)."""
@@ -226,7 +246,11 @@ class Sealed(VecEnv):
         return self.inner.env_method(method_name, *method_args, indices=indices, **method_kwargs)
 
     def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-        """The chain's ``env_is_wrapped``."""
+        """The chain's ``env_is_wrapped``; for SB3's ``Monitor``: whether the chain holds a
+        ``VecMonitor`` (its episode statistics are what ``evaluate_policy`` then reads, the
+        env's own returns rather than the shaped training reward)."""
+        if wrapper_class is Monitor and is_vecenv_wrapped(self.inner, VecMonitor):
+            return [True for _ in self._get_indices(indices)]
         return self.inner.env_is_wrapped(wrapper_class, indices)
 
     def get_images(self) -> Sequence[NDArray[Any] | None]:

@@ -1,5 +1,7 @@
 """The choice between one thread and several (cspr_gym.envs.threads), on synthetic timings."""
 
+from typing import Any
+
 import numpy as np
 
 from cspr_gym.envs import CSPRVectorEnv
@@ -21,7 +23,7 @@ def test_keeps_parallel_when_it_is_faster_and_probes_less_and_less() -> None:
     choice = ThreadChoice(parallel=True, adaptive=True)
     modes = _run(choice, 3 * ThreadChoice.PROBE_MAX, {True: 0.5e-3, False: 1.0e-3})
     serial = [k for k, m in enumerate(modes) if not m]
-    assert modes[0] and 0 < len(serial) < 10 * ThreadChoice.PROBE_STEPS  # a handful of probes
+    assert modes[0] and 0 < len(serial) < 12 * (ThreadChoice.PROBE_STEPS + 1)  # a dozen probes at most
     starts = [k for k in serial if modes[k - 1]]
     assert all(not modes[k] for s in starts for k in range(s, s + ThreadChoice.PROBE_STEPS))
     assert np.diff(starts)[-1] >= ThreadChoice.PROBE_MAX  # the probes back off
@@ -56,6 +58,46 @@ def test_a_stalled_parallel_step_goes_back_to_one_thread_at_once() -> None:
     jitter.add(0.5e-3)  # 5x, but only 0.4 ms more: scheduling jitter, not a lost core
     jitter.begin_step()
     assert jitter.parallel
+
+
+def _run_with(choice: ThreadChoice, steps: int, cost: Any) -> list[bool]:
+    """As ``_run``, the cost a function of (parallel, steps since the choice last changed)."""
+    modes: list[bool] = []
+    for _ in range(steps):
+        choice.begin_step()
+        run = 0
+        while run < len(modes) and modes[-1 - run] == choice.parallel:
+            run += 1
+        modes.append(choice.parallel)
+        choice.add(cost(choice.parallel, run))
+    return modes
+
+
+def test_warm_up_and_wake_up_steps_do_not_count() -> None:
+    # the first step after each change (threads waking) and the first steps of all (threads
+    # starting) are slow; the averages must hold only the steady costs
+    slow = {True: 0.5e-3, False: 1.0e-3}
+    choice = ThreadChoice(parallel=True, adaptive=True)
+    modes = _run_with(choice, 5000, lambda par, run: 1.0 if run == 0 else slow[par])
+    assert choice.averages() == {"parallel": 0.5e-3, "one_thread": 1.0e-3}
+    assert sum(modes) > 0.99 * len(modes)
+
+
+def test_parallel_must_win_by_the_margin() -> None:
+    # 10 % faster is not enough: one thread is kept (its worst case is milder)
+    choice = ThreadChoice(parallel=True, adaptive=True)
+    modes = _run(choice, 2000, {True: 0.9e-3, False: 1.0e-3})
+    assert not any(modes[-500:])
+    assert ThreadChoice.MARGIN < 0.9
+
+
+def test_probe_cost_stays_bounded_when_parallel_is_much_slower() -> None:
+    cost = {True: 40e-3, False: 1.0e-3}  # far beyond the 5-20x seen with a busy core
+    choice = ThreadChoice(parallel=True, adaptive=True)
+    modes = _run(choice, 60_000, cost)
+    tail = modes[1000:]
+    spent = sum(cost[m] for m in tail)
+    assert spent <= (1 + ThreadChoice.OVERHEAD) * cost[False] * len(tail)
 
 
 def test_not_adaptive_keeps_the_given_choice() -> None:

@@ -79,3 +79,25 @@ def test_alive_bonus_penalizes_termination_only() -> None:
     _, rewards, _, _ = wrapped.step_wait()
     np.testing.assert_array_equal(rewards, [-301.0, 0.0, 0.0])
     assert rewards.dtype == np.float64  # cast to float32 once, at the end of the chain
+
+
+def test_sealed_chain_passes_seeds_and_shows_its_monitor() -> None:
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    def build() -> Any:
+        return VecNormalize(make_envs({"reference": "random"}, PPO["env_wrapper"], 2, 0, None, None, "native"))
+
+    def paths(env: Any, seed: int) -> list[str]:
+        env.seed(seed)
+        env.reset()
+        return [info["reference_name"] for info in env.venv.reset_infos]
+
+    a, b = build(), build()
+    assert paths(a, 7) == paths(b, 7)  # the seed reached the robots: the same random paths
+    assert paths(a, 8) != paths(b, 7)
+    sealed = a.venv
+    assert sealed.env_is_wrapped(Monitor) == [True, True]  # evaluate_policy reads VecMonitor's episodes
+    structure = sealed.get_attr("observation_structure")[0]
+    assert set(structure) == {"error", "velocity_error", "integral_error"}  # the features', not the raw env's
+    assert len(sealed.reset_infos) == 2 and "reference_name" in sealed.reset_infos[0]

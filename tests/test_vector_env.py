@@ -202,7 +202,7 @@ def _step_in_child(queue: Any) -> None:
     env = CSPRVectorEnv(PARALLEL_MIN_ROBOTS)
     env.reset(seed=0)
     obs = env.step(np.zeros((PARALLEL_MIN_ROBOTS, 3)))[0]
-    queue.put(obs.sum())
+    queue.put((obs.sum(), env._sim.threads.parallel_steps))
 
 
 def test_threads_in_a_forked_child() -> None:
@@ -210,20 +210,20 @@ def test_threads_in_a_forked_child() -> None:
     env = CSPRVectorEnv(PARALLEL_MIN_ROBOTS)
     env.reset(seed=0)
     expected = env.step(np.zeros((PARALLEL_MIN_ROBOTS, 3)))[0].sum()
-    assert env._sim.num_threads > 1 or (os.cpu_count() or 1) == 1
+    assert env._sim.num_threads > 1 or len(os.sched_getaffinity(0)) == 1
     ctx = multiprocessing.get_context("fork")
     queue = ctx.Queue()
     child = ctx.Process(target=_step_in_child, args=(queue,))
     child.start()
     child.join(60)
     assert child.exitcode == 0
-    assert queue.get(timeout=5) == expected
+    assert queue.get(timeout=5) == (expected, 0)  # same numbers, no parallel step
 
 
 def test_default_thread_count() -> None:
     config = CSPRVectorEnv(1).config
     assert Simulation(config, PARALLEL_MIN_ROBOTS - 1).num_threads == 1
-    assert Simulation(config, PARALLEL_MIN_ROBOTS).num_threads == min(os.cpu_count() or 1, MAX_THREADS)
+    assert Simulation(config, PARALLEL_MIN_ROBOTS).num_threads == min(len(os.sched_getaffinity(0)), MAX_THREADS)
     assert Simulation(config, 1, num_threads=4).num_threads == 1  # never more ranges than robots
 
 
@@ -391,11 +391,21 @@ def test_bench_threads_and_busy_cores(tmp_path: Any) -> None:
 
     out = tmp_path / "bench.json"
     argv = ["bench", "--steps", "20", "--vector-sizes", "3", "--vector-robot-steps", "30", "--repeats", "1"]
-    assert main([*argv, "--controllers", "", "--threads", "2", "--busy-cores", "1", "--json", str(out)]) == 0
+    assert main([*argv, "--controllers", "", "--num-threads", "2", "--busy-cores", "1", "--json", str(out)]) == 0
     record = json.loads(out.read_text())
     assert record["busy_cores"] == 1 and record["vector_num_threads_argument"] == 2
     assert record["vector_threads"] == {"3": 2}
     assert record["vector_parallel_share"] == {"3": 1.0}  # a given thread count is kept on every step
     assert set(record["vector_steps_per_s_one_thread"]) == {"3"}
-    assert main([*argv, "--threads", "0"]) == 2
+    assert main([*argv, "--num-threads", "0"]) == 2
     assert main([*argv, "--busy-cores", "-1"]) == 2
+
+
+def test_bench_profile_writes_reports(tmp_path: Any) -> None:
+    pytest.importorskip("pyinstrument")
+    from cspr_gym.cli import main
+
+    argv = ["bench", "--steps", "20", "--vector-sizes", "1,3", "--vector-robot-steps", "30", "--repeats", "1"]
+    assert main([*argv, "--controllers", "", "--profile", str(tmp_path)]) == 0
+    assert "env_steps_per_s" in (tmp_path / "profile_single.txt").read_text()
+    assert "vector_steps_per_s" in (tmp_path / "profile_vector_3.txt").read_text()

@@ -56,7 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="robot-steps per vector env measurement (at least 10 steps each; default: 200000)",
     )
     p.add_argument(
-        "--threads",
+        "--num-threads",
         type=int,
         default=None,
         help="num_threads of the vector env (default: its own choice, measured while it runs)",
@@ -76,6 +76,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "envs and controllers on a shared machine (default: 0)",
     )
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the results as JSON here")
+    p.add_argument(
+        "--profile",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="then profile the single env and the vector env at the largest N with pyinstrument "
+        "(the dev extra): text reports profile_single.txt, profile_vector_<N>.txt in DIR",
+    )
     p.set_defaults(func=run)
 
 
@@ -221,12 +229,12 @@ def _measure(args: argparse.Namespace) -> dict[str, Any]:
     record["vector_threads"] = {}
     record["vector_steps_per_s_one_thread"] = {}  # where the default is several threads
     robot_steps = _positive(args.vector_robot_steps, "--vector-robot-steps")
-    if args.threads is not None:
-        _positive(args.threads, "--threads")
-    record["vector_num_threads_argument"] = args.threads
+    if args.num_threads is not None:
+        _positive(args.num_threads, "--num-threads")
+    record["vector_num_threads_argument"] = args.num_threads
     record["vector_parallel_share"] = {}
     for n in sizes:
-        rate, threads, share = vector_steps_per_s(n, robot_steps, repeats, args.seed, args.threads)
+        rate, threads, share = vector_steps_per_s(n, robot_steps, repeats, args.seed, args.num_threads)
         record["vector_steps_per_s"][str(n)] = rate
         record["vector_threads"][str(n)] = threads
         record["vector_parallel_share"][str(n)] = share
@@ -291,12 +299,40 @@ def format_report(record: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def profile(directory: Path, sizes: list[int], steps: int, robot_steps: int, seed: int) -> list[Path]:
+    """Text reports (pyinstrument) of ``steps`` single-env steps and of the vector env at the largest N."""
+    try:
+        from pyinstrument import Profiler
+    except ImportError as exc:  # cspr's main turns this into exit code 3
+        raise ImportError("cspr bench --profile needs pyinstrument: pip install cspr-gym[dev]") from exc
+    directory.mkdir(parents=True, exist_ok=True)
+    n = max(sizes)
+    runs: list[tuple[str, Callable[[], object]]] = [
+        ("single", lambda: env_steps_per_s("CSPR-v0", steps, 1, seed)),
+        (f"vector_{n}", lambda: vector_steps_per_s(n, robot_steps, 1, seed)),
+    ]
+    written = []
+    for label, run_once in runs:
+        profiler = Profiler(interval=0.0002)
+        profiler.start()
+        run_once()
+        profiler.stop()
+        path = directory / f"profile_{label}.txt"
+        path.write_text(profiler.output_text(unicode=True, color=False, show_all=False))
+        written.append(path)
+    return written
+
+
 def run(args: argparse.Namespace) -> int:
-    """Measure, print, and write the JSON."""
+    """Measure, print, and write the JSON (and the profiles)."""
     record = measure(args)
     print(format_report(record))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(record, indent=2) + "\n")
         print(f"wrote {args.json}")
+    if args.profile is not None:
+        sizes = [int(s) for s in args.vector_sizes.split(",")]
+        for path in profile(args.profile, sizes, args.steps, args.vector_robot_steps, args.seed):
+            print(f"wrote {path}")
     return 0

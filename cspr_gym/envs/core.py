@@ -8,7 +8,6 @@ arrays. :class:`~cspr_gym.envs.cspr_env.CSPREnv` runs it with N = 1; the vector 
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,7 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cspr_gym import physics, references
 from cspr_gym.disturbances import DisturbanceConfig, ForceProfiles, RandomizationConfig, randomize_params
-from cspr_gym.envs.threads import ParallelState, ThreadChoice, thread_scratch
+from cspr_gym.envs.threads import ParallelState, ThreadChoice, thread_scratch, usable_cpus
 from cspr_gym.params import RobotParams
 from cspr_gym.physics import njit_noalloc, njit_noalloc_using, prange
 from cspr_gym.references import Reference, polyline_distance
@@ -624,7 +623,7 @@ class Simulation:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         adaptive = num_threads is None
         if num_threads is None:  # threads pay off from a few dozen robots, on an idle machine
-            num_threads = 1 if num_envs < PARALLEL_MIN_ROBOTS else min(os.cpu_count() or 1, MAX_THREADS)
+            num_threads = 1 if num_envs < PARALLEL_MIN_ROBOTS else min(usable_cpus(), MAX_THREADS)
         check_count("num_threads", num_threads, 1)
         #: The robots are split into this many contiguous ranges, stepped in parallel by numba's
         #: threads (``prange``); the results do not depend on it.
@@ -786,7 +785,9 @@ class Simulation:
         the step runs in one thread (``self.threads``; always in a child forked after OpenMP
         started, see :class:`~cspr_gym.envs.threads.ParallelState`), else the ranges in parallel
         (the kernel's form in ``_IN_RANGES``)."""
-        if not self.threads.parallel or ParallelState.forbidden:
+        if ParallelState.forbidden and self.threads.parallel:  # a forked child: one thread from now on
+            self.threads = ThreadChoice(parallel=False, adaptive=False)
+        if not self.threads.parallel:
             if self.num_threads == 1:
                 kernel(0, self.num_envs, 0, *args)
                 return

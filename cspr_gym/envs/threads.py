@@ -27,6 +27,14 @@ from cspr_gym import physics
 SCRATCH_GAP_BYTES = 128
 
 
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity, e.g. ``taskset`` or a container's cpuset), else all."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # pragma: no cover - not on Linux
+        return os.cpu_count() or 1
+
+
 def thread_scratch(threads: int, rows: int, cols: int) -> NDArray[np.float64]:
     """Float scratch of ``rows`` × ``cols`` per thread (block ``[thread]``), with unused rows
     after each block so that the blocks lie ``SCRATCH_GAP_BYTES`` apart (C-contiguous, as the
@@ -69,17 +77,19 @@ class ThreadChoice:
     where its threads start, do not count). Now and then the other choice runs instead for
     ``PROBE_STEPS`` steps (a probe), after one more step that does not count (threads that slept
     wake up; ``WARM_UP`` steps for a choice not measured yet), and the probe's mean time replaces
-    that choice's older figure: after ``FIRST_PROBE`` steps, then at intervals
-    that double from ``PROBE_MIN`` to ``PROBE_MAX`` steps while the probes confirm the choice,
-    and from ``PROBE_MIN`` again when the choice changes. A probe that confirms the choice and
-    was k times slower puts the next one at least ``PROBE_STEPS`` · (k - 1) / ``OVERHEAD`` steps
-    later, so that probing costs at most that share of the time (a parallel step on a busy
-    machine can take 16 times a one-thread step). The choice leans to one thread, whose worst case
-    is mild: parallel is chosen only if it took less than ``MARGIN`` times one thread's time, and
-    two of the last ``STALL_WINDOW`` parallel steps slower than ``STALL`` times one thread's time
-    and by more than ``STALL_SECONDS`` (a thread waited for a core: that takes a time slice of the
-    OS scheduler, milliseconds) go back to one thread at once. One such step alone does not: on
-    these virtual machines a parallel step stalls for ~50 ms now and then even when idle.
+    that choice's older figure: after ``FIRST_PROBE`` steps, then at intervals that double from
+    ``PROBE_MIN`` to ``PROBE_MAX`` steps while the probes confirm the choice, and from
+    ``PROBE_MIN`` again when the choice changes. A probe that confirms the choice and was k times
+    slower puts the next one at least (``PROBE_STEPS`` + 1) · (k - 1) / ``OVERHEAD`` steps later,
+    so that probing costs at most that share of the time while k stays below about 80 (the
+    ``PROBE_MAX`` cap; a parallel step on a busy machine took 5–20 times a one-thread step).
+
+    The choice leans to one thread, whose worst case is mild: parallel is chosen only if it took
+    less than ``MARGIN`` times one thread's time, and two of the last ``STALL_WINDOW`` parallel
+    steps slower than ``STALL`` times one thread's time and by more than ``STALL_SECONDS`` (a
+    thread waited for a core: that takes a time slice of the OS scheduler, milliseconds) go back
+    to one thread at once. One such step alone does not: on these virtual machines a parallel
+    step stalls for ~50 ms now and then even when idle.
     With ``adaptive=False`` the choice stays ``parallel``.
     """
 
@@ -88,7 +98,7 @@ class ThreadChoice:
     FIRST_PROBE = 4
     PROBE_STEPS = 3
     PROBE_MIN = 16
-    PROBE_MAX = 4096
+    PROBE_MAX = 16384
     OVERHEAD = 0.02
     MARGIN = 0.8
     STALL = 4.0
@@ -110,6 +120,7 @@ class ThreadChoice:
         self._probe_sum = 0.0
         self._probe_count = 0
         self._stalls = 0  # bit k: the k-th last parallel step stalled
+        self._woke = False  # the current step is the first after a change of choice
         #: Steps begun, and those of them run in parallel.
         self.steps = 0
         self.parallel_steps = 0
@@ -136,24 +147,27 @@ class ThreadChoice:
         probing = mode != self._preferred
         if self._timed:
             self._seen[mode] += 1
-            if self._seen[mode] > self.WARM_UP:
-                if probing:
-                    if self._probe_left <= self.PROBE_STEPS:  # not the probe's first step
-                        self._probe_sum += self._spent
-                        self._probe_count += 1
-                else:
-                    old = self._average[mode]
-                    self._average[mode] = self._spent if old is None else old + self.SMOOTHING * (self._spent - old)
-                    one = self._average[False]
-                    if mode and one is not None:
-                        # a thread waited for a core (jitter is shorter)
-                        lost = self._spent > max(self.STALL * one, one + self.STALL_SECONDS)
-                        self._stalls = ((self._stalls << 1) | lost) & ((1 << self.STALL_WINDOW) - 1)
-                        if self._stalls.bit_count() >= 2:
-                            self._preferred = self.parallel = False
-                            self._stalls = 0
-                            self._interval = min(2 * self._interval, self.PROBE_MAX)
-                            self._until_probe = self._interval
+            counted = self._seen[mode] > self.WARM_UP and not self._woke
+            self._woke = False
+            if counted and probing:
+                self._probe_sum += self._spent
+                self._probe_count += 1
+            elif counted:
+                old = self._average[mode]
+                self._average[mode] = self._spent if old is None else old + self.SMOOTHING * (self._spent - old)
+                one = self._average[False]
+                if mode and one is not None:
+                    # a thread waited for a core (jitter is shorter)
+                    lost = self._spent > max(self.STALL * one, one + self.STALL_SECONDS)
+                    self._stalls = ((self._stalls << 1) | lost) & ((1 << self.STALL_WINDOW) - 1)
+                    if self._stalls.bit_count() >= 2:
+                        self._preferred = False
+                        self._stalls = 0
+                        self._interval = min(2 * self._interval, self.PROBE_MAX)
+                        self._until_probe = self._interval
+                        self._spent, self._timed = 0.0, False
+                        self._switch(False)
+                        return
         self._spent, self._timed = 0.0, False
         if probing:
             self._probe_left -= 1
@@ -163,14 +177,19 @@ class ThreadChoice:
                 self._average[mode] = self._probe_sum / self._probe_count
             self._judge()
             self._until_probe = self._interval
-            self.parallel = self._preferred
+            self._switch(self._preferred)
             return
         self._until_probe -= 1
         if self._until_probe <= 0:
             other = not self._preferred
-            self._probe_left = self.PROBE_STEPS + (1 if self._seen[other] > self.WARM_UP else self.WARM_UP)
+            self._probe_left = (1 if self._seen[other] > self.WARM_UP else self.WARM_UP) + self.PROBE_STEPS
             self._probe_sum, self._probe_count = 0.0, 0
-            self.parallel = other
+            self._switch(other)
+
+    def _switch(self, parallel: bool) -> None:
+        """Run the next step with ``parallel``; its first step after a change does not count."""
+        self._woke = self._woke or parallel != self.parallel
+        self.parallel = parallel
 
     def _judge(self) -> None:
         """After a probe: keep or change the choice, and space the next probe."""
@@ -180,7 +199,7 @@ class ThreadChoice:
         parallel = par < self.MARGIN * one
         if parallel == self._preferred:
             ratio = max(par, one) / max(min(par, one), 1e-12)
-            spaced = math.ceil(self.PROBE_STEPS * (ratio - 1.0) / self.OVERHEAD)
+            spaced = math.ceil((self.PROBE_STEPS + 1) * (ratio - 1.0) / self.OVERHEAD)
             self._interval = min(max(2 * self._interval, spaced), self.PROBE_MAX)
         else:
             self._preferred = parallel
