@@ -42,6 +42,9 @@ try:  # numba is a dependency; the fallback keeps the package importable without
     from numba import prange
 
     HAVE_NUMBA = True
+    #: numba options of the kernels that allocate nothing; ``_nrt`` is a private numba option,
+    #: stable since numba 0.3x.
+    _NOALLOC: dict[str, Any] = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True, "_nrt": False}
 
     def njit(fn: F) -> F:
         """Compile with numba (cached), or return the function unchanged without numba."""
@@ -56,18 +59,14 @@ try:  # numba is a dependency; the fallback keeps the package importable without
         A kernel that tries to allocate fails to compile, so the contract is checked. It also
         releases the GIL, so threads can run it on disjoint robots.
         """
-        options: dict[str, Any] = {"_nrt": False}  # a private numba option, stable since numba 0.3x
-        return _njit(cache=True, fastmath=False, error_model="numpy", nogil=True, **options)(fn)  # type: ignore[no-any-return]
+        return _njit(**_NOALLOC)(fn)  # type: ignore[no-any-return]
 
     def njit_parallel_noalloc(fn: F) -> F:
         """:func:`njit_noalloc` with numba's parallel loops: the iterations of a ``prange`` loop
         in ``fn`` run in numba's threads (its threading layer; OpenMP where present, which hands
         work to its threads in about 2 µs, against ~90 µs for a Python thread pool on these
         machines, measured)."""
-        options: dict[str, Any] = {"_nrt": False}
-        return _njit(  # type: ignore[no-any-return]
-            cache=True, fastmath=False, error_model="numpy", nogil=True, parallel=True, **options
-        )(fn)
+        return _njit(**_NOALLOC, parallel=True)(fn)  # type: ignore[no-any-return]
 
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False

@@ -258,7 +258,7 @@ class TrackingFeatures:
                 self._integral = after
             else:
                 self._integral[rows] = after
-            parts.append(after.copy())
+            parts.append(after)
         if self.resolution is not None:
             parts = [np.sign(x) * np.log1p(np.abs(x) / r) for x, r in zip(parts, self.resolution, strict=False)]
         parts += [np.clip(obs[..., s[k]], -_KEEP_LIMIT, _KEEP_LIMIT) for k in self.keep]

@@ -177,32 +177,19 @@ def _spin() -> None:  # pragma: no cover - runs in a child process until it is t
         pass
 
 
-def measure(args: argparse.Namespace) -> dict[str, Any]:
-    """Every measurement of ``cspr bench``, as the JSON record (with ``--busy-cores`` spinning
-    processes alive throughout)."""
-    if args.busy_cores < 0:
-        raise ValueError(f"--busy-cores must be >= 0, got {args.busy_cores}")
-    context = multiprocessing.get_context("spawn")
-    spinners = [context.Process(target=_spin, daemon=True) for _ in range(args.busy_cores)]
-    for process in spinners:
-        process.start()
+def _vector_sizes(args: argparse.Namespace) -> list[int]:
+    """The robot counts of ``--vector-sizes``; ValueError unless positive integers."""
     try:
-        record = _measure(args)
-    finally:
-        for process in spinners:
-            process.terminate()
-            process.join()
-    record["busy_cores"] = args.busy_cores
-    return record
-
-
-def _measure(args: argparse.Namespace) -> dict[str, Any]:
-    steps = _positive(args.steps, "--steps")
-    repeats = _positive(args.repeats, "--repeats")
-    try:
-        sizes = [_positive(int(s), "--vector-sizes") for s in args.vector_sizes.split(",")]
+        return [_positive(int(s), "--vector-sizes") for s in args.vector_sizes.split(",")]
     except ValueError as exc:
         raise ValueError(f"--vector-sizes must be positive integers separated by commas: {exc}") from None
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    """Every measurement of ``cspr bench``, as the JSON record."""
+    steps = _positive(args.steps, "--steps")
+    repeats = _positive(args.repeats, "--repeats")
+    sizes = _vector_sizes(args)
     record: dict[str, Any] = {
         "machine": {
             "cpu_count": os.cpu_count(),
@@ -239,9 +226,8 @@ def _measure(args: argparse.Namespace) -> dict[str, Any]:
         record["vector_threads"][str(n)] = threads
         record["vector_parallel_share"][str(n)] = share
         if threads > 1:
-            record["vector_steps_per_s_one_thread"][str(n)] = vector_steps_per_s(n, robot_steps, repeats, args.seed, 1)[
-                0
-            ]
+            one_thread, _, _ = vector_steps_per_s(n, robot_steps, repeats, args.seed, 1)
+            record["vector_steps_per_s_one_thread"][str(n)] = one_thread
     record["controller_reference"] = args.reference
     record["controllers_skipped"] = {}
     for name in [c for c in args.controllers.split(",") if c]:
@@ -260,6 +246,7 @@ def _measure(args: argparse.Namespace) -> dict[str, Any]:
         record[f"{key}_steps"] = int(times.size)
         record[f"{key}_budget_ratio"] = BUDGET_S / median  # this many steps fit in one control period
     record["machine"]["load_average_after"] = list(os.getloadavg())
+    record["busy_cores"] = args.busy_cores
     return record
 
 
@@ -324,15 +311,26 @@ def profile(directory: Path, sizes: list[int], steps: int, robot_steps: int, see
 
 
 def run(args: argparse.Namespace) -> int:
-    """Measure, print, and write the JSON (and the profiles)."""
-    record = measure(args)
-    print(format_report(record))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(record, indent=2) + "\n")
-        print(f"wrote {args.json}")
-    if args.profile is not None:
-        sizes = [int(s) for s in args.vector_sizes.split(",")]
-        for path in profile(args.profile, sizes, args.steps, args.vector_robot_steps, args.seed):
-            print(f"wrote {path}")
+    """Measure, print, and write the JSON (and the profiles), with ``--busy-cores`` spinning
+    processes alive throughout."""
+    if args.busy_cores < 0:
+        raise ValueError(f"--busy-cores must be >= 0, got {args.busy_cores}")
+    context = multiprocessing.get_context("spawn")
+    spinners = [context.Process(target=_spin, daemon=True) for _ in range(args.busy_cores)]
+    for process in spinners:
+        process.start()
+    try:
+        record = measure(args)
+        print(format_report(record))
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(record, indent=2) + "\n")
+            print(f"wrote {args.json}")
+        if args.profile is not None:
+            for path in profile(args.profile, _vector_sizes(args), args.steps, args.vector_robot_steps, args.seed):
+                print(f"wrote {path}")
+    finally:
+        for process in spinners:
+            process.terminate()
+            process.join()
     return 0

@@ -586,6 +586,9 @@ def _observe(
                 clipped[n] = True
 
 
+# One parallel form per kernel, not one generic form taking the kernel as an argument: numba
+# does not cache a function that takes another compiled function (it would compile anew in
+# every process, ~0.5 s per kernel; measured).
 @njit_noalloc_using(physics, references, parallel=True)
 def _advance_ranges(bounds: NDArray[np.int64], *args: Any) -> None:
     """:func:`_advance` on the robot ranges ``bounds[k]`` to ``bounds[k + 1] - 1``, in numba's threads."""
@@ -622,7 +625,7 @@ class Simulation:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         adaptive = num_threads is None
-        if num_threads is None:  # threads pay off from a few dozen robots, on an idle machine
+        if num_threads is None:  # threads pay off from a few hundred robots, on an idle machine
             num_threads = 1 if num_envs < PARALLEL_MIN_ROBOTS else min(usable_cpus(), MAX_THREADS)
         check_count("num_threads", num_threads, 1)
         #: The robots are split into this many contiguous ranges, stepped in parallel by numba's
@@ -784,20 +787,17 @@ class Simulation:
         """``kernel(lo, hi, thread, *args)`` on every robot range: one call for all robots when
         the step runs in one thread (``self.threads``; always in a child forked after OpenMP
         started, see :class:`~cspr_gym.envs.threads.ParallelState`), else the ranges in parallel
-        (the kernel's form in ``_IN_RANGES``)."""
+        (the kernel's form in ``_IN_RANGES``); timed for the thread choice when it measures."""
         if ParallelState.forbidden and self.threads.parallel:  # a forked child: one thread from now on
             self.threads = ThreadChoice(parallel=False, adaptive=False)
-        if not self.threads.parallel:
-            if self.num_threads == 1:
-                kernel(0, self.num_envs, 0, *args)
-                return
-            t0 = time.perf_counter()
-            kernel(0, self.num_envs, 0, *args)
-        else:
+        t0 = time.perf_counter() if self.threads.adaptive else 0.0
+        if self.threads.parallel:
             ParallelState.started = True
-            t0 = time.perf_counter()
             _IN_RANGES[kernel](self._range_bounds, *args)
-        self.threads.add(time.perf_counter() - t0)
+        else:
+            kernel(0, self.num_envs, 0, *args)
+        if self.threads.adaptive:
+            self.threads.add(time.perf_counter() - t0)
 
     # --- one agent step ------------------------------------------------------------------
     def _shaped_actions(self, actions: object) -> FloatArray:

@@ -145,30 +145,30 @@ class ThreadChoice:
             return
         mode = self.parallel
         probing = mode != self._preferred
-        if self._timed:
+        spent, timed = self._spent, self._timed
+        self._spent, self._timed = 0.0, False
+        if timed:
             self._seen[mode] += 1
             counted = self._seen[mode] > self.WARM_UP and not self._woke
             self._woke = False
             if counted and probing:
-                self._probe_sum += self._spent
+                self._probe_sum += spent
                 self._probe_count += 1
             elif counted:
                 old = self._average[mode]
-                self._average[mode] = self._spent if old is None else old + self.SMOOTHING * (self._spent - old)
+                self._average[mode] = spent if old is None else old + self.SMOOTHING * (spent - old)
                 one = self._average[False]
                 if mode and one is not None:
                     # a thread waited for a core (jitter is shorter)
-                    lost = self._spent > max(self.STALL * one, one + self.STALL_SECONDS)
+                    lost = spent > max(self.STALL * one, one + self.STALL_SECONDS)
                     self._stalls = ((self._stalls << 1) | lost) & ((1 << self.STALL_WINDOW) - 1)
                     if self._stalls.bit_count() >= 2:
                         self._preferred = False
                         self._stalls = 0
                         self._interval = min(2 * self._interval, self.PROBE_MAX)
                         self._until_probe = self._interval
-                        self._spent, self._timed = 0.0, False
                         self._switch(False)
                         return
-        self._spent, self._timed = 0.0, False
         if probing:
             self._probe_left -= 1
             if self._probe_left > 0:
