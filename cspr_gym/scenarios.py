@@ -27,7 +27,7 @@ from cspr_gym.disturbances import DisturbanceConfig, GustDisturbance, ImpulseDis
 from cspr_gym.envs.core import SimulationConfig
 from cspr_gym.params import RobotParams
 from cspr_gym.references import Reference
-from cspr_gym.sensors import SensorConfig, check_count
+from cspr_gym.sensors import SensorConfig
 
 
 @dataclass(frozen=True)
@@ -49,8 +49,7 @@ class Scenario:
     randomization: RandomizationConfig | None = None
 
     def __post_init__(self) -> None:
-        check_count("torque_delay", self.torque_delay, 0)
-        # SimulationConfig validates the types of the rest, once, here.
+        # SimulationConfig validates every field (types, torque_delay >= 0), once, here.
         SimulationConfig(**self.env_kwargs())
 
     def env_kwargs(self) -> dict[str, Any]:
