@@ -7,9 +7,10 @@ micrometre; it is the floor every feedback controller has to beat under realisti
 
 from __future__ import annotations
 
-from baselines.base import Controller, FloatArray
 from cspr_gym import physics
 from cspr_gym.params import RobotParams
+
+from .base import Controller, FloatArray
 
 
 class FeedForward(Controller):

@@ -31,9 +31,10 @@ import scipy.linalg
 import scipy.sparse
 from numpy.typing import ArrayLike
 
-from baselines.base import Controller, FloatArray
 from cspr_gym import physics
 from cspr_gym.params import RobotParams
+
+from .base import Controller, FloatArray
 
 __all__ = [
     "MPC",

@@ -25,9 +25,10 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from baselines.base import Controller, FloatArray
 from cspr_gym import physics
 from cspr_gym.params import RobotParams
+
+from .base import Controller, FloatArray
 
 __all__ = ["DEFAULT_BANDWIDTH", "PID", "pole_placement_gains", "sampled_axis_loop"]
 

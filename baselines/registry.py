@@ -12,51 +12,55 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from baselines.base import PolicyPredictor
-from baselines.mpc import MPC
+from cspr_gym import evaluation
+from cspr_gym.metrics import Episode
 from cspr_gym.params import RobotParams
+from cspr_gym.references import Reference
+
+from .base import PolicyPredictor
+from .mpc import MPC
 
 Factory = Callable[[RobotParams, dict[str, slice]], PolicyPredictor]
 
 
 def _feedforward(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
-    from baselines.feedforward import FeedForward
+    from .feedforward import FeedForward
 
     return FeedForward(params, structure)
 
 
 def _mpc(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
-    from baselines.mpc import MPC
+    from .mpc import MPC
 
     return MPC(params, structure)
 
 
 def _mpc_np80(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
-    from baselines.mpc import MPC
+    from .mpc import MPC
 
     return MPC(params, structure, prediction_horizon=80)  # Table 1's R_Y = I_240 = I_{3·80}
 
 
 def _mpc_preview(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
-    from baselines.mpc import MPC
+    from .mpc import MPC
 
     return MPC(params, structure, preview=True, control_horizon=5)
 
 
 def _pid(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
-    from baselines.pid import PID
+    from .pid import PID
 
     return PID(params, structure, anti_windup=False)
 
 
 def _rl(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
-    from baselines.rl import RLController
+    from .rl import RLController
 
     return RLController(params, structure)  # the shipped agent, baselines/agents/ppo-residual
 
 
 def _pid_antiwindup(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
-    from baselines.pid import PID
+    from .pid import PID
 
     return PID(params, structure, anti_windup=True)
 
@@ -123,3 +127,35 @@ def make_controller(name: str, params: RobotParams, observation_structure: dict[
     if not callable(getattr(controller, "predict", None)):
         raise ValueError(f"controller {name!r} has no predict(observation, state, episode_start, deterministic)")
     return controller
+
+
+def with_requirements(name: str, env_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``env_kwargs`` plus the env options controller ``name`` needs; ValueError on a conflicting value."""
+    merged = dict(env_kwargs)
+    for key, value in controller_env_kwargs(name).items():
+        if key in merged and merged[key] != value:
+            raise ValueError(f"controller {name!r} needs the env option {key}={value!r}, but {merged[key]!r} was given")
+        merged[key] = value
+    return merged
+
+
+def controller_factory(name: str) -> Factory:
+    """The factory ``(params, observation_structure) -> controller`` of a name (see :func:`make_controller`)."""
+    check_controller(name)
+
+    def factory(params: RobotParams, structure: dict[str, slice]) -> Any:
+        return make_controller(name, params, structure)
+
+    return factory
+
+
+def evaluate(
+    controller: Any, reference: str | Reference, seed: int = 0, **env_kwargs: Any
+) -> tuple[Episode, dict[str, float | int | None]]:
+    """:func:`cspr_gym.evaluation.evaluate` with controller names: a name of ``CONTROLLERS`` or
+    ``package.module:ClassName`` gets the env options it needs and is built from the env's nominal
+    robot; an object with ``predict`` (or a factory) is passed on as it is."""
+    if isinstance(controller, str):
+        env_kwargs = with_requirements(controller, env_kwargs)
+        controller = controller_factory(controller)
+    return evaluation.evaluate(controller, reference, seed=seed, **env_kwargs)

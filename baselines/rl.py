@@ -21,9 +21,10 @@ from typing import Any
 import numpy as np
 import yaml
 
-from baselines.base import Controller, FloatArray
 from cspr_gym.params import RobotParams
 from cspr_gym.wrappers import Residual, TrackingFeatures, wrapper_specs
+
+from .base import Controller, FloatArray
 
 #: The agent shipped with the package (its ``config.yml``, ``command.txt`` and ``metrics.json`` say how it was made).
 DEFAULT_AGENT = Path(__file__).resolve().parent / "agents" / "ppo-residual"

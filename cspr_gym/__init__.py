@@ -5,11 +5,13 @@ from gymnasium.envs.registration import register, registry
 from cspr_gym.params import RobotParams, Workspace
 
 __version__ = "0.1.0"
-__all__ = ["RobotParams", "Workspace", "__version__"]
+#: The registered id of the environment.
+ENV_ID = "CSPR-v0"
+__all__ = ["ENV_ID", "RobotParams", "Workspace", "__version__"]
 
-if "CSPR-v0" not in registry:
+if ENV_ID not in registry:
     register(
-        id="CSPR-v0",
+        id=ENV_ID,
         entry_point="cspr_gym.envs:CSPREnv",
         vector_entry_point="cspr_gym.envs:CSPRVectorEnv",
         # One episode per reference; the env truncates at the reference's end itself.

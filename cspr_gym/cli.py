@@ -11,12 +11,12 @@ import sys
 
 #: Modules that provide subcommands, in the order of ``cspr --help``.
 SUBCOMMAND_MODULES = (
-    "train.demo",
-    "train.evaluate",
-    "train.reproduce",
-    "train.train_rl",
-    "train.leaderboard",
-    "train.bench",
+    "cspr_gym.commands.demo",
+    "cspr_gym.commands.evaluate",
+    "cspr_gym.commands.reproduce",
+    "cspr_gym.commands.train",
+    "cspr_gym.commands.leaderboard",
+    "cspr_gym.commands.bench",
 )
 
 

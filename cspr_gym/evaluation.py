@@ -2,9 +2,9 @@
 
 A controller is anything with SB3's ``predict(observation, state, episode_start,
 deterministic) -> (action, state)`` (and, optionally, ``reset()``): the project's baselines,
-an SB3 model, a user's class. Controller *names* are resolved through
-``baselines.registry.make_controller``, imported when needed (``baselines`` depends on
-``cspr_gym``, not the other way round).
+an SB3 model, a user's class, or a factory ``(params, observation_structure) -> controller``.
+Controller *names* belong to the controllers' layer: ``cspr_gym.baselines.evaluate`` resolves
+them and calls :func:`evaluate` (this module never imports the controllers).
 """
 
 from __future__ import annotations
@@ -15,21 +15,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import cspr_gym  # noqa: F401  (registers CSPR-v0)
 from cspr_gym.metrics import Episode, episode_metrics
 from cspr_gym.references import Reference
-
-ENV_ID = "CSPR-v0"
-
-
-def make_env(reference: str | Reference, **env_kwargs: Any) -> gym.Env[Any, Any]:
-    """The evaluation environment: ``gym.make("CSPR-v0", reference=..., **env_kwargs)``.
-
-    The one place where evaluation builds its env (scenarios extend it here). ``env_kwargs``
-    are CSPREnv's arguments (``params``, ``nominal_params``, ``preview_steps``, ...); an unknown
-    reference name is a ValueError listing the valid ones.
-    """
-    return gym.make(ENV_ID, reference=reference, **env_kwargs)
+from cspr_gym.scenarios import make_env
 
 
 def run_episode(env: gym.Env[Any, Any], controller: Any, seed: int | None = None) -> Episode:
@@ -102,40 +90,36 @@ def run_episode(env: gym.Env[Any, Any], controller: Any, seed: int | None = None
 
 
 def build_controller(controller: Any, env: gym.Env[Any, Any]) -> Any:
-    """A controller object: ``controller`` itself if it has ``predict``, else built by name.
+    """A controller object: ``controller`` itself if it has ``predict``, else ``controller(params, structure)``.
 
-    Names go through ``baselines.registry.make_controller`` with the env's *nominal* parameters
-    and ``observation_structure``; an unknown name is a ValueError listing the valid ones.
+    A callable is a factory (as in ``cspr_gym.baselines.registry.CONTROLLERS``) called with the
+    env's *nominal* parameters and ``observation_structure``; controller *names* are resolved one
+    layer up, by ``cspr_gym.baselines.evaluate``.
     """
     if callable(getattr(controller, "predict", None)):
         return controller
-    if not isinstance(controller, str):
-        raise ValueError(f"controller must be a name or an object with predict(), got {type(controller).__name__}")
-    from baselines.registry import make_controller  # lazy: baselines depends on cspr_gym
-
+    if not callable(controller):
+        raise ValueError(
+            f"controller must be an object with predict() or a factory(params, observation_structure), "
+            f"got {type(controller).__name__}"
+        )
     u = env.unwrapped
-    return make_controller(controller, u.nominal_params, u.observation_structure)  # type: ignore[attr-defined]
+    built = controller(u.nominal_params, u.observation_structure)  # type: ignore[attr-defined]
+    if not callable(getattr(built, "predict", None)):
+        raise ValueError(f"controller factory {controller!r} returned {type(built).__name__}, which has no predict()")
+    return built
 
 
 def evaluate(
     controller: Any, reference: str | Reference, seed: int = 0, **env_kwargs: Any
 ) -> tuple[Episode, dict[str, float | int | None]]:
-    """Run a controller (name or object) on a reference (name or object) and measure it.
+    """Run a controller (object or factory) on a reference (name or object) and measure it.
 
-    Builds the env with :func:`make_env` (``env_kwargs`` go to ``CSPR-v0``, plus the env options a
-    named controller needs, ``baselines.registry.controller_env_kwargs``), the controller with
-    :func:`build_controller`, runs one episode with ``seed`` and returns it with its
-    :func:`~cspr_gym.metrics.episode_metrics`.
+    Builds the env with :func:`cspr_gym.scenarios.make_env` (``env_kwargs`` go to ``CSPR-v0``),
+    the controller with :func:`build_controller`, runs one episode with ``seed`` and returns it with
+    its :func:`~cspr_gym.metrics.episode_metrics`. ``cspr_gym.baselines.evaluate`` is the same
+    with controller names.
     """
-    if isinstance(controller, str):
-        from baselines.registry import controller_env_kwargs  # lazy: baselines depends on cspr_gym
-
-        for key, value in controller_env_kwargs(controller).items():
-            if key in env_kwargs and env_kwargs[key] != value:
-                raise ValueError(
-                    f"controller {controller!r} needs the env option {key}={value!r}, but {env_kwargs[key]!r} was given"
-                )
-            env_kwargs[key] = value
     env = make_env(reference, **env_kwargs)
     try:
         ctrl = build_controller(controller, env)

@@ -23,6 +23,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from cspr_gym import ENV_ID
 from cspr_gym.disturbances import DisturbanceConfig, GustDisturbance, ImpulseDisturbance, RandomizationConfig
 from cspr_gym.envs.core import SimulationConfig
 from cspr_gym.params import RobotParams
@@ -196,6 +197,4 @@ def make_env(reference: str | Reference = "circle", scenario: str | Scenario = "
 
     An override replaces the scenario's value of the same argument (e.g. ``params=...``).
     """
-    import cspr_gym  # noqa: F401  (registers CSPR-v0)
-
-    return gym.make("CSPR-v0", reference=reference, **{**scenario_env_kwargs(scenario), **overrides})
+    return gym.make(ENV_ID, reference=reference, **{**scenario_env_kwargs(scenario), **overrides})

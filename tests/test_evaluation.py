@@ -9,12 +9,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from baselines.registry import make_controller
 from cspr_gym import physics
+from cspr_gym.baselines.registry import evaluate, make_controller
 from cspr_gym.cli import main
-from cspr_gym.evaluation import evaluate, make_env, run_episode
+from cspr_gym.evaluation import run_episode
 from cspr_gym.metrics import METRIC_KEYS
 from cspr_gym.params import RobotParams
+from cspr_gym.scenarios import make_env
 
 
 class HoldStart:

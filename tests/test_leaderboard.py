@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from cspr_gym.cli import main
-from train.leaderboard import LeaderboardConfig, aggregate, run_leaderboard
+from cspr_gym.commands.leaderboard import LeaderboardConfig, aggregate, run_leaderboard
 
 
 class ExplodingController:
@@ -111,7 +111,7 @@ def test_unknown_scenario_or_reference() -> None:
 def test_quick_leaderboard_every_controller_every_row(tmp_path) -> None:
     """`cspr leaderboard --quick` as CI runs it: every default controller, the paper's four paths,
     nominal and realistic; every row present, none failed, the main metrics finite."""
-    from train.leaderboard import DEFAULT_CONTROLLERS, DEFAULT_SCENARIOS
+    from cspr_gym.commands.leaderboard import DEFAULT_CONTROLLERS, DEFAULT_SCENARIOS
 
     assert main(["leaderboard", "--quick", "--out", str(tmp_path)]) == 0
     rows = json.loads((tmp_path / "leaderboard.json").read_text())["rows"]

@@ -9,7 +9,8 @@ import qpsolvers
 import scipy.optimize
 
 import cspr_gym  # noqa: F401  (registers CSPR-v0)
-from baselines.mpc import (
+from cspr_gym import physics
+from cspr_gym.baselines.mpc import (
     MPC,
     augmented_model,
     continuous_model,
@@ -17,8 +18,7 @@ from baselines.mpc import (
     zoh_discretize,
     zoh_double_integrator,
 )
-from baselines.registry import make_controller
-from cspr_gym import physics
+from cspr_gym.baselines.registry import make_controller
 from cspr_gym.envs.core import SimulationConfig
 from cspr_gym.params import RobotParams
 from cspr_gym.references import make_reference
@@ -356,7 +356,7 @@ def test_registry_and_first_step() -> None:
 def test_preview_mpc_needs_the_preview_and_equals_eq14_on_a_fixed_reference() -> None:
     import gymnasium as gym
 
-    from baselines.mpc import MPC
+    from cspr_gym.baselines.mpc import MPC
 
     plain_env = gym.make("CSPR-v0", reference="hold")
     u = plain_env.unwrapped

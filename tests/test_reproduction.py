@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from cspr_gym.cli import main
-from train.reproduce import COLUMNS, FIGURE_FILES, ROWS, count_intervals, run_reproduction, table_cell
+from cspr_gym.commands.reproduce import COLUMNS, FIGURE_FILES, ROWS, count_intervals, run_reproduction, table_cell
 
 # (controller, reference, metric key) → pinned value (SI units; % for overshoots).
 STEP = {

@@ -12,10 +12,11 @@ import pytest
 import yaml
 
 import cspr_gym  # noqa: F401
-from baselines.feedforward import FeedForward
-from baselines.rl import DEFAULT_AGENT, RLController
 from cspr_gym import physics
+from cspr_gym.baselines.feedforward import FeedForward
+from cspr_gym.baselines.rl import DEFAULT_AGENT, RLController
 from cspr_gym.cli import main
+from cspr_gym.commands.train import Args, agent_report, export_agent, load_hyperparams, train
 from cspr_gym.wrappers import (
     AliveBonus,
     FixedReferences,
@@ -26,7 +27,6 @@ from cspr_gym.wrappers import (
     apply_wrappers,
     wrapper_specs,
 )
-from train.train_rl import Args, agent_report, export_agent, load_hyperparams, train
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "train" / "hyperparams"
 

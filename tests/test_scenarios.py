@@ -10,8 +10,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from baselines.feedforward import FeedForward
 from cspr_gym import physics
+from cspr_gym.baselines.feedforward import FeedForward
 from cspr_gym.disturbances import (
     DisturbanceConfig,
     GustDisturbance,

@@ -7,13 +7,13 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from cspr_gym.scenarios import scenario_env_kwargs
-from cspr_gym.vec_wrappers import VecAliveBonus, apply_vec_wrappers
-from train.train_rl import (
+from cspr_gym.commands.train import (
     HYPERPARAMS_DIR,
     load_hyperparams,
     make_envs,
 )
+from cspr_gym.scenarios import scenario_env_kwargs
+from cspr_gym.vec_wrappers import VecAliveBonus, apply_vec_wrappers
 
 PPO = load_hyperparams(HYPERPARAMS_DIR / "ppo.yml")
 

@@ -1,1 +1,1 @@
-"""Scripts: the demo, evaluation, benchmark, RL training and the leaderboard (``cspr`` subcommands)."""
+"""Training files: rl-zoo-style hyperparameter files (``hyperparams/<algo>.yml``) read by ``cspr train``."""

@@ -23,6 +23,7 @@ import argparse
 import ast
 import csv
 import dataclasses
+import importlib.resources
 import inspect
 import itertools
 import json
@@ -38,14 +39,15 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from cspr_gym import ENV_ID
+from cspr_gym.commands.provenance import git_commit, package_versions
 from cspr_gym.scenarios import scenario_env_kwargs
-from train.provenance import git_commit, package_versions
 
-ENV_ID = "CSPR-v0"
 ALGOS = ("sac", "td3", "ppo")
 #: Kinds of training VecEnv: `--vec-env`.
 VEC_ENVS = ("dummy", "native")
-HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
+#: The shipped hyperparameter files (the repository's ``train/hyperparams``, installed as ``cspr_gym.train``).
+HYPERPARAMS_DIR = Path(str(importlib.resources.files("cspr_gym.train"))) / "hyperparams"
 #: Keys of the YAML that configure the pipeline rather than the algorithm (rl-zoo's meaning).
 PIPELINE_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "env_kwargs", "noise_type", "noise_std")
 #: The held-out evaluation paths are ``random-<eval_seed + k>``; training draws its own seeds.
@@ -450,7 +452,6 @@ AGENT_FILES = (
     "learning_curve.png",
     "evaluations.npz",
 )
-PAPER_PATHS = ("step", "circle", "lemniscate", "line")
 REPORT_SCENARIOS = ("nominal", "realistic")
 
 
@@ -474,17 +475,19 @@ def export_agent(run_dir: str | Path, agent_dir: str | Path) -> Path:
 
 def agent_report(agent_dir: str | Path, seed: int = 0) -> dict[str, Any]:
     """The agent and feed-forward alone on the paper's four paths in ``nominal`` and ``realistic``
-    (``cspr_gym.evaluation.evaluate``); written to ``<agent_dir>/metrics.json``."""
-    from baselines.rl import RLController
-    from cspr_gym.evaluation import evaluate, make_env
+    (``cspr_gym.baselines.evaluate``); written to ``<agent_dir>/metrics.json``."""
+    from cspr_gym.baselines.registry import evaluate
+    from cspr_gym.baselines.rl import RLController
+    from cspr_gym.references import PAPER_REFERENCES
+    from cspr_gym.scenarios import make_env
 
     results: list[dict[str, Any]] = []
     for scenario in REPORT_SCENARIOS:
         kwargs = scenario_env_kwargs(scenario)
-        env = make_env(PAPER_PATHS[0], **kwargs)  # the agent sees the scenario's nominal robot, whatever the path
+        env = make_env(PAPER_REFERENCES[0], **kwargs)  # the agent sees the scenario's nominal robot, whatever the path
         agent = RLController(env.unwrapped.nominal_params, env.unwrapped.observation_structure, agent_dir)  # type: ignore[attr-defined]
         env.close()
-        for reference in PAPER_PATHS:
+        for reference in PAPER_REFERENCES:
             for name, controller in (("rl", agent), ("feedforward", "feedforward")):
                 episode, metrics = evaluate(controller, reference, seed=seed, **kwargs)
                 results.append(

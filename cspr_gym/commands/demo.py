@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 import cspr_gym  # noqa: F401  (registers CSPR-v0)
-from baselines.registry import make_controller
+from cspr_gym.baselines.registry import make_controller
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

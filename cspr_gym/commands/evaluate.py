@@ -14,7 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
-from cspr_gym.evaluation import evaluate
+from cspr_gym.baselines.registry import evaluate
 from cspr_gym.metrics import METRIC_KEYS
 from cspr_gym.scenarios import SCENARIOS, scenario_env_kwargs
 

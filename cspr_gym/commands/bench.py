@@ -151,7 +151,7 @@ def vector_steps_per_s(
 
 def controller_step_times(name: str, reference: str, max_steps: int | None, seed: int) -> np.ndarray:
     """Wall time (s) of each ``predict`` call of controller ``name`` over one closed-loop episode."""
-    from baselines.registry import controller_env_kwargs, make_controller
+    from cspr_gym.baselines.registry import controller_env_kwargs, make_controller
 
     env = gym.make("CSPR-v0", reference=reference, **controller_env_kwargs(name))
     u: Any = env.unwrapped

@@ -31,11 +31,11 @@ from typing import Any
 import joblib
 import numpy as np
 
-from cspr_gym.evaluation import evaluate
+from cspr_gym.baselines.registry import evaluate
+from cspr_gym.commands.provenance import git_commit, package_versions
 from cspr_gym.metrics import METRIC_KEYS
 from cspr_gym.references import PAPER_REFERENCES
 from cspr_gym.scenarios import SCENARIOS, scenario_env_kwargs
-from train.provenance import git_commit, package_versions
 
 #: The controllers of the table, in display order.
 DEFAULT_CONTROLLERS = ("mpc", "mpc-preview", "pid", "pid-antiwindup", "rl", "feedforward")
@@ -115,7 +115,7 @@ def run_one(controller: str, reference: str, scenario: str, seed: int, import_pa
 
 def _check_controllers(names: tuple[str, ...]) -> None:
     """Unknown controller names are an error before anything runs."""
-    from baselines.registry import check_controller
+    from cspr_gym.baselines.registry import check_controller
 
     for name in names:
         check_controller(name)  # also imports a user's class: a bad module or class name fails here

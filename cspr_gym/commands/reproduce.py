@@ -25,11 +25,11 @@ from typing import Any
 
 import numpy as np
 
-from baselines.base import PolicyPredictor
-from baselines.pid import PID
-from baselines.registry import CONTROLLERS, controller_env_kwargs
 from cspr_gym import physics
-from cspr_gym.evaluation import make_env, run_episode
+from cspr_gym.baselines.base import PolicyPredictor
+from cspr_gym.baselines.pid import PID
+from cspr_gym.baselines.registry import CONTROLLERS, controller_env_kwargs
+from cspr_gym.evaluation import run_episode
 from cspr_gym.metrics import BOUND_TOLERANCE_N, BoolArray, Episode, episode_metrics, line_distance
 from cspr_gym.params import RobotParams
 from cspr_gym.plots import (
@@ -41,7 +41,7 @@ from cspr_gym.plots import (
     plot_tensions,
 )
 from cspr_gym.references import PAPER_REFERENCES
-from cspr_gym.scenarios import scenario_env_kwargs
+from cspr_gym.scenarios import make_env, scenario_env_kwargs
 
 Factory = Callable[[RobotParams, dict[str, slice]], PolicyPredictor]
 Metrics = dict[str, float | int | None]

@@ -23,7 +23,7 @@ PACKAGES = (
 
 def git_commit() -> str:
     """``git rev-parse HEAD`` of the repository, with ``-dirty`` if there are local changes; "unknown" outside git."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parent.parent.parent
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
         status = ["git", "status", "--porcelain", "--untracked-files=no"]

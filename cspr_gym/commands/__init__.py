@@ -1,0 +1,1 @@
+"""One module per ``cspr`` subcommand; each has ``register(subparsers)`` and ``run(args)``."""
