@@ -160,3 +160,73 @@ class RLController(Controller):
             limit = self.params.motor_torque_limit
             return np.asarray(-limit + (a - lo) * (2.0 * limit / (hi - lo)), dtype=np.float64)
         return a
+
+
+def load_agent(
+    agent: str | Path = DEFAULT_AGENT,
+    scenario: str | None = None,
+    n_envs: int = 1,
+    seed: int = 0,
+    **env_kwargs: Any,
+) -> tuple[Any, Any]:
+    """An agent as a Stable-Baselines3 model, with a ``VecEnv`` wrapped exactly as it was trained.
+
+    ``model, env = load_agent()`` gives the shipped agent and a ``DummyVecEnv`` of ``n_envs``
+    ``CSPR-v0`` envs (seeded ``seed + i``) in the agent's ``env_kwargs`` (its ``frame_skip``), then
+    ``Monitor`` and the ``env_wrapper`` chain of its ``config.yml``, then its ``VecNormalize``
+    statistics frozen (``training=False``, rewards not normalized), so
+    ``stable_baselines3.common.evaluation.evaluate_policy(model, env)`` runs it as trained.
+
+    Parameters
+    ----------
+    agent
+        Agent directory written by ``cspr train`` / ``cspr agent-report``.
+    scenario
+        Named world (:mod:`cspr_gym.scenarios`); default: the one the agent was trained in.
+    n_envs, seed
+        Number of envs and the seed of the first.
+    **env_kwargs
+        ``CSPR-v0`` options over the agent's, e.g. ``reference="circle"`` (the agent trained on
+        ``"random"`` paths).
+    """
+    from stable_baselines3 import PPO, SAC, TD3
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    import gymnasium as gym
+
+    from cspr_gym.scenarios import scenario_env_kwargs
+    from cspr_gym.wrappers import apply_wrappers
+
+    directory = Path(agent)
+    config_path = directory / "config.yml"
+    if not config_path.is_file():
+        raise ValueError(f"agent directory {str(directory)!r} has no config.yml (written by cspr train)")
+    config = yaml.safe_load(config_path.read_text())
+    algos: dict[str, Any] = {"sac": SAC, "td3": TD3, "ppo": PPO}
+    algo = str(config.get("args", {}).get("algo", "sac"))
+    if algo not in algos:
+        raise ValueError(f"{str(config_path)!r}: algo must be one of {sorted(algos)}, got {algo!r}")
+    world = scenario if scenario is not None else config.get("scenario") or "nominal"
+    kwargs = {**scenario_env_kwargs(world), **dict(config.get("env_kwargs") or {}), **env_kwargs}
+    wrappers = config.get("env_wrapper")
+    venv: Any = make_vec_env(
+        lambda **kw: gym.make(str(config.get("env_id", "CSPR-v0")), **kw),
+        n_envs=n_envs,
+        seed=seed,
+        env_kwargs=kwargs,
+        wrapper_class=lambda env: apply_wrappers(env, wrappers),
+        vec_env_cls=DummyVecEnv,
+    )
+    stats = directory / "vecnormalize.pkl"
+    if config.get("normalize"):
+        if not stats.is_file():
+            raise ValueError(f"agent directory {str(directory)!r} has no vecnormalize.pkl")
+        venv = VecNormalize.load(str(stats), venv)
+        venv.training = False
+        venv.norm_reward = False
+    model_path = directory / "model.zip"
+    if not model_path.is_file():
+        raise ValueError(f"agent directory {str(directory)!r} has no model.zip")
+    model = algos[algo].load(str(model_path), env=venv, device="cpu")
+    return model, venv

@@ -1,6 +1,7 @@
 """``cspr reproduce``: the paper's Section 4 in the nominal scenario, paper vs ours, with its figures.
 
-    cspr reproduce --out docs
+    cspr reproduce                          # writes results/reproduction/
+    cspr reproduce --out docs/reproduction  # refresh the copy the docs show
 
 Runs the paper's MPC (N_p = 90 as in its text, and N_p = 80 as Table 1's R_Y = I_240 implies),
 the task-space PID with plain saturation and with anti-windup, and two control experiments (the
@@ -8,7 +9,7 @@ MPC given the reference over its horizon instead of Eq. 14's constant one, ``mpc
 anti-windup PID without the reference-acceleration feed-forward) on the four references of
 Section 4.2 (``step``, ``circle``, ``lemniscate``, ``line``), nominal scenario, one seed. Writes
 
-- ``OUT/reproduction.md``: the table, paper vs ours (the README's section shows it);
+- ``OUT/reproduction.md``: the table, paper vs ours (``docs/reproduction.md`` shows it);
 - ``OUT/reproduction.json``: every metric of every run, and the paper's numbers;
 - ``OUT/figures/*.png``: the paper's Figures 2–11, one PNG per test (MPC with N_p = 90 unless
   a panel labels the controllers).
@@ -317,7 +318,12 @@ def write_figures(results: dict[str, dict[str, tuple[Episode, Metrics]]], direct
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add the ``reproduce`` subcommand."""
     p = sub.add_parser("reproduce", help="the paper's Section 4: table paper vs ours, JSON and figures")
-    p.add_argument("--out", type=Path, default=Path("docs"), help="output directory (default: docs)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/reproduction"),
+        help="output directory (default: results/reproduction; the docs' copy is docs/reproduction)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the env resets (default: 0)")
     p.add_argument(
         "--references",
