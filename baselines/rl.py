@@ -189,11 +189,10 @@ def load_agent(
         ``CSPR-v0`` options over the agent's, e.g. ``reference="circle"`` (the agent trained on
         ``"random"`` paths).
     """
+    import gymnasium as gym
     from stable_baselines3 import PPO, SAC, TD3
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-
-    import gymnasium as gym
 
     from cspr_gym.scenarios import scenario_env_kwargs
     from cspr_gym.wrappers import apply_wrappers

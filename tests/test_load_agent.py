@@ -9,9 +9,9 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
+from stable_baselines3.common.evaluation import evaluate_policy
 
-from cspr_gym.baselines.rl import DEFAULT_AGENT, load_agent  # noqa: E402
+from cspr_gym.baselines.rl import DEFAULT_AGENT, load_agent
 
 
 def test_evaluate_policy_on_the_shipped_agent() -> None:
@@ -25,10 +25,10 @@ def test_evaluate_policy_on_the_shipped_agent() -> None:
 
 
 def test_load_agent_errors(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="has no config.yml"):
+    with pytest.raises(ValueError, match=r"has no config\.yml"):
         load_agent(tmp_path)
     (tmp_path / "config.yml").write_text((DEFAULT_AGENT / "config.yml").read_text())
-    with pytest.raises(ValueError, match="has no vecnormalize.pkl"):
+    with pytest.raises(ValueError, match=r"has no vecnormalize\.pkl"):
         load_agent(tmp_path, reference="hold")
 
 
