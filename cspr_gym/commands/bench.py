@@ -34,6 +34,7 @@ import gymnasium as gym
 import numpy as np
 
 import cspr_gym
+from cspr_gym.commands._output import output_file, output_folder
 from cspr_gym.params import RobotParams
 
 #: The control period of the paper's robot (s): the real-time budget of one control step.
@@ -315,6 +316,10 @@ def run(args: argparse.Namespace) -> int:
     processes alive throughout."""
     if args.busy_cores < 0:
         raise ValueError(f"--busy-cores must be >= 0, got {args.busy_cores}")
+    if args.json is not None:
+        output_file(args.json, "--json")
+    if args.profile is not None:
+        output_folder(args.profile, "--profile")
     context = multiprocessing.get_context("spawn")
     spinners = [context.Process(target=_spin, daemon=True) for _ in range(args.busy_cores)]
     for process in spinners:

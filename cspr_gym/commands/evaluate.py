@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 
 from cspr_gym.baselines.registry import evaluate
+from cspr_gym.commands._output import output_file
 from cspr_gym.metrics import METRIC_KEYS
 from cspr_gym.scenarios import SCENARIOS, scenario_env_kwargs
 
@@ -84,6 +85,10 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate, print, and write the requested files."""
     if args.plot is not None and args.plot.suffix.lower() != ".png":
         raise ValueError(f"--plot must name a .png file, got {str(args.plot)!r}")
+    if args.json is not None:
+        output_file(args.json, "--json")
+    if args.plot is not None:
+        output_file(args.plot, "--plot")
     episode, metrics = evaluate(args.controller, args.reference, seed=args.seed, **scenario_env_kwargs(args.scenario))
     print(
         f"controller {args.controller}, reference {episode.reference.name}, scenario {args.scenario}, seed {args.seed}"

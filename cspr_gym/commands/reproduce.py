@@ -30,6 +30,7 @@ from cspr_gym import physics
 from cspr_gym.baselines.base import PolicyPredictor
 from cspr_gym.baselines.pid import PID
 from cspr_gym.baselines.registry import CONTROLLERS, controller_env_kwargs
+from cspr_gym.commands._output import output_folder
 from cspr_gym.evaluation import run_episode
 from cspr_gym.metrics import BOUND_TOLERANCE_N, BoolArray, Episode, episode_metrics, line_distance
 from cspr_gym.params import RobotParams
@@ -337,6 +338,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run(args: argparse.Namespace) -> int:
     """Run the reproduction and write the table, the JSON and the figures."""
+    output_folder(args.out, "--out")
     results = run_reproduction(seed=args.seed, references=args.references)
     metrics = {ref: {key: m for key, (_, m) in runs.items()} for ref, runs in results.items()}
     command = f"cspr reproduce --out {args.out}" + (f" --seed {args.seed}" if args.seed else "")

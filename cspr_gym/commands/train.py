@@ -40,6 +40,7 @@ import yaml
 from numpy.typing import NDArray
 
 from cspr_gym import ENV_ID
+from cspr_gym.commands._output import output_folder
 from cspr_gym.commands.provenance import git_commit, package_versions
 from cspr_gym.scenarios import scenario_env_kwargs
 
@@ -339,7 +340,7 @@ def train(args: Args, command: str) -> Path:
     eval_references = [f"random-{args.eval_seed + k}" for k in range(args.eval_episodes)]
     wrappers = hp.get("env_wrapper")
     normalize = _normalize_kwargs(hp)
-    out = Path(args.out or f"runs/{args.algo}-{args.scenario}-seed{args.seed}")
+    out = output_folder(args.out or f"runs/{args.algo}-{args.scenario}-seed{args.seed}", "--out")
     out.mkdir(parents=True, exist_ok=True)
 
     # provenance first, so that even an interrupted run says what it was
@@ -544,6 +545,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run_report(ns: argparse.Namespace) -> int:
     """Run ``cspr agent-report``."""
+    if ns.to:
+        output_folder(ns.to, "--to")
     agent = export_agent(ns.agent, ns.to) if ns.to else Path(ns.agent)
     print(report_table(agent_report(agent, seed=ns.seed)))
     print(f"wrote {agent / 'metrics.json'}")
