@@ -32,6 +32,7 @@ import scipy.sparse
 from numpy.typing import ArrayLike
 
 from cspr_gym import physics
+from cspr_gym._numba import njit_noalloc_using
 from cspr_gym.params import RobotParams
 
 from .base import Controller, FloatArray
@@ -157,7 +158,7 @@ def _horizon(value: int, name: str) -> int:
 # =========================================================================================
 
 
-@physics.njit_noalloc_using(physics)
+@njit_noalloc_using(physics)
 def _qp_terms(
     position: FloatArray,
     state: FloatArray,
@@ -218,7 +219,7 @@ def _qp_terms(
         upper[k] = bounds[1] - previous[k % 3]
 
 
-@physics.njit_noalloc_using(physics)
+@njit_noalloc_using(physics)
 def _first_move(moves: FloatArray, previous: FloatArray, bounds: FloatArray, tensions: FloatArray) -> float:
     """T(k) = T(k-1) + ΔT(k) (N) into ``tensions``, projected on [T_min, T_max] (``bounds``).
 
@@ -264,10 +265,8 @@ class MPC(Controller):
             ``[r(k+1); …; r(k+N_p)]`` from the observation's ``preview`` block, which must hold
             the next N_p reference positions at the control period (an env built with
             :meth:`env_requirements`). Registered as ``mpc-preview`` with N_c = 5, chosen on
-            random paths (seeds 100 and 101, never the paper's paths nor the leaderboard's
-            held-out set): contour RMS 0.59 → 0.51 mm (nominal) and 0.95 → 0.79 mm (realistic) on
-            seed 100 against N_c = 1 with preview; N_c = 3 helps less; a smaller R_ΔT (1e-5)
-            tracks better on the nominal robot but loses the realistic one (slack cables).
+            random paths that are neither the paper's nor the leaderboard's (docs/controllers.md
+            gives the comparison).
 
     The QP's scale is irrelevant to its minimizer, so it is normalized to unit-size Hessian
     entries (solver tolerances then mean the same for every backend). A failed solve keeps the

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import lfilter
 
-from cspr_gym.params import RobotParams, Vec3, _finite, _non_negative, _positive
+from cspr_gym.params import RobotParams, Vec3, check_finite, check_non_negative, check_positive
 
 FloatArray = NDArray[np.float64]
 Range = tuple[float, float]
@@ -43,8 +43,8 @@ def _range(name: str, value: object, minimum: float = -math.inf, strict: bool = 
     if not (isinstance(value, tuple) and len(value) == 2):
         raise ValueError(f"{name} must be a (low, high) pair, got {value!r}")
     lo, hi = value
-    _finite(f"{name}[0]", lo)
-    _finite(f"{name}[1]", hi)
+    check_finite(f"{name}[0]", lo)
+    check_finite(f"{name}[1]", hi)
     if lo > hi:
         raise ValueError(f"{name} must have low <= high, got {value!r}")
     if lo < minimum or (strict and lo <= minimum):
@@ -70,8 +70,8 @@ class ImpulseDisturbance:
     direction: Vec3 | None = None
 
     def __post_init__(self) -> None:
-        _non_negative("impulse.magnitude", self.magnitude)
-        _positive("impulse.duration", self.duration)
+        check_non_negative("impulse.magnitude", self.magnitude)
+        check_positive("impulse.duration", self.duration)
         _range("impulse.start_window", self.start_window, minimum=0.0)
         if self.direction is not None:
             d = _vector("impulse.direction", self.direction)
@@ -91,8 +91,8 @@ class GustDisturbance:
     mean: Vec3 = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        _non_negative("gust.std", self.std)
-        _positive("gust.correlation_time", self.correlation_time)
+        check_non_negative("gust.std", self.std)
+        check_positive("gust.correlation_time", self.correlation_time)
         _vector("gust.mean", self.mean)
 
 
@@ -124,7 +124,7 @@ def force_profile(
     """
     if n_periods < 1:
         raise ValueError(f"n_periods must be >= 1, got {n_periods}")
-    _positive("control_period", control_period)
+    check_positive("control_period", control_period)
     force = np.zeros((n_periods, 3))
     imp = config.impulse
     if imp is not None:
@@ -211,7 +211,7 @@ class RandomizationConfig:
             value = getattr(self, name)
             if value is not None:
                 _range(f"randomization.{name}", value, minimum=0.0)
-        _non_negative("randomization.anchor_offset", self.anchor_offset)
+        check_non_negative("randomization.anchor_offset", self.anchor_offset)
 
 
 def randomize_params(base: RobotParams, config: RandomizationConfig, rng: np.random.Generator) -> RobotParams:

@@ -24,21 +24,31 @@ PAPER_ANCHORS: tuple[Vec3, Vec3, Vec3] = (
 )
 
 
-def _finite(name: str, value: float) -> None:
+def _in_unit(unit: str | None) -> str:
+    return f" ({unit})" if unit else ""
+
+
+def check_finite(name: str, value: float, unit: str | None = None) -> float:
+    """``value`` as a float; ValueError naming ``name`` (and its SI ``unit``) unless it is finite."""
     if not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
+        raise ValueError(f"{name} must be a finite number{_in_unit(unit)}, got {value!r}")
+    return float(value)
 
 
-def _positive(name: str, value: float) -> None:
-    _finite(name, value)
-    if value <= 0.0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
+def check_positive(name: str, value: float, unit: str | None = None) -> float:
+    """``value`` as a float; ValueError naming ``name`` (and its SI ``unit``) unless finite and > 0."""
+    v = check_finite(name, value, unit)
+    if v <= 0.0:
+        raise ValueError(f"{name} must be > 0{_in_unit(unit)}, got {value!r}")
+    return v
 
 
-def _non_negative(name: str, value: float) -> None:
-    _finite(name, value)
-    if value < 0.0:
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
+def check_non_negative(name: str, value: float, unit: str | None = None) -> float:
+    """``value`` as a float; ValueError naming ``name`` (and its SI ``unit``) unless finite and >= 0."""
+    v = check_finite(name, value, unit)
+    if v < 0.0:
+        raise ValueError(f"{name} must be >= 0{_in_unit(unit)}, got {value!r}")
+    return v
 
 
 def _per_motor(name: str, value: tuple[float, ...]) -> None:
@@ -60,7 +70,7 @@ class Workspace:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            _finite(f"workspace.{f.name}", getattr(self, f.name))
+            check_finite(f"workspace.{f.name}", getattr(self, f.name))
         for axis in "xyz":
             lo, hi = getattr(self, f"{axis}_min"), getattr(self, f"{axis}_max")
             if lo >= hi:
@@ -129,26 +139,26 @@ class RobotParams:
     _anchor_array: NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        _positive("mass", self.mass)
-        _positive("gravity", self.gravity)
-        _positive("control_period", self.control_period)
-        _positive("coulomb_velocity_scale", self.coulomb_velocity_scale)
-        _positive("cable_stiffness", self.cable_stiffness)
-        _non_negative("cable_damping", self.cable_damping)
+        check_positive("mass", self.mass)
+        check_positive("gravity", self.gravity)
+        check_positive("control_period", self.control_period)
+        check_positive("coulomb_velocity_scale", self.coulomb_velocity_scale)
+        check_positive("cable_stiffness", self.cable_stiffness)
+        check_non_negative("cable_damping", self.cable_damping)
         for name in ("motor_inertia", "drum_radius"):
             _per_motor(name, getattr(self, name))
             for i, v in enumerate(getattr(self, name)):
-                _positive(f"{name}[{i}]", v)
+                check_positive(f"{name}[{i}]", v)
         for name in ("viscous_friction", "coulomb_friction"):
             _per_motor(name, getattr(self, name))
             for i, v in enumerate(getattr(self, name)):
-                _non_negative(f"{name}[{i}]", v)
-        _non_negative("tension_min", self.tension_min)
-        _positive("tension_max", self.tension_max)
+                check_non_negative(f"{name}[{i}]", v)
+        check_non_negative("tension_min", self.tension_min)
+        check_positive("tension_max", self.tension_max)
         if self.tension_min >= self.tension_max:
             raise ValueError(f"tension_min ({self.tension_min}) must be < tension_max ({self.tension_max})")
         if self.torque_limit is not None:
-            _positive("torque_limit", self.torque_limit)
+            check_positive("torque_limit", self.torque_limit)
         if self.cable_model not in ("rigid", "elastic"):
             raise ValueError(f"cable_model must be 'rigid' or 'elastic', got {self.cable_model!r}")
         anchors = np.asarray(self.anchors, dtype=float)
@@ -166,8 +176,8 @@ class RobotParams:
         home = np.asarray(self.home_position, dtype=float)
         if home.shape != (3,) or not np.all(np.isfinite(home)):
             raise ValueError(f"home_position must be a finite 3-D point, got {self.home_position!r}")
-        _finite("workspace_z_min", self.workspace_z_min)
-        _finite("workspace_z_max", self.workspace_z_max)
+        check_finite("workspace_z_min", self.workspace_z_min)
+        check_finite("workspace_z_max", self.workspace_z_max)
         if self.workspace_z_max > float(anchors[:, 2].min()):
             raise ValueError("workspace_z_max must lie below the anchors (a suspended robot)")
         object.__setattr__(self, "_anchor_array", anchors)

@@ -16,108 +16,48 @@ Conventions (paper, Eq. 1 and Eq. 15):
 
 The state of one robot is 12 numbers: ``[p(3), ṗ(3), θ(3), θ̇(3)]``. Kernels take the robot's
 parameters packed by :func:`pack_params` and run compiled with numba when it is installed
-(pure Python otherwise: the same code, slower). The batch kernel :func:`step_batch` is what both
-the single and the vector environment call.
+(pure Python otherwise: the same code, slower; see ``cspr_gym._numba``). :func:`step_robot`
+advances one robot in place; the env's step kernels (``cspr_gym.envs.kernels``) call it for
+the single and the vector environment alike, and :func:`step_batch` for N robots at once.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-from collections.abc import Callable
 from functools import lru_cache
-from types import ModuleType
-from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cspr_gym._numba import njit, njit_noalloc
 from cspr_gym.params import RobotParams
-
-F = TypeVar("F", bound=Callable[..., Any])
-
-try:  # numba is a dependency; the fallback keeps the package importable without it.
-    from numba import njit as _njit
-    from numba import prange
-
-    HAVE_NUMBA = True
-    #: numba options of the kernels that allocate nothing; ``_nrt`` is a private numba option,
-    #: stable since numba 0.3x.
-    _NOALLOC: dict[str, Any] = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True, "_nrt": False}
-
-    def njit(fn: F) -> F:
-        """Compile with numba (cached), or return the function unchanged without numba."""
-        # error_model="numpy": IEEE division (inf/nan, no zero checks in every division).
-        return _njit(cache=True, fastmath=False, error_model="numpy")(fn)  # type: ignore[return-value]
-
-    def njit_noalloc(fn: F) -> F:
-        """:func:`njit` for kernels that allocate nothing (no arrays, no views they keep).
-
-        Compiled without numba's reference counting (``_nrt=False``): every array passed to a
-        compiled call otherwise costs two atomic updates, which dominated the physics step.
-        A kernel that tries to allocate fails to compile, so the contract is checked. It also
-        releases the GIL, so threads can run it on disjoint robots.
-        """
-        return _njit(**_NOALLOC)(fn)  # type: ignore[no-any-return]
-
-    def njit_parallel_noalloc(fn: F) -> F:
-        """:func:`njit_noalloc` with numba's parallel loops: the iterations of a ``prange`` loop
-        in ``fn`` run in numba's threads (its threading layer; OpenMP where present, which hands
-        work to its threads in about 2 µs, against ~90 µs for a Python thread pool on these
-        machines, measured)."""
-        return _njit(**_NOALLOC, parallel=True)(fn)  # type: ignore[no-any-return]
-
-except ImportError:  # pragma: no cover - exercised only without numba
-    HAVE_NUMBA = False
-    prange = range  # type: ignore[misc]
-
-    def njit(fn: F) -> F:
-        """Compile with numba (cached), or return the function unchanged without numba."""
-        return fn
-
-    def njit_noalloc(fn: F) -> F:
-        """Compile with numba (cached), or return the function unchanged without numba."""
-        return fn
-
-    def njit_parallel_noalloc(fn: F) -> F:
-        """Compile with numba (cached), or return the function unchanged without numba."""
-        return fn
-
-
-def njit_noalloc_using(*modules: ModuleType, parallel: bool = False) -> Callable[[F], F]:
-    """:func:`njit_noalloc` for a kernel that calls kernels of ``modules`` (other files).
-
-    numba's cache only checks the kernel's own file: after an edit of a called module the cached
-    kernel would go on running the old code. The modules' file stamps (time, size) go into the
-    kernel's cache name instead, so such an edit compiles it anew.
-    """
-    stamps = [(os.stat(m.__file__ or "").st_mtime_ns, os.stat(m.__file__ or "").st_size) for m in modules]
-    tag = hashlib.sha1(repr(stamps).encode()).hexdigest()[:10]
-
-    def wrap(fn: F) -> F:
-        fn.__qualname__ = f"{fn.__qualname__}_{tag}"
-        return njit_parallel_noalloc(fn) if parallel else njit_noalloc(fn)
-
-    return wrap
-
 
 FloatArray = NDArray[np.float64]
 
 # --- packed parameter layout -------------------------------------------------------------
+# Index of each scalar, and of the first entry of each vector (anchor A1's x, motor 1's value):
+# the kernels read ``prm[P_RADIUS_1 + i]`` for motor i + 1, ``prm[P_ANCHOR_1 + 3 * i + a]`` for
+# axis a of anchor A_{i+1}. The slices give the Python side the whole vectors.
 P_MASS = 0
-P_GRAVITY = slice(1, 4)
-P_ANCHORS = slice(4, 13)
-P_INERTIA = slice(13, 16)
-P_VISCOUS = slice(16, 19)
-P_COULOMB = slice(19, 22)
+P_GRAVITY_X = 1
+P_ANCHOR_1 = 4
+P_INERTIA_1 = 13
+P_VISCOUS_1 = 16
+P_COULOMB_1 = 19
 P_COULOMB_SCALE = 22
-P_RADIUS = slice(23, 26)
-P_LENGTH0 = slice(26, 29)
+P_RADIUS_1 = 23
+P_LENGTH0_1 = 26
 P_CABLE_MODEL = 29
 P_STIFFNESS = 30
 P_DAMPING = 31
 N_PARAMS = 32
+P_GRAVITY = slice(P_GRAVITY_X, P_GRAVITY_X + 3)
+P_ANCHORS = slice(P_ANCHOR_1, P_ANCHOR_1 + 9)
+P_INERTIA = slice(P_INERTIA_1, P_INERTIA_1 + 3)
+P_VISCOUS = slice(P_VISCOUS_1, P_VISCOUS_1 + 3)
+P_COULOMB = slice(P_COULOMB_1, P_COULOMB_1 + 3)
+P_RADIUS = slice(P_RADIUS_1, P_RADIUS_1 + 3)
+P_LENGTH0 = slice(P_LENGTH0_1, P_LENGTH0_1 + 3)
 
 # --- state layout ------------------------------------------------------------------------
 S_POS = slice(0, 3)
@@ -166,9 +106,9 @@ def _geometry(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) ->
     """Cable lengths l_i into ``w[o, i]`` and unit vectors u_i (anchor → mass) into rows
     ``w[o + 1 + i]``, for the mass at ``x[xr, 0:3]`` (m)."""
     for i in range(3):
-        dx = x[xr, 0] - prm[4 + 3 * i]
-        dy = x[xr, 1] - prm[5 + 3 * i]
-        dz = x[xr, 2] - prm[6 + 3 * i]
+        dx = x[xr, 0] - prm[P_ANCHOR_1 + 3 * i]
+        dy = x[xr, 1] - prm[P_ANCHOR_1 + 3 * i + 1]
+        dz = x[xr, 2] - prm[P_ANCHOR_1 + 3 * i + 2]
         li = math.sqrt(dx * dx + dy * dy + dz * dz)
         w[o, i] = li
         w[o + 1 + i, 0] = dx / li
@@ -179,16 +119,16 @@ def _geometry(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) ->
 @njit_noalloc
 def _friction(i: int, speed: float, prm: FloatArray) -> float:
     """Friction torque of motor i: f_v·θ̇ + C·tanh(θ̇/ω_s) (N·m)."""
-    coulomb = prm[19 + i]
+    coulomb = prm[P_COULOMB_1 + i]
     if coulomb == 0.0:  # the default: skip tanh (the term is ±0)
-        return prm[16 + i] * speed
-    return prm[16 + i] * speed + coulomb * math.tanh(speed / prm[22])
+        return prm[P_VISCOUS_1 + i] * speed
+    return prm[P_VISCOUS_1 + i] * speed + coulomb * math.tanh(speed / prm[P_COULOMB_SCALE])
 
 
 @njit_noalloc
 def _gap(x: FloatArray, xr: int, prm: FloatArray, i: int, length: float) -> float:
     """Slack length of cable i, gap_i = (l_i0 - r_i·θ_i) - l_i (m); < 0 means stretched."""
-    return prm[26 + i] - prm[23 + i] * x[xr, 6 + i] - length
+    return prm[P_LENGTH0_1 + i] - prm[P_RADIUS_1 + i] * x[xr, 6 + i] - length
 
 
 @njit_noalloc
@@ -302,7 +242,7 @@ def _taut_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -
     for i in range(3):
         gap = _gap(x, xr, prm, i, w[o, i])
         u = o + 1 + i
-        rate = -prm[23 + i] * x[xr, 9 + i] - (w[u, 0] * x[xr, 3] + w[u, 1] * x[xr, 4] + w[u, 2] * x[xr, 5])
+        rate = -prm[P_RADIUS_1 + i] * x[xr, 9 + i] - (w[u, 0] * x[xr, 3] + w[u, 1] * x[xr, 4] + w[u, 2] * x[xr, 5])
         if gap <= TAUT_TOLERANCE and rate <= SEPARATION_TOLERANCE:
             mask |= 1 << i
     return mask
@@ -311,7 +251,7 @@ def _taut_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -
 @njit_noalloc
 def _candidate_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -> int:
     """Cables that may carry tension during a step: the taut set (rigid), all (elastic)."""
-    if prm[29] < 0.5:
+    if prm[P_CABLE_MODEL] < 0.5:
         return _taut_mask(x, xr, prm, w, o)
     return ALL_CABLES
 
@@ -341,27 +281,27 @@ def _derivative_rows(
     _geometry(x, xr, prm, w, o)  # lengths w[o], u_i w[o + 1 + i]
     t_row = o + DERIV_TENSIONS
     tau_row = o + 5  # net motor torque before the cable: C_m - friction
-    mass = prm[0]
-    gx = prm[1] + force[0] / mass  # gravity plus external force per unit mass
-    gy = prm[2] + force[1] / mass
-    gz = prm[3] + force[2] / mass
+    mass = prm[P_MASS]
+    gx = prm[P_GRAVITY_X] + force[0] / mass  # gravity plus external force per unit mass
+    gy = prm[P_GRAVITY_X + 1] + force[1] / mass
+    gz = prm[P_GRAVITY_X + 2] + force[2] / mass
     vx, vy, vz = x[xr, 3], x[xr, 4], x[xr, 5]
     for i in range(3):
         w[tau_row, i] = torque[i] - _friction(i, x[xr, 9 + i], prm)
-    if prm[29] > 0.5:  # elastic cables
+    if prm[P_CABLE_MODEL] > 0.5:  # elastic cables
         for i in range(3):
-            r = prm[23 + i]
+            r = prm[P_RADIUS_1 + i]
             u = o + 1 + i
-            stretch = w[o, i] - (prm[26 + i] - r * x[xr, 6 + i])
+            stretch = w[o, i] - (prm[P_LENGTH0_1 + i] - r * x[xr, 6 + i])
             rate = w[u, 0] * vx + w[u, 1] * vy + w[u, 2] * vz + r * x[xr, 9 + i]
-            t = prm[30] * stretch + prm[31] * rate if stretch > 0.0 else 0.0
+            t = prm[P_STIFFNESS] * stretch + prm[P_DAMPING] * rate if stretch > 0.0 else 0.0
             w[t_row, i] = t if t > 0.0 else 0.0
     else:  # rigid cables: K·T = b over the taut set (see module docstring)
         kr = o + 6  # K at rows kr..kr+2, b at kr+3, LCP scratch after
         v2 = vx * vx + vy * vy + vz * vz
         for i in range(3):
-            r = prm[23 + i]
-            j_m = prm[13 + i]
+            r = prm[P_RADIUS_1 + i]
+            j_m = prm[P_INERTIA_1 + i]
             u = o + 1 + i
             uv = w[u, 0] * vx + w[u, 1] * vy + w[u, 2] * vz
             ug = w[u, 0] * gx + w[u, 1] * gy + w[u, 2] * gz
@@ -376,43 +316,19 @@ def _derivative_rows(
     # Eq. 1: m·p̈ = m·g - Σ T_i·u_i (+ external force)
     for a in range(3):
         x[dr, a] = x[xr, 3 + a]
-        acc = prm[1 + a] + force[a] / mass
+        acc = prm[P_GRAVITY_X + a] + force[a] / mass
         for i in range(3):
             acc -= w[t_row, i] * w[o + 1 + i, a] / mass
         x[dr, 3 + a] = acc
     # Eq. 15 as the plant: J·θ̈ = C_m - f_v·θ̇ - C_friction - r·T
     for i in range(3):
         x[dr, 6 + i] = x[xr, 9 + i]
-        x[dr, 9 + i] = (w[tau_row, i] - prm[23 + i] * w[t_row, i]) / prm[13 + i]
+        x[dr, 9 + i] = (w[tau_row, i] - prm[P_RADIUS_1 + i] * w[t_row, i]) / prm[P_INERTIA_1 + i]
 
 
 #: Rows of the RK4 stage scratch: k1..k4, the probe state, the state being integrated.
 ST_K1, ST_K2, ST_K3, ST_K4, ST_PROBE, ST_STATE = 0, 1, 2, 3, 4, 5
 N_STAGES = 6
-
-
-@njit
-def _derivative(
-    state: FloatArray,
-    torque: FloatArray,
-    force: FloatArray,
-    prm: FloatArray,
-    candidate: NDArray[np.bool_],
-    deriv: FloatArray,
-    tensions: FloatArray,
-) -> None:
-    """State derivative and cable tensions for motor torques ``torque`` (N·m) and an external
-    force ``force`` on the mass (N); the cables flagged in ``candidate`` may pull."""
-    mask = 0
-    for i in range(3):
-        if candidate[i]:
-            mask |= 1 << i
-    x = np.empty((2, N_STATE))
-    w = np.empty((DERIV_ROWS, 3))
-    x[0] = state
-    _derivative_rows(x, 0, 1, torque, force, prm, mask, w, 0)
-    deriv[:] = x[1]
-    tensions[:] = w[DERIV_TENSIONS]
 
 
 @njit_noalloc
@@ -429,17 +345,17 @@ def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray
     The state is ``x[xr]`` (updated in place); scratch rows ``w[o:o + 5 + LCP_ROWS]``.
     """
     _geometry(x, xr, prm, w, o)  # lengths w[o], u_i w[o + 1 + i]
-    mass = prm[0]
+    mass = prm[P_MASS]
     constrained = 0
     for i in range(3):
         if _gap(x, xr, prm, i, w[o, i]) <= TAUT_TOLERANCE:
-            x[xr, 6 + i] = (prm[26 + i] - w[o, i]) / prm[23 + i]
+            x[xr, 6 + i] = (prm[P_LENGTH0_1 + i] - w[o, i]) / prm[P_RADIUS_1 + i]
             constrained |= 1 << i
     if constrained == 0:
         return
     kr = o + 4  # K at rows kr..kr+2, b at kr+3, LCP scratch after, total impulse at kr+LCP_ROWS
     for i in range(3):
-        r = prm[23 + i]
+        r = prm[P_RADIUS_1 + i]
         u = o + 1 + i
         uv = w[u, 0] * x[xr, 3] + w[u, 1] * x[xr, 4] + w[u, 2] * x[xr, 5]
         rate = -r * x[xr, 9 + i] - uv  # d(gap)/dt
@@ -448,7 +364,7 @@ def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray
             uc = o + 1 + c
             dot = w[u, 0] * w[uc, 0] + w[u, 1] * w[uc, 1] + w[u, 2] * w[uc, 2]
             w[kr + i, c] = dot / mass
-        w[kr + i, i] += r * r / prm[13 + i]
+        w[kr + i, i] += r * r / prm[P_INERTIA_1 + i]
     # LCP in Q: v = K·(Q - carried) + rate >= 0, Q >= 0, Q·v = 0
     for i in range(3):
         for c in range(3):
@@ -461,7 +377,7 @@ def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray
         if impulse != 0.0:
             for a in range(3):
                 x[xr, 3 + a] -= impulse * w[o + 1 + i, a] / mass
-            x[xr, 9 + i] -= prm[23 + i] * impulse / prm[13 + i]
+            x[xr, 9 + i] -= prm[P_RADIUS_1 + i] * impulse / prm[P_INERTIA_1 + i]
 
 
 #: Scratch rows of one robot step (``w`` of shape (WORK_ROWS, 3)): the carried impulse, then
@@ -506,7 +422,7 @@ def _rk4(
         carried[i] += h / 6.0 * w[t_row, i]
     for j in range(N_STATE):
         s[x, j] += h / 6.0 * (s[ST_K1, j] + 2.0 * s[ST_K2, j] + 2.0 * s[ST_K3, j] + s[ST_K4, j])
-    if prm[29] < 0.5:
+    if prm[P_CABLE_MODEL] < 0.5:
         _enforce_cables(s, x, prm, carried, w, o)
 
 
@@ -613,14 +529,15 @@ def _forward_kinematics(angles: FloatArray, prm: FloatArray, out: FloatArray) ->
 
     Returns False when the three cable lengths cannot meet (the point is then the closest one).
     """
-    l0 = prm[26] - prm[23] * angles[0]
-    l1 = prm[27] - prm[24] * angles[1]
-    l2 = prm[28] - prm[25] * angles[2]
-    # anchors a1 = prm[4:7], a2 = prm[7:10], a3 = prm[10:13]; frame ex, ey, ez on a1
-    ex0, ex1, ex2 = prm[7] - prm[4], prm[8] - prm[5], prm[9] - prm[6]
+    l0 = prm[P_LENGTH0_1] - prm[P_RADIUS_1] * angles[0]
+    l1 = prm[P_LENGTH0_1 + 1] - prm[P_RADIUS_1 + 1] * angles[1]
+    l2 = prm[P_LENGTH0_1 + 2] - prm[P_RADIUS_1 + 2] * angles[2]
+    a1, a2, a3 = P_ANCHOR_1, P_ANCHOR_1 + 3, P_ANCHOR_1 + 6  # first index of each anchor
+    # frame ex, ey, ez on anchor A1
+    ex0, ex1, ex2 = prm[a2] - prm[a1], prm[a2 + 1] - prm[a1 + 1], prm[a2 + 2] - prm[a1 + 2]
     d = math.sqrt(ex0**2 + ex1**2 + ex2**2)
     ex0, ex1, ex2 = ex0 / d, ex1 / d, ex2 / d
-    w0, w1, w2 = prm[10] - prm[4], prm[11] - prm[5], prm[12] - prm[6]
+    w0, w1, w2 = prm[a3] - prm[a1], prm[a3 + 1] - prm[a1 + 1], prm[a3 + 2] - prm[a1 + 2]
     i_ = ex0 * w0 + ex1 * w1 + ex2 * w2
     ey0, ey1, ey2 = w0 - i_ * ex0, w1 - i_ * ex1, w2 - i_ * ex2
     ny = math.sqrt(ey0**2 + ey1**2 + ey2**2)
@@ -635,9 +552,9 @@ def _forward_kinematics(angles: FloatArray, prm: FloatArray, out: FloatArray) ->
     ok = z2 >= 0.0
     z = math.sqrt(z2) if ok else 0.0
     sz = (-1.0 if ez2 > 0.0 else 1.0) * z  # pick the solution below the anchors' plane
-    out[0] = prm[4] + x * ex0 + y * ey0 + sz * ez0
-    out[1] = prm[5] + x * ex1 + y * ey1 + sz * ez1
-    out[2] = prm[6] + x * ex2 + y * ey2 + sz * ez2
+    out[0] = prm[a1] + x * ex0 + y * ey0 + sz * ez0
+    out[1] = prm[a1 + 1] + x * ex1 + y * ey1 + sz * ez1
+    out[2] = prm[a1 + 2] + x * ex2 + y * ey2 + sz * ez2
     return ok
 
 
@@ -651,7 +568,7 @@ def _encoder_velocity(
     """
     _geometry(pos, n, prm, w, 0)  # u_i in rows 1..3: the system's rows; rhs in row 4
     for i in range(3):
-        w[4, i] = -prm[23 + i] * speeds[i]
+        w[4, i] = -prm[P_RADIUS_1 + i] * speeds[i]
     _solve_small(w, 1, 3, vel, n)
 
 
@@ -726,13 +643,13 @@ def _rows(*arrays: FloatArray) -> tuple[tuple[int, ...], list[FloatArray]]:
 @njit_noalloc
 def _inverse_dynamics_rows(p: FloatArray, a: FloatArray, prm: FloatArray, tensions: FloatArray, w: FloatArray) -> None:
     """Row n of ``tensions``: V(p)·T = m·(g - p̈) at ``p[n]``, ``a[n]`` (Eq. 1); ``w``: 8 scratch rows."""
-    mass = prm[0]
+    mass = prm[P_MASS]
     for n in range(p.shape[0]):
         _geometry(p, n, prm, w, 0)  # u_i in rows 1..3; V's row r is (u_0[r], u_1[r], u_2[r])
         for r in range(3):
             for i in range(3):
                 w[4 + r, i] = w[1 + i, r]
-            w[7, r] = mass * (prm[1 + r] - a[n, r])
+            w[7, r] = mass * (prm[P_GRAVITY_X + r] - a[n, r])
         _solve_small(w, 4, 3, tensions, n)
 
 
@@ -765,15 +682,15 @@ def _motor_motion(
     u = 1 + i
     uv = w[u, 0] * vx + w[u, 1] * vy + w[u, 2] * vz
     ua = w[u, 0] * a[n, 0] + w[u, 1] * a[n, 1] + w[u, 2] * a[n, 2]
-    r = prm[23 + i]
-    return (prm[26 + i] - w[0, i]) / r, -uv / r, -(ua + (v2 - uv * uv) / w[0, i]) / r
+    r = prm[P_RADIUS_1 + i]
+    return (prm[P_LENGTH0_1 + i] - w[0, i]) / r, -uv / r, -(ua + (v2 - uv * uv) / w[0, i]) / r
 
 
 @njit_noalloc
 def _motor_torque(i: int, tension: float, speed: float, accel: float, prm: FloatArray) -> float:
     """Eq. 15 for motor i: C_m = J·θ̈ + r·T + f_v·θ̇ + C·tanh(θ̇/ω_s) (N·m)."""
-    coulomb = prm[19 + i] * math.tanh(speed / prm[22])
-    return prm[13 + i] * accel + prm[23 + i] * tension + prm[16 + i] * speed + coulomb
+    coulomb = prm[P_COULOMB_1 + i] * math.tanh(speed / prm[P_COULOMB_SCALE])
+    return prm[P_INERTIA_1 + i] * accel + prm[P_RADIUS_1 + i] * tension + prm[P_VISCOUS_1 + i] * speed + coulomb
 
 
 @njit_noalloc

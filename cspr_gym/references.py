@@ -17,8 +17,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import CubicSpline
 
+from cspr_gym._numba import njit_noalloc
 from cspr_gym.params import RobotParams, Workspace
-from cspr_gym.physics import inverse_dynamics_tensions, njit_noalloc
+from cspr_gym.physics import inverse_dynamics_tensions
 
 FloatArray = NDArray[np.float64]
 

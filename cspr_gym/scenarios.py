@@ -24,8 +24,8 @@ from typing import Any
 import gymnasium as gym
 
 from cspr_gym import ENV_ID
+from cspr_gym.config import SimulationConfig
 from cspr_gym.disturbances import DisturbanceConfig, GustDisturbance, ImpulseDisturbance, RandomizationConfig
-from cspr_gym.envs.core import SimulationConfig
 from cspr_gym.params import RobotParams
 from cspr_gym.references import Reference
 from cspr_gym.sensors import SensorConfig

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from cspr_gym.params import _non_negative, _positive
+from cspr_gym.params import check_non_negative, check_positive
 
 FloatArray = NDArray[np.float64]
 
@@ -68,8 +68,8 @@ class SensorConfig:
             cutoff = self.speed_filter_cutoff
             if not (isinstance(cutoff, (int, float)) and not isinstance(cutoff, bool) and cutoff > 0.0):
                 raise ValueError(f"sensors.speed_filter_cutoff must be a frequency > 0 (Hz) or None, got {cutoff!r}")
-        _non_negative("sensors.angle_noise_std", self.angle_noise_std)
-        _non_negative("sensors.speed_noise_std", self.speed_noise_std)
+        check_non_negative("sensors.angle_noise_std", self.angle_noise_std)
+        check_non_negative("sensors.speed_noise_std", self.speed_noise_std)
         check_count("sensors.delay", self.delay, 0)
 
     @property
@@ -97,7 +97,7 @@ class SensorConfig:
         """α = 1 - exp(-2π·f_c·T_s) of the speed estimate at period ``control_period`` (s)."""
         if self.speed_filter_cutoff is None:
             return None
-        _positive("control_period", control_period)
+        check_positive("control_period", control_period)
         return 1.0 - math.exp(-2.0 * math.pi * self.speed_filter_cutoff * control_period)
 
 

@@ -89,32 +89,14 @@ class VecTrackingErrorObservation(VecEnvWrapper):
 
     Each robot has its own integral, zeroed when its episode starts; the terminal observation
     of an ended episode is turned into features too (with the integral of that episode).
+    ``options``: those of :class:`~cspr_gym.wrappers.FeatureOptions`.
     Place it outside :class:`VecResidualFeedForward`.
     """
 
-    def __init__(
-        self,
-        venv: VecEnv,
-        integral: bool = True,
-        keep: Sequence[str] = ("position", "reference_acceleration"),
-        error_limit: float = 0.05,
-        velocity_error_limit: float = 0.5,
-        integral_limit: float = 0.01,
-        resolution: Sequence[float] | None = None,
-    ) -> None:
+    def __init__(self, venv: VecEnv, **options: Any) -> None:
         structure = _attr(venv, "observation_structure", dict)
         dt = _attr(venv, "dt", float)
-        self.features = TrackingFeatures(
-            structure,
-            dt,
-            integral,
-            keep,
-            error_limit,
-            velocity_error_limit,
-            integral_limit,
-            resolution,
-            num_envs=venv.num_envs,
-        )
+        self.features = TrackingFeatures(structure, dt, num_envs=venv.num_envs, **options)
         self.observation_structure = dict(self.features.structure)
         space = spaces.Box(-np.inf, np.inf, (self.features.size,), dtype=np.float32)
         super().__init__(venv, observation_space=space)

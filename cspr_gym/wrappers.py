@@ -22,8 +22,10 @@ observation normalization use SB3's ``VecNormalize`` (saved with the model).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -32,7 +34,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from cspr_gym import physics
-from cspr_gym.params import RobotParams
+from cspr_gym.params import RobotParams, check_positive
 
 FloatArray = NDArray[np.float64]
 
@@ -40,13 +42,6 @@ FloatArray = NDArray[np.float64]
 _KEEP_LIMIT = 1e4
 #: Action modes of :class:`Residual`: a task-space force on the mass (N) or motor torques (N·m).
 RESIDUAL_MODES = ("force", "torque")
-
-
-def _positive(value: float, name: str, unit: str) -> float:
-    v = float(value)
-    if not (math.isfinite(v) and v > 0.0):
-        raise ValueError(f"{name} must be a positive finite number ({unit}), got {value!r}")
-    return v
 
 
 def _structure_of(env: gym.Env[Any, Any]) -> dict[str, slice]:
@@ -90,7 +85,7 @@ class Residual:
         if mode not in RESIDUAL_MODES:
             raise ValueError(f"residual mode must be one of {RESIDUAL_MODES}, got {mode!r}")
         unit = "N" if mode == "force" else "N·m"
-        self.limit = _positive(limit, "residual limit", unit)
+        self.limit = check_positive("residual limit", limit, unit)
         self.mode = mode
         self.bound_tensions = bool(bound_tensions)
         self.params = params
@@ -172,6 +167,35 @@ class ResidualFeedForward(gym.Wrapper[NDArray[np.float32], NDArray[np.float32], 
 # --- tracking-error observation -------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class FeatureOptions:
+    """The options of :class:`TrackingFeatures` and of the wrappers that build it
+    (:class:`TrackingErrorObservation`, ``cspr_gym.vec_wrappers.VecTrackingErrorObservation``,
+    the RL controller), with their defaults; :class:`TrackingFeatures` checks their values."""
+
+    #: Add the integral of the tracking error (m·s).
+    integral: bool = True
+    #: Raw observation blocks appended as they are.
+    keep: Sequence[str] = ("position", "reference_acceleration")
+    #: Clip of the tracking error (m).
+    error_limit: float = 0.05
+    #: Clip of the velocity error (m/s).
+    velocity_error_limit: float = 0.5
+    #: Clip of the integral (m·s): anti-windup.
+    integral_limit: float = 0.01
+    #: (r_e, r_v, r_i) of the symlog compression (m, m/s, m·s), or None for none.
+    resolution: Sequence[float] | None = None
+
+    @classmethod
+    def from_dict(cls, options: dict[str, Any]) -> FeatureOptions:
+        """The options given by name; ValueError for a name that is not an option."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(options) - set(names))
+        if unknown:
+            raise ValueError(f"unknown tracking-feature option(s) {unknown}; expected some of {names}")
+        return cls(**options)
+
+
 class TrackingFeatures:
     """Raw ``CSPR-v0`` observations → the agent's features, with the integral's state.
 
@@ -187,42 +211,38 @@ class TrackingFeatures:
 
     ``num_envs``: None for one robot (an observation is a vector), else the number of robots of
     a batch (observations are rows; each robot has its own integral, and ``rows`` selects some).
+    ``options``: the fields of :class:`FeatureOptions` (``integral``, ``keep``, ``error_limit``,
+    ``velocity_error_limit``, ``integral_limit``, ``resolution``), its defaults for those not given.
     """
 
     def __init__(
-        self,
-        observation_structure: dict[str, slice],
-        dt: float,
-        integral: bool = True,
-        keep: Sequence[str] = ("position", "reference_acceleration"),
-        error_limit: float = 0.05,
-        velocity_error_limit: float = 0.5,
-        integral_limit: float = 0.01,
-        resolution: Sequence[float] | None = None,
-        num_envs: int | None = None,
+        self, observation_structure: dict[str, slice], dt: float, num_envs: int | None = None, **options: Any
     ) -> None:
-        self.dt = _positive(dt, "dt", "s")
+        opts = FeatureOptions.from_dict(options)
+        self.dt = check_positive("dt", dt, "s")
         if num_envs is not None and not (isinstance(num_envs, int) and num_envs >= 1):
             raise ValueError(f"num_envs must be None or an integer >= 1, got {num_envs!r}")
         self._shape = (3,) if num_envs is None else (num_envs, 3)
-        if resolution is None:
+        if opts.resolution is None:
             self.resolution: tuple[float, ...] | None = None
         else:
-            if len(resolution) != 3:
-                raise ValueError(f"resolution must be 3 numbers (m, m/s, m·s), got {resolution!r}")
+            if len(opts.resolution) != 3:
+                raise ValueError(f"resolution must be 3 numbers (m, m/s, m·s), got {opts.resolution!r}")
             units = ("m", "m/s", "m·s")
-            self.resolution = tuple(_positive(r, f"resolution[{i}]", units[i]) for i, r in enumerate(resolution))
-        self.error_limit = _positive(error_limit, "error_limit", "m")
-        self.velocity_error_limit = _positive(velocity_error_limit, "velocity_error_limit", "m/s")
-        self.integral_limit = _positive(integral_limit, "integral_limit", "m·s")
-        unknown = [k for k in keep if k not in observation_structure]
+            self.resolution = tuple(
+                check_positive(f"resolution[{i}]", r, units[i]) for i, r in enumerate(opts.resolution)
+            )
+        self.error_limit = check_positive("error_limit", opts.error_limit, "m")
+        self.velocity_error_limit = check_positive("velocity_error_limit", opts.velocity_error_limit, "m/s")
+        self.integral_limit = check_positive("integral_limit", opts.integral_limit, "m·s")
+        unknown = [k for k in opts.keep if k not in observation_structure]
         if unknown:
             raise ValueError(
                 f"keep lists unknown observation blocks {unknown}; available: {sorted(observation_structure)}"
             )
         self.source = dict(observation_structure)
-        self.integral = bool(integral)
-        self.keep = tuple(keep)
+        self.integral = bool(opts.integral)
+        self.keep = tuple(opts.keep)
         blocks = [("error", 3), ("velocity_error", 3)] + ([("integral_error", 3)] if self.integral else [])
         blocks += [(k, observation_structure[k].stop - observation_structure[k].start) for k in self.keep]
         self.structure: dict[str, slice] = {}
@@ -269,29 +289,19 @@ class TrackingErrorObservation(gym.Wrapper[NDArray[np.float32], Any, NDArray[np.
     """Observe the tracking error, its rate and its integral instead of raw positions.
 
     Observation: `Box(-inf, inf, (9 + kept,), float32)` with the blocks of
-    :class:`TrackingFeatures` (``self.observation_structure`` maps names to slices). Units:
+    :class:`TrackingFeatures` (``self.observation_structure`` maps names to slices); ``options``
+    are those of :class:`FeatureOptions` (``integral``, ``keep``, ``error_limit``, ...). Units:
     m, m/s, m·s (or their symlog with ``resolution``), then the kept raw blocks in their own units.
     The integral is reset with the env.
     Place it outside :class:`ResidualFeedForward` (which needs the raw observation).
     """
 
-    def __init__(
-        self,
-        env: gym.Env[NDArray[np.float32], Any],
-        integral: bool = True,
-        keep: Sequence[str] = ("position", "reference_acceleration"),
-        error_limit: float = 0.05,
-        velocity_error_limit: float = 0.5,
-        integral_limit: float = 0.01,
-        resolution: Sequence[float] | None = None,
-    ) -> None:
+    def __init__(self, env: gym.Env[NDArray[np.float32], Any], **options: Any) -> None:
         super().__init__(env)
         dt = getattr(env.unwrapped, "dt", None)
         if not isinstance(dt, float):
             raise ValueError("the wrapped env must provide dt, the agent period in s (a CSPR-v0 env)")
-        self.features = TrackingFeatures(
-            _structure_of(env), dt, integral, keep, error_limit, velocity_error_limit, integral_limit, resolution
-        )
+        self.features = TrackingFeatures(_structure_of(env), dt, **options)
         self.observation_structure = dict(self.features.structure)
         self.observation_space = spaces.Box(-np.inf, np.inf, (self.features.size,), dtype=np.float32)
 

@@ -40,7 +40,7 @@ def _rescaled(env: gym.Env[Any, Any]) -> gym.Env[Any, Any]:
 
 def _true_state(env: gym.Env[Any, Any]) -> np.ndarray:
     """The simulated robot's 12-state (tests only: a controller never reads it)."""
-    return np.array(env.unwrapped._sim.state[0])  # type: ignore[attr-defined]
+    return np.array(env.unwrapped.state)  # type: ignore[attr-defined]
 
 
 def _rollout(env: gym.Env[Any, Any], actions: np.ndarray) -> list[tuple[Any, ...]]:
@@ -484,3 +484,18 @@ def test_observation_outside_the_box_is_clipped_and_flagged() -> None:
     hold = holding_torques(env.unwrapped.reference.initial_position, env.unwrapped.params)
     _, _, _, _, info = env.step(hold.astype(np.float32))
     assert info["observation_clipped"] is False
+
+
+def test_reward_is_the_sum_of_its_terms_and_minus_1000_for_a_non_finite_state() -> None:
+    from cspr_gym.envs.kernels import NON_FINITE_REWARD, reward
+
+    weights = np.array([10.0, 0.01, 1.0])
+    r, tracking, tension, torque_change = reward(0.02, 3.0, 0.5, True, weights)
+    assert (tracking, tension, torque_change) == (-10.0 * 0.02, -0.01 * 3.0, -1.0 * 0.5)
+    assert r == tracking + tension + torque_change
+    assert reward(np.nan, 0.0, 0.0, False, weights)[0] == NON_FINITE_REWARD == -1000.0
+    assert "r = -1000" in (CSPREnv.__doc__ or "")  # the env's Rewards section says so
+    env = CSPREnv("circle")
+    env.reset(seed=0)
+    _, r_env, _, _, info = env.step(np.zeros(3, dtype=np.float32))
+    assert r_env == info["reward_tracking"] + info["reward_tension"] + info["reward_torque_change"]

@@ -19,7 +19,7 @@ from cspr_gym.baselines.mpc import (
     zoh_double_integrator,
 )
 from cspr_gym.baselines.registry import make_controller
-from cspr_gym.envs.core import SimulationConfig
+from cspr_gym.config import SimulationConfig
 from cspr_gym.params import RobotParams
 from cspr_gym.references import make_reference
 

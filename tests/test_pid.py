@@ -10,7 +10,7 @@ import cspr_gym  # noqa: F401  (registers CSPR-v0)
 from cspr_gym import physics
 from cspr_gym.baselines.pid import DEFAULT_BANDWIDTH, PID, pole_placement_gains, sampled_axis_loop
 from cspr_gym.baselines.registry import make_controller
-from cspr_gym.envs.core import SimulationConfig
+from cspr_gym.config import SimulationConfig
 from cspr_gym.params import RobotParams
 from cspr_gym.references import make_reference
 

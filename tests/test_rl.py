@@ -103,7 +103,7 @@ def test_residual_errors() -> None:
     u = env.unwrapped
     with pytest.raises(ValueError, match="residual mode must be one of"):
         Residual(u.nominal_params, u.observation_structure, mode="tension")
-    with pytest.raises(ValueError, match="residual limit must be a positive"):
+    with pytest.raises(ValueError, match="residual limit must be > 0"):
         Residual(u.nominal_params, u.observation_structure, limit=0.0)
     wrapped = ResidualFeedForward(env)
     with pytest.raises(RuntimeError, match="reset"):
@@ -134,7 +134,7 @@ def test_tracking_features() -> None:
     assert np.all(np.isfinite(f(obs)))
     with pytest.raises(ValueError, match="unknown observation blocks"):
         TrackingFeatures(s, dt=0.01, keep=("tensions",))
-    with pytest.raises(ValueError, match="dt must be a positive"):
+    with pytest.raises(ValueError, match="dt must be > 0"):
         TrackingFeatures(s, dt=0.0)
 
 

@@ -12,6 +12,7 @@ import pytest
 
 from cspr_gym import physics
 from cspr_gym.baselines.feedforward import FeedForward
+from cspr_gym.config import SimulationConfig
 from cspr_gym.disturbances import (
     DisturbanceConfig,
     GustDisturbance,
@@ -21,7 +22,7 @@ from cspr_gym.disturbances import (
     randomize_params,
 )
 from cspr_gym.envs import CSPREnv
-from cspr_gym.envs.core import Simulation, SimulationConfig
+from cspr_gym.envs.simulation import Simulation
 from cspr_gym.params import RobotParams
 from cspr_gym.references import make_reference
 from cspr_gym.scenarios import RANDOMIZED_RANGES, SCENARIOS, Scenario, get_scenario, make_env, scenario_env_kwargs
@@ -126,14 +127,13 @@ def test_pose_estimate_uses_the_nominal_kinematics() -> None:
     bigger_drums = paper.replace(drum_radius=(0.0365, 0.036, 0.036))
     env = CSPREnv("circle", params=bigger_drums, nominal_params=paper)
     env.reset(seed=0)
-    sim = env._sim
     hold = physics.holding_torques(env.default_reference.initial_position, bigger_drums)  # type: ignore[union-attr]
     for _ in range(20):
         obs, *_ = env.step(hold.astype(np.float32))
-    angles = sim.state[0, physics.S_ANGLE]
+    angles = env.state[physics.S_ANGLE]
     s = env.observation_structure
     np.testing.assert_allclose(obs[s["position"]], physics.forward_kinematics(angles, paper), atol=1e-6)
-    assert np.linalg.norm(physics.forward_kinematics(angles, paper) - sim.state[0, :3]) > 1e-4
+    assert np.linalg.norm(physics.forward_kinematics(angles, paper) - env.state[:3]) > 1e-4
 
 
 def _two_sims(disturbances: DisturbanceConfig, seed: int = 0) -> tuple[Simulation, Simulation]:

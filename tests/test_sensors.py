@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from cspr_gym import physics
+from cspr_gym.config import SimulationConfig
 from cspr_gym.envs import CSPREnv
-from cspr_gym.envs.core import Simulation, SimulationConfig
+from cspr_gym.envs.simulation import Simulation
 from cspr_gym.references import make_reference
 from cspr_gym.sensors import DelayLine, EncoderSensors, SensorConfig
 
@@ -44,7 +45,7 @@ def _blocks(env: CSPREnv, obs: np.ndarray, names: tuple[str, ...]) -> np.ndarray
 
 def test_ideal_sensors_by_default() -> None:
     assert SensorConfig().ideal
-    assert CSPREnv()._sim.sensors is None
+    assert CSPREnv().encoder_angles is None
 
 
 def test_quantized_angles_are_whole_counts_and_position_is_their_forward_kinematics() -> None:
@@ -56,7 +57,7 @@ def test_quantized_angles_are_whole_counts_and_position_is_their_forward_kinemat
     obs_q, info_q = _rollout(env, actions)
     obs_p, info_p = _rollout(plain, actions)
     s = env.observation_structure
-    readings = env._sim.sensors.angles[0]  # type: ignore[union-attr]
+    readings = env.encoder_angles
     k = readings / q
     assert np.all(np.abs(k - np.round(k)) < 1e-9)
     # The float32 observation holds those readings; its position is their forward kinematics.

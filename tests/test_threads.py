@@ -5,7 +5,7 @@ from typing import Any
 import numpy as np
 
 from cspr_gym.envs import CSPRVectorEnv
-from cspr_gym.envs.core import PARALLEL_MIN_ROBOTS
+from cspr_gym.envs.simulation import PARALLEL_MIN_ROBOTS
 from cspr_gym.envs.threads import ThreadChoice, thread_scratch
 
 
@@ -108,11 +108,11 @@ def test_not_adaptive_keeps_the_given_choice() -> None:
 
 
 def test_simulations_adapt_only_without_an_explicit_thread_count() -> None:
-    assert CSPRVectorEnv(PARALLEL_MIN_ROBOTS)._sim.threads.adaptive == (
-        CSPRVectorEnv(PARALLEL_MIN_ROBOTS)._sim.num_threads > 1
+    assert CSPRVectorEnv(PARALLEL_MIN_ROBOTS).thread_choice.adaptive == (
+        CSPRVectorEnv(PARALLEL_MIN_ROBOTS).num_threads > 1
     )
-    assert not CSPRVectorEnv(PARALLEL_MIN_ROBOTS, num_threads=2)._sim.threads.adaptive
-    assert not CSPRVectorEnv(4)._sim.threads.adaptive
+    assert not CSPRVectorEnv(PARALLEL_MIN_ROBOTS, num_threads=2).thread_choice.adaptive
+    assert not CSPRVectorEnv(4).thread_choice.adaptive
 
 
 def test_thread_scratch_blocks_are_apart() -> None:

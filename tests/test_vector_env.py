@@ -11,7 +11,8 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import cspr_gym  # noqa: F401
 from cspr_gym.envs import CSPREnv, CSPRVectorEnv
-from cspr_gym.envs.core import MAX_THREADS, PARALLEL_MIN_ROBOTS, Simulation
+from cspr_gym.envs.simulation import MAX_THREADS, PARALLEL_MIN_ROBOTS, Simulation
+from cspr_gym.envs.threads import usable_cpus
 from cspr_gym.references import Hold
 from cspr_gym.scenarios import scenario_env_kwargs
 
@@ -189,7 +190,7 @@ def test_disabled_autoreset_and_reset_mask() -> None:
 def test_threads_do_not_change_results(kwargs: dict[str, Any]) -> None:
     one = CSPRVectorEnv(7, num_threads=1, **kwargs)
     three = CSPRVectorEnv(7, num_threads=3, **kwargs)
-    assert one._sim.num_threads == 1 and three._sim.num_threads == 3
+    assert one.num_threads == 1 and three.num_threads == 3
     np.testing.assert_array_equal(one.reset(seed=1)[0], three.reset(seed=1)[0])
     for a in _actions(150, 7, seed=2):
         x, y = one.step(a), three.step(a)
@@ -202,15 +203,16 @@ def _step_in_child(queue: Any) -> None:
     env = CSPRVectorEnv(PARALLEL_MIN_ROBOTS)
     env.reset(seed=0)
     obs = env.step(np.zeros((PARALLEL_MIN_ROBOTS, 3)))[0]
-    queue.put((obs.sum(), env._sim.threads.parallel_steps))
+    queue.put((obs.sum(), env.thread_choice.parallel_steps))
 
 
+@pytest.mark.skipif(usable_cpus() < 2, reason="one CPU: the vector env never starts threads, nothing to check")
 def test_threads_in_a_forked_child() -> None:
     # numba kills a child forked after GNU OpenMP started; such a child steps in one thread instead
     env = CSPRVectorEnv(PARALLEL_MIN_ROBOTS)
     env.reset(seed=0)
     expected = env.step(np.zeros((PARALLEL_MIN_ROBOTS, 3)))[0].sum()
-    assert env._sim.num_threads > 1 or len(os.sched_getaffinity(0)) == 1
+    assert env.num_threads > 1
     ctx = multiprocessing.get_context("fork")
     queue = ctx.Queue()
     child = ctx.Process(target=_step_in_child, args=(queue,))
@@ -239,10 +241,10 @@ def test_default_thread_count() -> None:
 def test_bad_actions_raise_before_anything_moves(action: np.ndarray, message: str) -> None:
     env = CSPRVectorEnv(2)
     env.reset(seed=0)
-    state = env._sim.state.copy()
+    state = env.state
     with pytest.raises(ValueError, match=message):
         env.step(action)
-    np.testing.assert_array_equal(env._sim.state, state)
+    np.testing.assert_array_equal(env.state, state)
     env.step(np.zeros((2, 3)))  # still usable
 
 

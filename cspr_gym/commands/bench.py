@@ -36,6 +36,7 @@ import numpy as np
 import cspr_gym
 from cspr_gym.commands._output import output_file, output_folder
 from cspr_gym.params import RobotParams
+from cspr_gym.sensors import check_count
 
 #: The control period of the paper's robot (s): the real-time budget of one control step.
 BUDGET_S = RobotParams().control_period
@@ -86,12 +87,6 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "(the dev extra): text reports profile_single.txt, profile_vector_<N>.txt in DIR",
     )
     p.set_defaults(func=run)
-
-
-def _positive(value: int, name: str) -> int:
-    if value < 1:
-        raise ValueError(f"{name} must be >= 1, got {value}")
-    return value
 
 
 def _best_time(run_once: Callable[[], None], repeats: int) -> float:
@@ -145,9 +140,10 @@ def vector_steps_per_s(
             env.step(a)
 
     elapsed = _best_time(run_once, repeats)
-    sim = env.unwrapped._sim  # type: ignore[attr-defined]
+    vector: Any = env.unwrapped
+    choice = vector.thread_choice
     env.close()
-    return num_envs * steps / elapsed, int(sim.num_threads), sim.threads.parallel_steps / sim.threads.steps
+    return num_envs * steps / elapsed, int(vector.num_threads), choice.parallel_steps / choice.steps
 
 
 def controller_step_times(name: str, reference: str, max_steps: int | None, seed: int) -> np.ndarray:
@@ -181,15 +177,15 @@ def _spin() -> None:  # pragma: no cover - runs in a child process until it is t
 def _vector_sizes(args: argparse.Namespace) -> list[int]:
     """The robot counts of ``--vector-sizes``; ValueError unless positive integers."""
     try:
-        return [_positive(int(s), "--vector-sizes") for s in args.vector_sizes.split(",")]
+        return [check_count("--vector-sizes", int(s), 1) for s in args.vector_sizes.split(",")]
     except ValueError as exc:
         raise ValueError(f"--vector-sizes must be positive integers separated by commas: {exc}") from None
 
 
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     """Every measurement of ``cspr bench``, as the JSON record."""
-    steps = _positive(args.steps, "--steps")
-    repeats = _positive(args.repeats, "--repeats")
+    steps = check_count("--steps", args.steps, 1)
+    repeats = check_count("--repeats", args.repeats, 1)
     sizes = _vector_sizes(args)
     record: dict[str, Any] = {
         "machine": {
@@ -216,9 +212,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     record["vector_steps_per_s"] = {}
     record["vector_threads"] = {}
     record["vector_steps_per_s_one_thread"] = {}  # where the default is several threads
-    robot_steps = _positive(args.vector_robot_steps, "--vector-robot-steps")
+    robot_steps = check_count("--vector-robot-steps", args.vector_robot_steps, 1)
     if args.num_threads is not None:
-        _positive(args.num_threads, "--num-threads")
+        check_count("--num-threads", args.num_threads, 1)
     record["vector_num_threads_argument"] = args.num_threads
     record["vector_parallel_share"] = {}
     for n in sizes:

@@ -9,17 +9,13 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from cspr_gym.config import RewardWeights, SimulationConfig
 from cspr_gym.disturbances import DisturbanceConfig, RandomizationConfig
-from cspr_gym.envs.core import (
-    STEP_FLAGS,
-    STEP_FLOATS,
-    RewardWeights,
-    Simulation,
-    SimulationConfig,
-    termination_reason,
-)
+from cspr_gym.envs.layout import STEP_FLAGS, STEP_FLOATS, termination_reason
+from cspr_gym.envs.simulation import Simulation
 from cspr_gym.params import RobotParams
 from cspr_gym.references import Reference, make_reference, random_reference
+from cspr_gym.scenarios import scenario_env_kwargs
 from cspr_gym.sensors import SensorConfig
 
 INFO_BOUNDS = ("tension_min", "tension_max")
@@ -147,8 +143,14 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ## Rewards
 
     r = -(w_tracking·|p - p_ref| + w_tension·Σ_i violation_i + w_torque_change·|C_k - C_{k-1}|²)
-    with the weights of `reward_weights` (defaults 10 per m, 0.01 per N, 1 per (N·m)²). Each term
-    is echoed in `info` as `reward_tracking`, `reward_tension`, `reward_torque_change`.
+    with the weights of `reward_weights` (defaults 10 per m, 0.01 per N, 1 per (N·m)²):
+    |p - p_ref| the tracking error (m) at the step's end, violation_i how far tension i lay
+    outside [T_min, T_max] (N, the worst over the agent step), C the commanded (saturated) motor
+    torques (N·m). Each term is echoed in `info` as `reward_tracking`, `reward_tension`,
+    `reward_torque_change`. A step after which the state is no longer finite (NaN or inf)
+    instead gets r = -1000 and terminates the episode (`termination_reason` "non_finite_state";
+    its terms in `info` are as computed, NaN where the state is). The code is
+    `cspr_gym.envs.kernels.reward`.
 
     ## Info
 
@@ -237,8 +239,6 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             given = sorted(k for k, v in world.items() if v is not None) + (["torque_delay"] if torque_delay else [])
             if given:
                 raise ValueError(f"scenario={scenario!r} sets {given}; pass either the scenario or these arguments")
-            from cspr_gym.scenarios import scenario_env_kwargs  # scenarios builds on this module's config
-
             named = scenario_env_kwargs(scenario)
             params, nominal_params, sensors = named["params"], named["nominal_params"], named["sensors"]
             torque_delay, disturbances = named["torque_delay"], named["disturbances"]
@@ -274,6 +274,19 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def reference(self) -> Reference | None:
         """The reference of the current episode."""
         return self._sim.references[0]
+
+    @property
+    def state(self) -> NDArray[np.float64]:
+        """A copy of the simulated robot's true 12-state ``[p, ṗ, θ, θ̇]`` (m, m/s, rad, rad/s),
+        for tests and logging: a controller sees the observation only."""
+        return self._sim.state[0].copy()
+
+    @property
+    def encoder_angles(self) -> NDArray[np.float64] | None:
+        """A copy of the encoders' angle readings (rad) in the current observation (before its
+        float32 rounding); None with ideal sensors, whose readings are the true angles."""
+        sensors = self._sim.sensors
+        return None if sensors is None else sensors.angles[0].copy()
 
     # --- Gymnasium API ---------------------------------------------------------------------
     def reset(

@@ -1,13 +1,12 @@
-"""How a :class:`~cspr_gym.envs.core.Simulation` spreads its robots over threads.
+"""How a :class:`~cspr_gym.envs.simulation.Simulation` spreads its robots over threads.
 
 The robots are split into contiguous ranges, one per thread; the compiled kernels run the ranges
 in numba's parallel loops (``prange``). The results never depend on the thread count: each robot
-is stepped by the same code whatever range it is in. Measured on this project's 2-core machines
-(README, Speed): with numba's OpenMP layer a second thread almost doubles the robot-steps/s from a
-few hundred robots on while the machine is otherwise idle, but when another process keeps a core
-busy a parallel step waits for the thread that lost its core and is up to 10× *slower* than one
-thread. :class:`ThreadChoice` therefore measures both while the simulation runs and keeps the
-faster one.
+is stepped by the same code whatever range it is in. More threads pay off on an idle machine
+from a few hundred robots on, but when another process keeps a core busy a parallel step waits
+for the thread that lost its core and can be much *slower* than one thread (the speed page,
+docs/speed.md, has the measurements). :class:`ThreadChoice` therefore measures both while the
+simulation runs and keeps the faster one.
 """
 
 from __future__ import annotations
@@ -18,12 +17,11 @@ import os
 import numpy as np
 from numpy.typing import NDArray
 
-from cspr_gym import physics
+from cspr_gym import _numba
 
 #: Bytes kept free between two threads' scratch: two cache lines (a line and its prefetched
-#: neighbour). Without it the threads' writes to shared lines cost about half the gain of a
-#: second thread in the physics (1024 robots: 0.42 ms with one thread; 0.34 ms with two, 0.21 ms
-#: with the gap; measured).
+#: neighbour), so that the threads never write to a shared line (false sharing, which costs a
+#: large part of the gain of a second thread).
 SCRATCH_GAP_BYTES = 128
 
 
@@ -57,7 +55,7 @@ class ParallelState:
     @classmethod
     def after_fork_in_child(cls) -> None:
         """Run in a forked child (``os.register_at_fork``): forbid numba's threads if OpenMP ran."""
-        if cls.started and physics.HAVE_NUMBA:
+        if cls.started and _numba.HAVE_NUMBA:
             import numba
 
             try:
@@ -82,14 +80,14 @@ class ThreadChoice:
     ``PROBE_MIN`` again when the choice changes. A probe that confirms the choice and was k times
     slower puts the next one at least (``PROBE_STEPS`` + 1) · (k - 1) / ``OVERHEAD`` steps later,
     so that probing costs at most that share of the time while k stays below about 80 (the
-    ``PROBE_MAX`` cap; a parallel step on a busy machine took 5–20 times a one-thread step).
+    ``PROBE_MAX`` cap).
 
     The choice leans to one thread, whose worst case is mild: parallel is chosen only if it took
     less than ``MARGIN`` times one thread's time, and two of the last ``STALL_WINDOW`` parallel
     steps slower than ``STALL`` times one thread's time and by more than ``STALL_SECONDS`` (a
     thread waited for a core: that takes a time slice of the OS scheduler, milliseconds) go back
-    to one thread at once. One such step alone does not: on these virtual machines a parallel
-    step stalls for ~50 ms now and then even when idle.
+    to one thread at once. One such step alone does not: a parallel step can stall now and then
+    even on an idle (virtual) machine.
     With ``adaptive=False`` the choice stays ``parallel``.
     """
 

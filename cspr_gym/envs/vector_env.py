@@ -1,4 +1,4 @@
-"""The native vector environment of ``CSPR-v0``: N robots in one :class:`~cspr_gym.envs.core.Simulation`.
+"""The native vector environment of ``CSPR-v0``: N robots in one :class:`~cspr_gym.envs.simulation.Simulation`.
 
 ``gym.make_vec("CSPR-v0", num_envs=N, vectorization_mode="vector_entry_point")`` builds it. It
 steps all robots in the same compiled kernels as the single env (no second copy of the
@@ -17,17 +17,18 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from cspr_gym.envs.core import (
+from cspr_gym.envs.cspr_env import ConfigView, CSPREnv, check_options, episode_reference, reset_info
+from cspr_gym.envs.layout import (
     INFO_FLAG_VECTORS,
     INFO_FLOAT_SCALARS,
     INFO_FLOAT_VECTORS,
     STEP_FLAGS,
     STEP_FLOATS,
-    Simulation,
     StepResult,
     termination_reason,
 )
-from cspr_gym.envs.cspr_env import ConfigView, CSPREnv, check_options, episode_reference, reset_info
+from cspr_gym.envs.simulation import Simulation
+from cspr_gym.envs.threads import ThreadChoice
 from cspr_gym.references import Reference
 
 _REWARD = STEP_FLOATS["reward"].start
@@ -128,6 +129,23 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
     def references(self) -> list[Reference | None]:
         """The reference of each robot's current episode."""
         return list(self._sim.references)
+
+    @property
+    def state(self) -> NDArray[np.float64]:
+        """A copy of the robots' true 12-states (N, 12), ``[p, ṗ, θ, θ̇]`` (m, m/s, rad, rad/s),
+        for tests and logging: a controller sees the observation only."""
+        return self._sim.state.copy()
+
+    @property
+    def num_threads(self) -> int:
+        """How many robot ranges the simulation steps in parallel when it runs in threads."""
+        return self._sim.num_threads
+
+    @property
+    def thread_choice(self) -> ThreadChoice:
+        """Whether steps run in one thread or in ``num_threads``, and how many did
+        (:class:`~cspr_gym.envs.threads.ThreadChoice`; read it, do not change it)."""
+        return self._sim.threads
 
     # --- Gymnasium vector API -------------------------------------------------------------
     def _rng(self, i: int) -> np.random.Generator:

@@ -1,0 +1,83 @@
+"""How the kernels are compiled: numba's options in one place (``njit``, ``njit_noalloc``, ``prange``).
+
+Every compiled kernel of the package (physics, references, the env's step kernels, the MPC)
+is decorated from here. numba is a dependency; without it the decorators return the functions
+unchanged, so the same code runs in pure Python (slower) and the package stays importable.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable
+from types import ModuleType
+from typing import Any, TypeVar
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+try:
+    from numba import njit as _njit
+    from numba import prange
+
+    HAVE_NUMBA = True
+    #: numba options of the kernels that allocate nothing; ``_nrt`` is a private numba option,
+    #: stable since numba 0.3x. error_model="numpy": IEEE division (inf/nan, no zero checks in
+    #: every division); cache=True: compiled once per source version, loaded from disk after.
+    _NOALLOC: dict[str, Any] = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True, "_nrt": False}
+
+    def njit(fn: F) -> F:
+        """Compile with numba (cached), or return the function unchanged without numba."""
+        return _njit(cache=True, fastmath=False, error_model="numpy")(fn)  # type: ignore[return-value]
+
+    def njit_noalloc(fn: F) -> F:
+        """:func:`njit` for kernels that allocate nothing (no arrays, no views they keep).
+
+        Compiled without numba's reference counting (``_nrt=False``): every array passed to a
+        compiled call otherwise costs two atomic updates, which dominated the physics step.
+        A kernel that tries to allocate fails to compile, so the contract is checked. It also
+        releases the GIL, so threads can run it on disjoint robots.
+        """
+        return _njit(**_NOALLOC)(fn)  # type: ignore[no-any-return]
+
+    def njit_parallel_noalloc(fn: F) -> F:
+        """:func:`njit_noalloc` with numba's parallel loops: the iterations of a ``prange`` loop
+        in ``fn`` run in numba's threads (its threading layer; OpenMP where present, whose
+        hand-off of work to its threads is much cheaper than a Python thread pool's)."""
+        return _njit(**_NOALLOC, parallel=True)(fn)  # type: ignore[no-any-return]
+
+except ImportError:  # pragma: no cover - exercised only without numba
+    HAVE_NUMBA = False
+    prange = range  # type: ignore[misc]
+
+    def njit(fn: F) -> F:
+        """Compile with numba (cached), or return the function unchanged without numba."""
+        return fn
+
+    def njit_noalloc(fn: F) -> F:
+        """Compile with numba (cached), or return the function unchanged without numba."""
+        return fn
+
+    def njit_parallel_noalloc(fn: F) -> F:
+        """Compile with numba (cached), or return the function unchanged without numba."""
+        return fn
+
+
+def njit_noalloc_using(*modules: ModuleType, parallel: bool = False) -> Callable[[F], F]:
+    """:func:`njit_noalloc` for a kernel that calls kernels of ``modules`` (other files) or
+    reads their constants.
+
+    numba's cache only checks the kernel's own file: after an edit of a called module the cached
+    kernel would go on running the old code. The modules' file stamps (time, size) go into the
+    kernel's cache name instead, so such an edit compiles it anew.
+    """
+    stamps = [(os.stat(m.__file__ or "").st_mtime_ns, os.stat(m.__file__ or "").st_size) for m in modules]
+    tag = hashlib.sha1(repr(stamps).encode()).hexdigest()[:10]
+
+    def wrap(fn: F) -> F:
+        fn.__qualname__ = f"{fn.__qualname__}_{tag}"
+        return njit_parallel_noalloc(fn) if parallel else njit_noalloc(fn)
+
+    return wrap
+
+
+__all__ = ["HAVE_NUMBA", "njit", "njit_noalloc", "njit_noalloc_using", "njit_parallel_noalloc", "prange"]
