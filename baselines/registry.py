@@ -85,14 +85,26 @@ ENV_REQUIREMENTS: dict[str, dict[str, Any]] = {
 
 
 def _load_class(name: str) -> Any:
-    """The class named ``package.module:ClassName``; ValueError if it cannot be imported."""
+    """The class named ``package.module:ClassName``; ValueError naming it if it cannot be imported."""
     module_name, _, class_name = name.partition(":")
+    if not all(part.isidentifier() for part in module_name.split(".")) or not class_name.isidentifier():
+        raise ValueError(f"controller {name!r}: expected 'package.module:ClassName' (e.g. 'mypkg.ctrl:MyController')")
     if os.getcwd() not in sys.path:  # the current folder is importable too, after everything installed
         sys.path.append(os.getcwd())
     try:
-        return getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f"cannot load controller {name!r}: {exc}") from exc
+        module = importlib.import_module(module_name)
+    except SyntaxError as exc:
+        raise ValueError(
+            f"cannot load controller {name!r}: a syntax error in {exc.filename}, line {exc.lineno}: {exc.msg}"
+        ) from exc
+    except Exception as exc:  # the module's own code failed while it was imported
+        raise ValueError(
+            f"cannot load controller {name!r}: importing {module_name!r} raised {type(exc).__name__}: {exc}"
+        ) from exc
+    try:
+        return getattr(module, class_name)
+    except AttributeError as exc:
+        raise ValueError(f"cannot load controller {name!r}: module {module_name!r} has no {class_name!r}") from exc
 
 
 def controller_env_kwargs(name: str) -> dict[str, Any]:
@@ -123,7 +135,14 @@ def make_controller(name: str, params: RobotParams, observation_structure: dict[
     check_controller(name)
     if name in CONTROLLERS:
         return CONTROLLERS[name](params, observation_structure)
-    controller = _load_class(name)(params, observation_structure)
+    cls = _load_class(name)
+    try:
+        controller = cls(params, observation_structure)
+    except Exception as exc:
+        raise ValueError(
+            f"controller {name!r}: {cls.__name__}(params, observation_structure) raised {type(exc).__name__}: {exc}; "
+            f"expected __init__(self, params: RobotParams, observation_structure: dict[str, slice])"
+        ) from exc
     if not callable(getattr(controller, "predict", None)):
         raise ValueError(f"controller {name!r} has no predict(observation, state, episode_start, deterministic)")
     return controller
@@ -150,7 +169,7 @@ def controller_factory(name: str) -> Factory:
 
 
 def evaluate(
-    controller: Any, reference: str | Reference, seed: int = 0, **env_kwargs: Any
+    controller: Any, reference: str | Reference, seed: int = 0, timeout: float | None = None, **env_kwargs: Any
 ) -> tuple[Episode, dict[str, float | int | None]]:
     """:func:`cspr_gym.evaluation.evaluate` with controller names: a name of ``CONTROLLERS`` or
     ``package.module:ClassName`` gets the env options it needs and is built from the env's nominal
@@ -158,4 +177,4 @@ def evaluate(
     if isinstance(controller, str):
         env_kwargs = with_requirements(controller, env_kwargs)
         controller = controller_factory(controller)
-    return evaluation.evaluate(controller, reference, seed=seed, **env_kwargs)
+    return evaluation.evaluate(controller, reference, seed=seed, timeout=timeout, **env_kwargs)

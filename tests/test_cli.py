@@ -133,3 +133,120 @@ def test_output_path_error_is_a_value_error() -> None:
     assert issubclass(OutputPathError, ValueError)
     with pytest.raises(OutputPathError, match="--json"):
         output_file(Path(sys.prefix), "--json")
+
+
+# --- user controllers that fail: the message names the controller, the call and what was expected ---
+
+CONTROLLER_MODULES = {
+    "raises": """
+import numpy as np
+class Ctrl:
+    def __init__(self, params, observation_structure):
+        pass
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        raise RuntimeError("boom")
+""",
+    "returns_none": """
+class Ctrl:
+    def __init__(self, params, observation_structure):
+        pass
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return None
+""",
+    "bad_action": """
+import numpy as np
+class Ctrl:
+    def __init__(self, params, observation_structure):
+        pass
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return np.zeros(2), None
+""",
+    "wrong_init": """
+class Ctrl:
+    def __init__(self):
+        pass
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return None
+""",
+    "syntax_error": """
+class Ctrl(:
+    pass
+""",
+    "hangs": """
+import numpy as np
+class Ctrl:
+    def __init__(self, params, observation_structure):
+        pass
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        while True:
+            pass
+""",
+}
+
+EXPECTED = {
+    "raises": ["predict(observation, state, episode_start, deterministic) raised RuntimeError: boom"],
+    "returns_none": ["returned None", "expected a tuple (action, state)"],
+    "bad_action": ["returned an action the env refused"],
+    "wrong_init": ["Ctrl(params, observation_structure) raised TypeError", "expected __init__(self, params"],
+    "syntax_error": ["a syntax error in", "line 2"],
+    "hangs": ["ran longer than the time limit of 0.5 s"],
+}
+
+
+@pytest.mark.parametrize("command", ["evaluate", "demo"])
+@pytest.mark.parametrize("kind", list(CONTROLLER_MODULES))
+def test_user_controller_failures_are_named(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], command: str, kind: str
+) -> None:
+    if kind == "hangs" and command == "demo":
+        pytest.skip("the time limit is an option of evaluate")
+    module = f"user_ctrl_{kind}_{command}"
+    (tmp_path / f"{module}.py").write_text(CONTROLLER_MODULES[kind])
+    monkeypatch.chdir(tmp_path)
+    name = f"{module}:Ctrl"
+    argv = [command, "--controller", name, "--reference", "hold"]
+    if kind == "hangs":
+        argv += ["--episode-timeout", "0.5"]
+    code, err = _run(argv, capsys)
+    assert code == 2
+    assert err.count("\n") == 1, err
+    assert module in err
+    for piece in EXPECTED[kind]:
+        assert piece in err
+
+
+@pytest.mark.parametrize("controller", [":", "nomodule:", ":Cls", "a b:C"])
+def test_malformed_controller_name_is_named(capsys: pytest.CaptureFixture[str], controller: str) -> None:
+    code, err = _run(["evaluate", "--controller", controller, "--reference", "hold"], capsys)
+    assert code == 2 and repr(controller) in err and "expected 'package.module:ClassName'" in err
+
+
+def test_evaluate_help_lists_the_controllers(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    for name in ("mpc", "mpc-preview", "pid-antiwindup", "feedforward", "rl", "package.module:ClassName"):
+        assert name in out
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate", "--controller", "pid", "--reference", "hold", "--seed", "-1"],
+        ["demo", "--seed", "-1"],
+        ["reproduce", "--seed", "-1"],
+        ["bench", "--seed", "-1"],
+        ["agent-report", ".", "--seed", "-1"],
+    ],
+    ids=lambda a: a[0],
+)
+def test_negative_seed_is_refused(capsys: pytest.CaptureFixture[str], argv: list[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert "expected a non-negative integer seed, got -1" in capsys.readouterr().err
+
+
+def test_train_negative_seed_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = _run(["train", "--seed", "-1"], capsys)
+    assert code == 2 and "--seed must be a non-negative integer seed, got -1" in err

@@ -1,4 +1,5 @@
-"""Check a command's output paths before its work starts, so a bad path costs seconds, not a run.
+"""Check a command's arguments before its work starts: output paths (a bad path costs seconds, not a
+run) and seeds.
 
 ``cspr`` subcommands call :func:`output_folder` for ``--out FOLDER`` and :func:`output_file` for
 ``--json FILE`` / ``--plot FILE`` right after parsing; each raises :class:`OutputPathError` (a
@@ -17,6 +18,7 @@ an existing writable file (overwritten) or a character device such as ``/dev/nul
 
 from __future__ import annotations
 
+import argparse
 import stat
 import tempfile
 from pathlib import Path
@@ -98,3 +100,14 @@ def output_file(path: str | Path, option: str = "--json") -> Path:
         return file
     _check_ancestors(option, file)
     return file
+
+
+def seed_argument(text: str) -> int:
+    """``type=`` of a ``--seed`` option: a non-negative integer (what NumPy's seeding accepts)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer seed, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer seed, got {value}")
+    return value

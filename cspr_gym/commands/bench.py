@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 
 import cspr_gym
-from cspr_gym.commands._output import output_file, output_folder
+from cspr_gym.commands._output import output_file, output_folder, seed_argument
 from cspr_gym.params import RobotParams
 from cspr_gym.sensors import check_count
 
@@ -69,7 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "--controller-steps", type=int, default=None, help="cut the closed-loop episodes after this many steps"
     )
     p.add_argument("--repeats", type=int, default=3, help="runs per timing; the best counts (default: 3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the actions and resets (default: 0)")
+    p.add_argument("--seed", type=seed_argument, default=0, help="seed of the actions and resets, >= 0 (default: 0)")
     p.add_argument(
         "--busy-cores",
         type=int,

@@ -14,8 +14,8 @@ import argparse
 import json
 from pathlib import Path
 
-from cspr_gym.baselines.registry import evaluate
-from cspr_gym.commands._output import output_file
+from cspr_gym.baselines.registry import CONTROLLERS, evaluate
+from cspr_gym.commands._output import output_file, seed_argument
 from cspr_gym.metrics import METRIC_KEYS
 from cspr_gym.scenarios import SCENARIOS, scenario_env_kwargs
 
@@ -56,9 +56,13 @@ DISPLAY: dict[str, tuple[str, float, str]] = {
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add the ``evaluate`` subcommand."""
     p = sub.add_parser("evaluate", help="run one controller on one reference and print its metrics")
-    p.add_argument("--controller", required=True, help="controller name (see baselines.registry) or module:Class")
+    p.add_argument(
+        "--controller",
+        required=True,
+        help=f"one of {', '.join(CONTROLLERS)}, or your own package.module:ClassName",
+    )
     p.add_argument("--reference", required=True, help="step, circle, lemniscate, line, hold, random-<seed>, random")
-    p.add_argument("--seed", type=int, default=0, help="seed of the env reset (default: 0)")
+    p.add_argument("--seed", type=seed_argument, default=0, help="seed of the env reset, >= 0 (default: 0)")
     p.add_argument(
         "--scenario",
         default="nominal",
@@ -67,6 +71,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the metrics as JSON here")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE", help="write the figure here (one .png)")
+    p.add_argument(
+        "--episode-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop a controller whose episode takes longer than S seconds of wall clock (default: no limit)",
+    )
     p.set_defaults(func=run)
 
 
@@ -89,7 +100,15 @@ def run(args: argparse.Namespace) -> int:
         output_file(args.json, "--json")
     if args.plot is not None:
         output_file(args.plot, "--plot")
-    episode, metrics = evaluate(args.controller, args.reference, seed=args.seed, **scenario_env_kwargs(args.scenario))
+    if args.episode_timeout is not None and not args.episode_timeout > 0:
+        raise ValueError(f"--episode-timeout must be a positive number of seconds, got {args.episode_timeout}")
+    episode, metrics = evaluate(
+        args.controller,
+        args.reference,
+        seed=args.seed,
+        timeout=args.episode_timeout,
+        **scenario_env_kwargs(args.scenario),
+    )
     print(
         f"controller {args.controller}, reference {episode.reference.name}, scenario {args.scenario}, seed {args.seed}"
     )

@@ -30,7 +30,7 @@ from cspr_gym import physics
 from cspr_gym.baselines.base import PolicyPredictor
 from cspr_gym.baselines.pid import PID
 from cspr_gym.baselines.registry import CONTROLLERS, controller_env_kwargs
-from cspr_gym.commands._output import output_folder
+from cspr_gym.commands._output import output_folder, seed_argument
 from cspr_gym.evaluation import run_episode
 from cspr_gym.metrics import BOUND_TOLERANCE_N, BoolArray, Episode, episode_metrics, line_distance
 from cspr_gym.params import RobotParams
@@ -325,7 +325,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         default=Path("results/reproduction"),
         help="output directory (default: results/reproduction; the docs' copy is docs/reproduction)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the env resets (default: 0)")
+    p.add_argument("--seed", type=seed_argument, default=0, help="seed of the env resets, >= 0 (default: 0)")
     p.add_argument(
         "--references",
         nargs="+",

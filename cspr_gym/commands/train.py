@@ -40,7 +40,7 @@ import yaml
 from numpy.typing import NDArray
 
 from cspr_gym import ENV_ID
-from cspr_gym.commands._output import output_folder
+from cspr_gym.commands._output import output_folder, seed_argument
 from cspr_gym.commands.provenance import git_commit, package_versions
 from cspr_gym.scenarios import scenario_env_kwargs
 
@@ -142,6 +142,11 @@ def args_from_namespace(ns: argparse.Namespace) -> Args:
     for name in ("eval_freq", "eval_episodes", "checkpoint_freq", "threads"):
         if getattr(args, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(args, name)}")
+    for name in ("seed", "eval_seed"):
+        if getattr(args, name) < 0:
+            raise ValueError(
+                f"--{name.replace('_', '-')} must be a non-negative integer seed, got {getattr(args, name)}"
+            )
     for name in ("total_timesteps", "n_envs"):
         value = getattr(args, name)
         if value is not None and value < 1:
@@ -539,7 +544,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     q.add_argument("agent", help="agent directory (model.zip, vecnormalize.pkl, config.yml), or the run with --to")
     q.add_argument("--to", default=None, help="export the run directory AGENT into this agent directory first")
-    q.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default: 0)")
+    q.add_argument("--seed", type=seed_argument, default=0, help="seed of the evaluation episodes, >= 0 (default: 0)")
     q.set_defaults(func=run_report)
 
 
