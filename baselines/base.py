@@ -65,6 +65,11 @@ class Controller:
         """Motor torques (N·m) for one observation split into named blocks."""
         raise NotImplementedError
 
+    def control_observation(self, observation: NDArray[np.float64]) -> FloatArray:
+        """Motor torques (N·m) for one flat float64 observation: :meth:`control` of its blocks
+        (a controller with a compiled step overrides this to skip the split)."""
+        return self.control(self.split(observation))
+
     def reset(self) -> None:
         """Forget the episode (integrators, last tensions, timings)."""
         self.compute_times = []
@@ -92,7 +97,7 @@ class Controller:
         import time
 
         t0 = time.perf_counter()
-        torque = self.control(self.split(observation))
+        torque = self.control_observation(observation)
         self.compute_times.append(time.perf_counter() - t0)
         return torque
 

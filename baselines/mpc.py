@@ -1,4 +1,5 @@
-"""The paper's pose-dependent MPC with embedded integrator (Bettega et al. 2022, Sections 3.2–3.4).
+"""The paper's pose-dependent MPC with embedded integrator (Bettega et al. 2022, Sections 3.2–3.4),
+and two options beyond the paper: the plant-tension guarantee and the feed-forward (``mpc-ff``).
 
 Per control step (period T_s):
 
@@ -7,7 +8,8 @@ Per control step (period T_s):
 2. ``B_d(p)`` from the measured pose, held over the horizon; prediction ``Y = F·χ + Φ(p)·ΔT``
    (Eq. 11–12); the reference held constant over the horizon (Eq. 14).
 3. The QP of Eq. 13 with ``T_min <= T(k+j) <= T_max``, ``T(k+j) = T(k-1) + Σ_{i<=j} ΔT(k+i)``,
-   for ``j < N_c``, solved by a named qpsolvers backend; the first move is applied.
+   for ``j < N_c``, solved by a named solver (the exact 3-variable box solver of
+   :mod:`.boxqp` for ``N_c = 1``, or a qpsolvers backend); the first move is applied.
 4. Motor torques by Eq. 15 from the optimal tensions and the reference motor speeds and
    accelerations (inverse kinematics of the reference); no tension measurement.
 
@@ -15,8 +17,9 @@ Everything that does not depend on the pose is computed once. The continuous inp
 factors as ``B_c(p) = Ḡ_c·V(p)`` with ``Ḡ_c = [-I/m; 0]`` constant, so ``B(p) = B̄·V(p)`` and
 ``Φ(p) = Φ̄·blockdiag(V(p), …, V(p))``: the Hessian ``Φᵀ R_Y Φ + R_ΔT`` and the linear term come
 from the precomputed ``Φ̄ᵀ R_Y Φ̄``, ``Φ̄ᵀ R_Y F`` and ``Φ̄ᵀ R_Y F_des`` with a few 3×3 products.
-Those products, the bounds, the first move's checks and Eq. 15 run as compiled kernels on
-buffers kept between steps; the QP goes to the named backend through ``qpsolvers.solve_problem``.
+A step is two compiled kernels on buffers kept between steps (:func:`_prepare`: the state and
+the QP; :func:`_finish`: the first move, the memory and Eq. 15) around the solver; with the box
+solver the three run as one compiled call.
 """
 
 from __future__ import annotations
@@ -29,13 +32,14 @@ import numpy as np
 import qpsolvers
 import scipy.linalg
 import scipy.sparse
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from cspr_gym import physics
 from cspr_gym._numba import njit_noalloc_using
 from cspr_gym.params import RobotParams
 
 from .base import Controller, FloatArray
+from .boxqp import BOX_QP_SOLVER, _box_qp3
 
 __all__ = [
     "MPC",
@@ -240,6 +244,222 @@ def _first_move(moves: FloatArray, previous: FloatArray, bounds: FloatArray, ten
     return violation
 
 
+# --- one control step: before and after the solver --------------------------------------------
+
+#: Rows of a step's vector scratch (``rows``, (ROWS, 3)).
+R_POS, R_VEL, R_REF, R_REF_VEL, R_REF_ACC, R_FEEDFORWARD, R_PREVIOUS, R_TENSIONS = 0, 1, 2, 3, 4, 5, 6, 7
+R_ACC, R_POS_AHEAD, R_VEL_AHEAD, R_ZERO = 8, 9, 10, 11
+ROWS = 12
+#: Layout of the memory kept between steps (``memory``, (MEMORY,)).
+M_STATE, M_HAS_STATE, M_TENSIONS, M_HAS_TENSIONS, M_OFFSET = 0, 6, 7, 10, 11
+MEMORY = 14
+#: Layout of ``mode``: feed-forward (1/0), plant-tension guarantee (1/0), look-ahead time (s).
+O_FEEDFORWARD, O_GUARANTEE, O_LOOKAHEAD = 0, 1, 2
+
+
+@njit_noalloc_using(physics)
+def _prepare(
+    obs: FloatArray,
+    layout: NDArray[np.int64],
+    prm: FloatArray,
+    mode: FloatArray,
+    memory: FloatArray,
+    quadratic: FloatArray,
+    change_weight: FloatArray,
+    free_response: FloatArray,
+    target_map: FloatArray,
+    bounds: FloatArray,
+    hessian: FloatArray,
+    linear: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+    state: FloatArray,
+    rows: FloatArray,
+    w: FloatArray,
+    w_id: FloatArray,
+) -> bool:
+    """The QP of this step from the flat observation ``obs``; False if ``obs`` is not finite.
+
+    ``layout``: where the observation's blocks start (position, velocity, reference position,
+    velocity, acceleration) and the desired outputs' start and length (the reference, Eq. 14,
+    or the preview). Paper: χ_c = [ṗ; p], y = p, ``rows[R_PREVIOUS]`` = T(k-1). Feed-forward:
+    χ_c = [ṗ - ṙ; p - r], y = p - r, desired y = 0, T_ff = m·V(p)⁻¹·(g - r̈) (Eq. 1) into
+    ``rows[R_FEEDFORWARD]`` and ``rows[R_PREVIOUS]`` = T_ff + δ(k-1). Updates the memory's state.
+    """
+    for j in range(obs.shape[0]):
+        if not math.isfinite(obs[j]):
+            return False
+    for a in range(3):
+        rows[R_POS, a] = obs[layout[0] + a]
+        rows[R_VEL, a] = obs[layout[1] + a]
+        rows[R_REF, a] = obs[layout[2] + a]
+        rows[R_REF_VEL, a] = obs[layout[3] + a]
+        rows[R_REF_ACC, a] = obs[layout[4] + a]
+        rows[R_ZERO, a] = 0.0
+    feedforward = mode[O_FEEDFORWARD] > 0.5
+    for a in range(3):
+        velocity, position = rows[R_VEL, a], rows[R_POS, a]
+        if feedforward:  # the tracking error's motion
+            velocity -= rows[R_REF_VEL, a]
+            position -= rows[R_REF, a]
+        has = memory[M_HAS_STATE] > 0.5
+        state[a] = velocity - memory[M_STATE + a] if has else 0.0  # Δχ_c (Eq. 6)
+        state[3 + a] = position - memory[M_STATE + 3 + a] if has else 0.0
+        state[6 + a] = position  # y_c
+        memory[M_STATE + a] = velocity
+        memory[M_STATE + 3 + a] = position
+    memory[M_HAS_STATE] = 1.0
+    if feedforward:  # Eq. 1 at the measured pose: V(p)·T_ff = m·(g - r̈)
+        physics._inverse_dynamics_rows(
+            rows[R_POS : R_POS + 1], rows[R_REF_ACC : R_REF_ACC + 1], prm, rows[R_FEEDFORWARD : R_FEEDFORWARD + 1], w_id
+        )
+        for a in range(3):
+            rows[R_PREVIOUS, a] = rows[R_FEEDFORWARD, a] + memory[M_OFFSET + a]
+        target = rows[R_ZERO]
+    else:
+        if memory[M_HAS_TENSIONS] > 0.5:
+            for a in range(3):
+                rows[R_PREVIOUS, a] = memory[M_TENSIONS + a]
+        else:  # first step: the mass at rest, held by the static tensions (nominal model)
+            physics._inverse_dynamics_rows(
+                rows[R_POS : R_POS + 1], rows[R_ZERO : R_ZERO + 1], prm, rows[R_PREVIOUS : R_PREVIOUS + 1], w_id
+            )
+            for a in range(3):
+                rows[R_PREVIOUS, a] = min(max(rows[R_PREVIOUS, a], bounds[0]), bounds[1])
+        target = obs[layout[5] : layout[5] + layout[6]]
+    _qp_terms(
+        rows[R_POS],
+        state,
+        target,
+        prm,
+        quadratic,
+        change_weight,
+        free_response,
+        target_map,
+        rows[R_PREVIOUS],
+        bounds,
+        hessian,
+        linear,
+        lower,
+        upper,
+        w,
+    )
+    return True
+
+
+@njit_noalloc_using(physics)
+def _finish(
+    moves: FloatArray,
+    solved: bool,
+    prm: FloatArray,
+    mode: FloatArray,
+    bounds: FloatArray,
+    memory: FloatArray,
+    rows: FloatArray,
+    torques: FloatArray,
+    w: FloatArray,
+) -> float:
+    """The tensions T(k) = previous + ΔT(k) into ``rows[R_TENSIONS]``, the memory, and Eq. 15 into
+    ``torques`` (1, 3) (N·m). Returns :func:`_first_move`'s violation (N), or -1 for a failed solve
+    (then the previous tensions, projected on the bounds, are applied).
+
+    Eq. 15 takes the motor motion of the reference (paper), or, with the plant-tension guarantee,
+    the motion the nominal model predicts for the mass under T(k): p̈ = g - V(p)·T(k)/m (Eq. 1)
+    from the measured p, ṗ, taken ``mode[O_LOOKAHEAD]`` s ahead (p + ṗ·τ + p̈·τ²/2, ṗ + p̈·τ).
+    """
+    tensions = rows[R_TENSIONS]
+    violation = _first_move(moves, rows[R_PREVIOUS], bounds, tensions) if solved else -1.0
+    if violation < 0.0:
+        for a in range(3):
+            tensions[a] = min(max(rows[R_PREVIOUS, a], bounds[0]), bounds[1])
+    for a in range(3):
+        memory[M_TENSIONS + a] = tensions[a]
+        if mode[O_FEEDFORWARD] > 0.5:
+            memory[M_OFFSET + a] = tensions[a] - rows[R_FEEDFORWARD, a]  # δ(k)
+    memory[M_HAS_TENSIONS] = 1.0
+    if mode[O_GUARANTEE] > 0.5:
+        physics._geometry(rows, R_POS, prm, w, 0)  # u_i in w[1 + i]
+        tau = mode[O_LOOKAHEAD]
+        mass = prm[0]
+        for a in range(3):
+            acc = prm[1 + a] - (w[1, a] * tensions[0] + w[2, a] * tensions[1] + w[3, a] * tensions[2]) / mass
+            rows[R_ACC, a] = acc
+            rows[R_POS_AHEAD, a] = rows[R_POS, a] + rows[R_VEL, a] * tau + 0.5 * acc * tau * tau
+            rows[R_VEL_AHEAD, a] = rows[R_VEL, a] + acc * tau
+        physics.motion_torques_rows(
+            rows[R_TENSIONS : R_TENSIONS + 1],
+            rows[R_POS_AHEAD : R_POS_AHEAD + 1],
+            rows[R_VEL_AHEAD : R_VEL_AHEAD + 1],
+            rows[R_ACC : R_ACC + 1],
+            prm,
+            torques,
+            w,
+        )
+    else:  # Eq. 15 with the reference's motor speeds and accelerations (inverse kinematics)
+        physics.motion_torques_rows(
+            rows[R_TENSIONS : R_TENSIONS + 1],
+            rows[R_REF : R_REF + 1],
+            rows[R_REF_VEL : R_REF_VEL + 1],
+            rows[R_REF_ACC : R_REF_ACC + 1],
+            prm,
+            torques,
+            w,
+        )
+    return violation
+
+
+@njit_noalloc_using(physics)
+def _box_step(
+    obs: FloatArray,
+    layout: NDArray[np.int64],
+    prm: FloatArray,
+    mode: FloatArray,
+    memory: FloatArray,
+    quadratic: FloatArray,
+    change_weight: FloatArray,
+    free_response: FloatArray,
+    target_map: FloatArray,
+    bounds: FloatArray,
+    hessian: FloatArray,
+    linear: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+    state: FloatArray,
+    rows: FloatArray,
+    w: FloatArray,
+    w_id: FloatArray,
+    moves: FloatArray,
+    torques: FloatArray,
+) -> float:
+    """:func:`_prepare`, the exact box QP (:mod:`.boxqp`), :func:`_finish` in one call; returns
+    the violation of :func:`_finish`, or -2 for a non-finite observation (nothing changed then
+    but the memory's state). ``moves``: (2, 3) (the solution in row 0)."""
+    finite = _prepare(
+        obs,
+        layout,
+        prm,
+        mode,
+        memory,
+        quadratic,
+        change_weight,
+        free_response,
+        target_map,
+        bounds,
+        hessian,
+        linear,
+        lower,
+        upper,
+        state,
+        rows,
+        w,
+        w_id,
+    )
+    if not finite:
+        return -2.0
+    solved = _box_qp3(hessian, linear, lower, upper, moves, w_id)
+    return _finish(moves[0], solved, prm, mode, bounds, memory, rows, torques, w_id)
+
+
 # =========================================================================================
 # The controller (Sections 3.3–3.4)
 # =========================================================================================
@@ -257,8 +477,10 @@ class MPC(Controller):
         output_weight: R_Y = diag(w) over the horizon; a number or one per axis (1/m²).
         tension_change_weight: R_ΔT = diag(w) over the control horizon; a number or one per
             cable (1/N²).
-        solver: a qpsolvers backend in ``qpsolvers.available_solvers``; ``"daqp"`` (dual
-            active set, dense, exact) by default.
+        solver: ``"box3"``, the exact 3-variable box QP solver of :mod:`.boxqp` (default; needs
+            N_c = 1, where the constraints are bounds on ΔT(k)), or a qpsolvers backend in
+            ``qpsolvers.available_solvers`` (e.g. ``"daqp"``: dual active set, dense, exact).
+            Named, never guessed: N_c > 1 with ``"box3"`` is a ValueError.
         preview: beyond the paper. Eq. 14 holds r(k) constant over the N_p predicted samples, so
             the prediction asks the mass to be where the reference is *now* and a moving
             reference is tracked with a lag. With ``preview=True`` the desired outputs are
@@ -267,6 +489,25 @@ class MPC(Controller):
             :meth:`env_requirements`). Registered as ``mpc-preview`` with N_c = 5, chosen on
             random paths that are neither the paper's nor the leaderboard's (docs/controllers.md
             gives the comparison).
+        feedforward: beyond the paper (``mpc-ff``). The tensions the reference needs at the
+            measured pose, ``T_ff(k) = m·V(p)⁻¹·(g - r̈(k))`` (Eq. 1), plus a correction δ that
+            the MPC decides: ``T = T_ff + δ``. With V(p) held over the horizon (as the paper holds
+            B_d), T_ff over the horizon makes the model follow the reference exactly, so the
+            prediction of the outputs is the reference plus the prediction of the tracking error
+            e = p - r, whose model is Eq. 2–10 with input δ and no gravity: the MPC runs on
+            χ_c = [ė; e] with desired output 0 (the reference over the whole horizon, not held
+            as in Eq. 14), the embedded integrator on δ (ΔT = Δδ: an unknown payload or a
+            steady force is integrated out), and the bounds on the *total* tensions,
+            T_min <= T_ff(k) + δ(k-1) + Δδ(k) <= T_max.
+        tension_guarantee: beyond the paper. Eq. 15 with the motor motion the plant will have
+            (see :func:`_finish`) instead of the reference's: on the nominal robot the plant's
+            tensions are then the optimal tensions up to their drift within one control period,
+            so they stay within the bounds the QP enforces (the tolerance is in docs/controllers.md).
+        guarantee_lookahead: where in the control period the guarantee's motor motion is taken,
+            in control periods after the measurement (0: at the measurement; 0.5: mid-period).
+        tension_margin: the QP's bounds are [T_min + margin, T_max - margin] (N), room for what the
+            nominal model does not know (friction, payload) between the optimal and the plant's
+            tensions.
 
     The QP's scale is irrelevant to its minimizer, so it is normalized to unit-size Hessian
     entries (solver tolerances then mean the same for every backend). A failed solve keeps the
@@ -274,6 +515,7 @@ class MPC(Controller):
     """
 
     name = "mpc"
+    require_finite = False  # checked in the compiled step
 
     def __init__(
         self,
@@ -284,11 +526,25 @@ class MPC(Controller):
         control_horizon: int = 1,
         output_weight: float | Sequence[float] = 1.0,
         tension_change_weight: float | Sequence[float] = 1e-3,
-        solver: str = "daqp",
+        solver: str = BOX_QP_SOLVER,
         preview: bool = False,
+        feedforward: bool = False,
+        tension_guarantee: bool = False,
+        guarantee_lookahead: float = 0.5,
+        tension_margin: float = 0.0,
     ) -> None:
         super().__init__(params, observation_structure)
         n_p = _horizon(prediction_horizon, "prediction_horizon")
+        for flag, value in (
+            ("preview", preview),
+            ("feedforward", feedforward),
+            ("tension_guarantee", tension_guarantee),
+        ):
+            if not isinstance(value, bool):
+                raise ValueError(f"{flag} must be True or False, got {value!r}")
+        if preview and feedforward:
+            raise ValueError("preview=True and feedforward=True exclude each other: the feed-forward already "
+                             "follows the reference over the whole horizon")
         if preview:
             block = observation_structure.get("preview")
             if block is None or block.stop - block.start != 3 * n_p:
@@ -297,11 +553,29 @@ class MPC(Controller):
                     f"({3 * n_p} numbers); build the env with {self.env_requirements(n_p)}"
                 )
         self.preview = preview
+        self.feedforward = feedforward
+        self.tension_guarantee = tension_guarantee
+        if not (math.isfinite(guarantee_lookahead) and 0.0 <= guarantee_lookahead <= 2.0):
+            raise ValueError(f"guarantee_lookahead must be in [0, 2] control periods, got {guarantee_lookahead!r}")
+        self.guarantee_lookahead = float(guarantee_lookahead)
+        span = params.tension_max - params.tension_min
+        if not (math.isfinite(tension_margin) and 0.0 <= tension_margin < span / 2.0):
+            raise ValueError(f"tension_margin must be in [0, {span / 2.0}) N (half of T_max - T_min), got {tension_margin!r}")
+        self.tension_margin = float(tension_margin)
         n_c = _horizon(control_horizon, "control_horizon")
         if n_c > n_p:
             raise ValueError(f"control_horizon ({n_c}) must be <= prediction_horizon ({n_p})")
-        if solver not in qpsolvers.available_solvers:
-            raise ValueError(f"unknown QP solver {solver!r}; installed: {sorted(qpsolvers.available_solvers)}")
+        if solver == BOX_QP_SOLVER:
+            if n_c != 1:
+                raise ValueError(
+                    f"solver {BOX_QP_SOLVER!r} solves the 3-variable QP of control_horizon = 1; for "
+                    f"control_horizon = {n_c} name a qpsolvers backend ({sorted(qpsolvers.available_solvers)})"
+                )
+        elif solver not in qpsolvers.available_solvers:
+            raise ValueError(
+                f"unknown QP solver {solver!r}; installed: {BOX_QP_SOLVER!r} (control_horizon = 1) and "
+                f"{sorted(qpsolvers.available_solvers)}"
+            )
         self.prediction_horizon = n_p
         self.control_horizon = n_c
         self.solver = solver
@@ -329,7 +603,7 @@ class MPC(Controller):
         # Absolute tensions over the control horizon: T(k+j) = T(k-1) + Σ_{i<=j} ΔT(k+i) = 1·T(k-1) + L·ΔT.
         self._cumulative = np.kron(np.tril(np.ones((n_c, n_c))), np.eye(3))
         self._g_ineq = np.vstack([self._cumulative, -self._cumulative])
-        self._sparse = solver not in _DENSE_SOLVERS
+        self._sparse = solver != BOX_QP_SOLVER and solver not in _DENSE_SOLVERS
         self._g_ineq_csc = scipy.sparse.csc_matrix(self._g_ineq)
         self._t_min, self._t_max = params.tension_min, params.tension_max
         # --- what the compiled kernels read (C-contiguous float64) ---------------------------
@@ -339,21 +613,47 @@ class MPC(Controller):
         ]
         #: Φ̄ᵀ R_Y (normalized): the map of a reference per predicted sample (preview).
         self._phi_r_horizon = np.ascontiguousarray(self._phi_r * self._scale)
-        #: T_min, T_max (N) and the tolerance beyond which a solution counts as failed (N).
-        self._bounds = np.array([self._t_min, self._t_max, _BOUND_TOLERANCE])
+        #: The QP's tension bounds (N) and the tolerance beyond which a solution counts as failed (N).
+        self._bounds = np.array([self._t_min + self.tension_margin, self._t_max - self.tension_margin, _BOUND_TOLERANCE])
         self._scratch = np.empty((5 + n_c, 3))
+        self._id_scratch = np.empty((8, 3))
         #: The QP of each control step, refilled in place (qpsolvers keeps the arrays it is given).
         self._step_arrays = self._qp_arrays()
-        self._step_problem = self._problem(self._step_arrays)
-        self._motion_scratch = np.empty((4, 3))
+        self._step_problem = None if solver == BOX_QP_SOLVER else self._problem(self._step_arrays)
+        self._mode = np.array(
+            [float(feedforward), float(tension_guarantee), self.guarantee_lookahead * params.control_period]
+        )
+        s = observation_structure
+        target = s["preview"] if preview else s["reference_position"]
+        self._layout = np.array(
+            [
+                s["position"].start,
+                s["velocity"].start,
+                s["reference_position"].start,
+                s["reference_velocity"].start,
+                s["reference_acceleration"].start,
+                target.start,
+                target.stop - target.start,
+            ],
+            dtype=np.int64,
+        )
+        self._target_map = self._phi_r_horizon if preview else self._kernel_terms[3]
+        self._state = np.empty(9)
+        self._rows = np.zeros((ROWS, 3))
+        self._moves = np.zeros((2, 3))
+        self._torques = np.empty((1, 3))
+        self._memory = np.zeros(MEMORY)
         self.reset()
 
     # --- episode state ----------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the episode: previous state, last tensions, failure count, timings."""
         super().reset()
-        self._previous_state: FloatArray | None = None
+        self._memory[:] = 0.0
+        #: T^MPC(k) of the last step (N), a fresh array every step.
         self.last_tensions: FloatArray | None = None
+        #: T_ff(k) of the last step (N), with ``feedforward`` only.
+        self.last_feedforward: FloatArray | None = None
         self.qp_failures = 0
         self.last_solve_failed = False
         #: How far the last solution's tensions lay outside the bounds before projection (N).
@@ -379,15 +679,19 @@ class MPC(Controller):
         g_mat = self._g_ineq_csc if self._sparse else self._g_ineq
         return qpsolvers.Problem(p_mat, linear, G=g_mat, h=np.concatenate([upper, -lower]))
 
-    def _fill_qp(
+    def qp(
         self,
-        arrays: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
         state: FloatArray,
         position: FloatArray,
         reference: FloatArray,
         previous_tensions: FloatArray,
-    ) -> None:
-        """Eq. 13 at the pose ``position`` into ``arrays`` (see :meth:`qp`)."""
+    ) -> qpsolvers.Problem:
+        """The QP of Eq. 13 in ΔT_{N_c} (N), as ``½xᵀPx + qᵀx`` with the tension bounds.
+
+        ``state`` is χ(k) (9,), ``position`` the pose for B_d(p) (m), ``reference`` r(k) (3,) held
+        over the horizon (Eq. 14) or one reference per predicted sample ``(N_p, 3)``, and
+        ``previous_tensions`` T(k-1) (N).
+        """
         ref = np.asarray(reference, dtype=float)
         if ref.shape == (3,):
             target_map = self._kernel_terms[3]  # Φ̄ᵀ R_Y F_des (Eq. 14)
@@ -404,47 +708,26 @@ class MPC(Controller):
                 f"position (m) and previous_tensions (N) must have shape (3,) and state shape (9,), "
                 f"got {pos.shape}, {prev.shape} and {chi.shape}"
             )
+        arrays = self._qp_arrays()
         quadratic, change_weight, free_response, _ = self._kernel_terms
         _qp_terms(
-            pos,
-            chi,
-            ref,
-            self._prm,
-            quadratic,
-            change_weight,
-            free_response,
-            target_map,
-            prev,
-            self._bounds,
-            *arrays,
-            self._scratch,
+            pos, chi, ref, self._prm, quadratic, change_weight, free_response, target_map, prev, self._bounds,
+            *arrays, self._scratch,
         )
-
-    def augmented_state(self, position: FloatArray, velocity: FloatArray) -> FloatArray:
-        """χ(k) = [Δχ_c(k); y_c(k)] (Eq. 6, 8) from the measured pose; Δ = 0 at the first step."""
-        chi_c = np.concatenate([velocity, position])
-        previous = chi_c if self._previous_state is None else self._previous_state
-        return np.concatenate([chi_c - previous, position])
-
-    def qp(
-        self,
-        state: FloatArray,
-        position: FloatArray,
-        reference: FloatArray,
-        previous_tensions: FloatArray,
-    ) -> qpsolvers.Problem:
-        """The QP of Eq. 13 in ΔT_{N_c} (N), as ``½xᵀPx + qᵀx`` with the tension bounds.
-
-        ``state`` is χ(k) (9,), ``position`` the pose for B_d(p) (m), ``reference`` r(k) (3,) held
-        over the horizon (Eq. 14) or one reference per predicted sample ``(N_p, 3)``, and
-        ``previous_tensions`` T(k-1) (N).
-        """
-        arrays = self._qp_arrays()
-        self._fill_qp(arrays, state, position, reference, previous_tensions)
+        if self.solver == BOX_QP_SOLVER:  # qpsolvers' form of the same problem
+            hessian, linear, lower, upper = arrays
+            return qpsolvers.Problem(hessian, linear, lb=lower, ub=upper)
         return self._problem(arrays)
 
     def solve(self, problem: qpsolvers.Problem) -> FloatArray | None:
-        """The optimal ΔT_{N_c} (N), or None when the backend finds no finite solution."""
+        """The optimal ΔT_{N_c} (N) by the named solver, or None when it finds no finite solution."""
+        if self.solver == BOX_QP_SOLVER:
+            assert problem.lb is not None and problem.ub is not None
+            moves = np.empty((2, 3))
+            arrays = [np.ascontiguousarray(a, dtype=float) for a in (problem.P, problem.q, problem.lb, problem.ub)]
+            if not _box_qp3(*arrays, moves, np.empty((4, 3))):
+                return None
+            return moves[0].copy()
         try:
             solution = qpsolvers.solve_problem(problem, solver=self.solver)
         except _SOLVE_ERRORS:
@@ -456,53 +739,70 @@ class MPC(Controller):
             return None
         return x
 
-    def optimal_tensions(self, position: FloatArray, velocity: FloatArray, reference: FloatArray) -> FloatArray:
-        """T^MPC(k) (N): the first move of the QP's optimum added to T(k-1); updates the memory."""
-        state = self.augmented_state(position, velocity)
-        previous = self.last_tensions
-        if previous is None:  # first step: the mass at rest, held by the static tensions (nominal model)
-            previous = np.minimum(np.maximum(physics.static_tensions(position, self.params), self._t_min), self._t_max)
-        self._fill_qp(self._step_arrays, state, position, reference, previous)
-        problem = self._step_problem
-        if self._sparse:
-            problem.P = scipy.sparse.csc_matrix(self._step_arrays[0])
-        if self.control_horizon > 1:
-            problem.h = np.concatenate([self._step_arrays[3], -self._step_arrays[2]])
-        moves = self.solve(problem)
-        tensions = np.empty(3)
-        violation = -1.0 if moves is None else _first_move(moves, previous, self._bounds, tensions)
-        if violation < 0.0:
-            self.qp_failures += 1
-            self.last_solve_failed = True
-            tensions[:] = previous  # the last feasible tensions
-        else:
-            self.last_solve_failed = False
-            self.last_bound_violation = violation
-        self._previous_state = np.concatenate([velocity, position])
-        self.last_tensions = tensions
-        self._steps += 1
-        return tensions
-
     @staticmethod
     def env_requirements(prediction_horizon: int = 90) -> dict[str, Any]:
         """Env options ``preview=True`` needs: the next N_p reference positions, every 2 ms."""
         return {"preview_steps": prediction_horizon, "preview_stride": 1, "frame_skip": 1}
 
     # --- the control law --------------------------------------------------------------------
-    def control(self, obs: dict[str, FloatArray]) -> FloatArray:
-        """Motor torques (N·m): optimal tensions (Sec. 3.3), then Eq. 15 with reference motor motion."""
-        target = (
-            obs["preview"].reshape(self.prediction_horizon, 3) if self.preview else obs["reference_position"]
-        )  # Eq. 14, or the previewed reference
-        tensions = self.optimal_tensions(obs["position"], obs["velocity"], target)
-        torques = np.empty((1, 3))
-        physics.motion_torques_rows(  # Eq. 15 with the reference's motor speeds and accelerations
-            tensions.reshape(1, 3),
-            obs["reference_position"].reshape(1, 3),
-            obs["reference_velocity"].reshape(1, 3),
-            obs["reference_acceleration"].reshape(1, 3),
+    def _kernel_arguments(self, observation: FloatArray) -> tuple[Any, ...]:
+        quadratic, change_weight, free_response, _ = self._kernel_terms
+        return (
+            observation,
+            self._layout,
             self._prm,
-            torques,
-            self._motion_scratch,
+            self._mode,
+            self._memory,
+            quadratic,
+            change_weight,
+            free_response,
+            self._target_map,
+            self._bounds,
+            *self._step_arrays,
+            self._state,
+            self._rows,
+            self._scratch,
+            self._id_scratch,
         )
-        return torques.reshape(3)
+
+    def control_observation(self, observation: FloatArray) -> FloatArray:
+        """Motor torques (N·m) for one flat float64 observation: optimal tensions (Sec. 3.3), then
+        Eq. 15 (with the reference's motor motion, or the plant's with ``tension_guarantee``)."""
+        args = self._kernel_arguments(observation)
+        if self.solver == BOX_QP_SOLVER:
+            violation = _box_step(*args, self._moves, self._torques)
+        elif not _prepare(*args):
+            violation = -2.0
+        else:
+            problem = self._step_problem
+            assert problem is not None
+            if self._sparse:
+                problem.P = scipy.sparse.csc_matrix(self._step_arrays[0])
+            if self.control_horizon > 1:
+                problem.h = np.concatenate([self._step_arrays[3], -self._step_arrays[2]])
+            moves = self.solve(problem)
+            solved = moves is not None
+            violation = _finish(
+                self._moves[0] if moves is None else moves[:3], solved, self._prm, self._mode, self._bounds,
+                self._memory, self._rows, self._torques, self._id_scratch,
+            )
+        if violation == -2.0:
+            raise ValueError("observation contains NaN or inf")
+        if violation < 0.0:
+            self.qp_failures += 1
+            self.last_solve_failed = True
+        else:
+            self.last_solve_failed = False
+            self.last_bound_violation = violation
+        self.last_tensions = self._rows[R_TENSIONS].copy()
+        if self.feedforward:
+            self.last_feedforward = self._rows[R_FEEDFORWARD].copy()
+        self._steps += 1
+        return self._torques[0]
+
+    def control(self, obs: dict[str, FloatArray]) -> FloatArray:
+        """Motor torques (N·m) for one observation split into named blocks (see :meth:`control_observation`)."""
+        flat = np.zeros(self.observation_size)
+        for name, block in self.observation_structure.items():
+            flat[block] = obs[name]
+        return self.control_observation(flat).copy()

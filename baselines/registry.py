@@ -44,7 +44,7 @@ def _mpc_np80(params: RobotParams, structure: dict[str, slice]) -> PolicyPredict
 def _mpc_preview(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .mpc import MPC
 
-    return MPC(params, structure, preview=True, control_horizon=5)
+    return MPC(params, structure, preview=True, control_horizon=5, solver="daqp")
 
 
 def _pid(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:

@@ -30,6 +30,9 @@ POSES = [np.array(p) for p in ([0.0, 0.0, -0.5], [0.2, -0.1, -0.9], [-0.2, 0.3, 
 
 
 def mpc(**kwargs: object) -> MPC:
+    """The MPC on Table 1; N_c > 1 names daqp (the box solver takes N_c = 1 only)."""
+    if int(kwargs.get("control_horizon", 1)) > 1:  # type: ignore[call-overload]
+        kwargs.setdefault("solver", "daqp")
     return MPC(PARAMS, STRUCTURE, **kwargs)  # type: ignore[arg-type]
 
 
@@ -223,7 +226,7 @@ def _failed_solution(problem: qpsolvers.Problem, solver: str, **_: object) -> qp
 @pytest.mark.parametrize("failure", ["not_found", "raises", "nan"])
 def test_failed_solve_falls_back_and_is_counted(monkeypatch: pytest.MonkeyPatch, failure: str) -> None:
     env = gym.make("CSPR-v0", reference="circle")
-    ctrl = mpc()
+    ctrl = mpc(solver="daqp")
     obs, _ = env.reset(seed=0)
     for _ in range(300):  # into the motion, so the tensions are changing
         obs, *_ = env.step(ctrl.predict(obs)[0])
