@@ -99,9 +99,7 @@ def _box_qp3(
     return best < math.inf
 
 
-def solve_box_qp3(
-    hessian: FloatArray, linear: FloatArray, lower: FloatArray, upper: FloatArray
-) -> FloatArray | None:
+def solve_box_qp3(hessian: FloatArray, linear: FloatArray, lower: FloatArray, upper: FloatArray) -> FloatArray | None:
     """The exact minimizer of ``½xᵀHx + qᵀx`` on ``lower <= x <= upper`` (3 variables), or None.
 
     ``hessian`` (3, 3) symmetric positive definite, ``linear``, ``lower``, ``upper`` (3,).
@@ -110,10 +108,10 @@ def solve_box_qp3(
     arrays = [np.ascontiguousarray(a, dtype=np.float64) for a in (hessian, linear, lower, upper)]
     if arrays[0].shape != (3, 3) or any(a.shape != (3,) for a in arrays[1:]):
         raise ValueError(
-            f"the box QP has 3 variables: hessian (3, 3), linear/lower/upper (3,); got "
-            f"{[a.shape for a in arrays]}"
+            f"the box QP has 3 variables: hessian (3, 3), linear/lower/upper (3,); got {[a.shape for a in arrays]}"
         )
+    h, q, lo, hi = arrays
     x = np.empty((2, 3))
-    if not _box_qp3(*arrays, x, np.empty((4, 3))):
+    if not _box_qp3(h, q, lo, hi, x, np.empty((4, 3))):
         return None
     return x[0].copy()

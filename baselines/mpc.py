@@ -39,7 +39,7 @@ from cspr_gym._numba import njit_noalloc_using
 from cspr_gym.params import RobotParams
 
 from .base import Controller, FloatArray
-from .boxqp import BOX_QP_SOLVER, _box_qp3
+from .boxqp import BOX_QP_SOLVER, _box_qp3, solve_box_qp3
 
 __all__ = [
     "MPC",
@@ -248,13 +248,14 @@ def _first_move(moves: FloatArray, previous: FloatArray, bounds: FloatArray, ten
 
 #: Rows of a step's vector scratch (``rows``, (ROWS, 3)).
 R_POS, R_VEL, R_REF, R_REF_VEL, R_REF_ACC, R_FEEDFORWARD, R_PREVIOUS, R_TENSIONS = 0, 1, 2, 3, 4, 5, 6, 7
-R_ACC, R_POS_AHEAD, R_VEL_AHEAD, R_ZERO = 8, 9, 10, 11
-ROWS = 12
+R_ACC, R_POS_AHEAD, R_VEL_AHEAD, R_ZERO, R_LENGTHS, R_UNITS = 8, 9, 10, 11, 12, 13
+ROWS = 16
 #: Layout of the memory kept between steps (``memory``, (MEMORY,)).
 M_STATE, M_HAS_STATE, M_TENSIONS, M_HAS_TENSIONS, M_OFFSET = 0, 6, 7, 10, 11
 MEMORY = 14
-#: Layout of ``mode``: feed-forward (1/0), plant-tension guarantee (1/0), look-ahead time (s).
-O_FEEDFORWARD, O_GUARANTEE, O_LOOKAHEAD = 0, 1, 2
+#: Layout of ``mode``: feed-forward (1/0), plant-tension guarantee (1/0), look-ahead time (s),
+#: anticipation of the future bounds (1/0), control period (s).
+O_FEEDFORWARD, O_GUARANTEE, O_LOOKAHEAD, O_ANTICIPATE, O_PERIOD = 0, 1, 2, 3, 4
 
 
 @njit_noalloc_using(physics)
@@ -409,6 +410,68 @@ def _finish(
 
 
 @njit_noalloc_using(physics)
+def _anticipate(
+    obs: FloatArray,
+    layout: NDArray[np.int64],
+    prm: FloatArray,
+    mode: FloatArray,
+    memory: FloatArray,
+    bounds: FloatArray,
+    saturation_map: FloatArray,
+    linear: FloatArray,
+    rows: FloatArray,
+    points: FloatArray,
+    w_id: FloatArray,
+) -> None:
+    """Add to the QP's ``linear`` term the predicted effect of the bounds the previewed reference
+    will meet (feed-forward with preview).
+
+    With δ held at δ(k-1), the total tensions at the future samples j >= 1 would be
+    ``T_ff(k+j) + δ(k-1)``, T_ff(k+j) = m·V(p)⁻¹·(g - r̈(k+j)) (Eq. 1, V held as in the
+    prediction, r̈ by central differences of the preview); where they leave the bounds, the plant
+    gets the projected tensions instead, an extra input ``s_j = clip(·) - (·)``. Its predicted
+    effect on the outputs is ``Φ_s·blockdiag(V)·s`` (Φ_s: the pulse response of Eq. 5, block
+    (i, j) = C_d·A_d^{i-j}·Ḡ_d), so Eq. 13's linear term gains ``Vᵀ·(Φ̄ᵀR_YΦ_s)·blockdiag(V)·s``
+    (``saturation_map`` = Φ̄ᵀR_YΦ_s, normalized, (3, 3N_p)). The MPC then starts to correct before
+    the reference needs tensions outside the bounds. ``points``: (3, 3) scratch.
+    """
+    dt = mode[O_PERIOD]
+    start = layout[5]
+    n = layout[6] // 3
+    total0 = 0.0
+    total1 = 0.0
+    total2 = 0.0
+    physics._geometry(rows, R_POS, prm, rows, R_LENGTHS)  # u_i of V(p) into rows[R_UNITS + i]
+    for j in range(1, n):
+        for a in range(3):
+            before = rows[R_REF, a] if j == 1 else obs[start + 3 * (j - 2) + a]
+            here = obs[start + 3 * (j - 1) + a]
+            after = obs[start + 3 * j + a]
+            points[0, a] = here
+            points[1, a] = (after - 2.0 * here + before) / (dt * dt)
+        physics._inverse_dynamics_rows(points[0:1], points[1:2], prm, points[2:3], w_id)
+        extra = False
+        for a in range(3):
+            total = points[2, a] + memory[M_OFFSET + a]
+            points[2, a] = min(max(total, bounds[0]), bounds[1]) - total  # s_j
+            extra = extra or points[2, a] != 0.0
+        if not extra:
+            continue
+        for a in range(3):  # V·s_j (V's columns u_i are rows 1..3 of the geometry scratch)
+            points[1, a] = 0.0
+        for i in range(3):
+            for a in range(3):
+                points[1, a] += rows[R_UNITS + i, a] * points[2, i]
+        for a in range(3):
+            col = 3 * j + a
+            total0 += saturation_map[0, col] * points[1, a]
+            total1 += saturation_map[1, col] * points[1, a]
+            total2 += saturation_map[2, col] * points[1, a]
+    for i in range(3):
+        linear[i] += rows[R_UNITS + i, 0] * total0 + rows[R_UNITS + i, 1] * total1 + rows[R_UNITS + i, 2] * total2
+
+
+@njit_noalloc_using(physics)
 def _box_step(
     obs: FloatArray,
     layout: NDArray[np.int64],
@@ -430,6 +493,8 @@ def _box_step(
     w_id: FloatArray,
     moves: FloatArray,
     torques: FloatArray,
+    saturation_map: FloatArray,
+    points: FloatArray,
 ) -> float:
     """:func:`_prepare`, the exact box QP (:mod:`.boxqp`), :func:`_finish` in one call; returns
     the violation of :func:`_finish`, or -2 for a non-finite observation (nothing changed then
@@ -456,6 +521,8 @@ def _box_step(
     )
     if not finite:
         return -2.0
+    if mode[O_ANTICIPATE] > 0.5:
+        _anticipate(obs, layout, prm, mode, memory, bounds, saturation_map, linear, rows, points, w_id)
     solved = _box_qp3(hessian, linear, lower, upper, moves, w_id)
     return _finish(moves[0], solved, prm, mode, bounds, memory, rows, torques, w_id)
 
@@ -498,7 +565,11 @@ class MPC(Controller):
             χ_c = [ė; e] with desired output 0 (the reference over the whole horizon, not held
             as in Eq. 14), the embedded integrator on δ (ΔT = Δδ: an unknown payload or a
             steady force is integrated out), and the bounds on the *total* tensions,
-            T_min <= T_ff(k) + δ(k-1) + Δδ(k) <= T_max.
+            T_min <= T_ff(k) + δ(k-1) + Δδ(k) <= T_max. With ``preview=True`` as well (N_c = 1),
+            the previewed reference's future tensions are checked against the bounds and the
+            predicted effect of their projection enters Eq. 13 (:func:`_anticipate`), so the MPC
+            corrects before the reference becomes infeasible. Registered as ``mpc-ff`` with the
+            preview, the guarantee and a 1 N ``tension_margin``.
         tension_guarantee: beyond the paper. Eq. 15 with the motor motion the plant will have
             (see :func:`_finish`) instead of the reference's: on the nominal robot the plant's
             tensions are then the optimal tensions up to their drift within one control period,
@@ -542,9 +613,6 @@ class MPC(Controller):
         ):
             if not isinstance(value, bool):
                 raise ValueError(f"{flag} must be True or False, got {value!r}")
-        if preview and feedforward:
-            raise ValueError("preview=True and feedforward=True exclude each other: the feed-forward already "
-                             "follows the reference over the whole horizon")
         if preview:
             block = observation_structure.get("preview")
             if block is None or block.stop - block.start != 3 * n_p:
@@ -560,7 +628,9 @@ class MPC(Controller):
         self.guarantee_lookahead = float(guarantee_lookahead)
         span = params.tension_max - params.tension_min
         if not (math.isfinite(tension_margin) and 0.0 <= tension_margin < span / 2.0):
-            raise ValueError(f"tension_margin must be in [0, {span / 2.0}) N (half of T_max - T_min), got {tension_margin!r}")
+            raise ValueError(
+                f"tension_margin must be in [0, {span / 2.0}) N (half of T_max - T_min), got {tension_margin!r}"
+            )
         self.tension_margin = float(tension_margin)
         n_c = _horizon(control_horizon, "control_horizon")
         if n_c > n_p:
@@ -576,6 +646,8 @@ class MPC(Controller):
                 f"unknown QP solver {solver!r}; installed: {BOX_QP_SOLVER!r} (control_horizon = 1) and "
                 f"{sorted(qpsolvers.available_solvers)}"
             )
+        if feedforward and preview and n_c != 1:
+            raise ValueError(f"feedforward with preview anticipates the bounds for control_horizon = 1, got {n_c}")
         self.prediction_horizon = n_p
         self.control_horizon = n_c
         self.solver = solver
@@ -614,15 +686,32 @@ class MPC(Controller):
         #: Φ̄ᵀ R_Y (normalized): the map of a reference per predicted sample (preview).
         self._phi_r_horizon = np.ascontiguousarray(self._phi_r * self._scale)
         #: The QP's tension bounds (N) and the tolerance beyond which a solution counts as failed (N).
-        self._bounds = np.array([self._t_min + self.tension_margin, self._t_max - self.tension_margin, _BOUND_TOLERANCE])
+        self._bounds = np.array(
+            [self._t_min + self.tension_margin, self._t_max - self.tension_margin, _BOUND_TOLERANCE]
+        )
         self._scratch = np.empty((5 + n_c, 3))
         self._id_scratch = np.empty((8, 3))
         #: The QP of each control step, refilled in place (qpsolvers keeps the arrays it is given).
         self._step_arrays = self._qp_arrays()
         self._step_problem = None if solver == BOX_QP_SOLVER else self._problem(self._step_arrays)
+        #: Feed-forward with the preview: the future bounds anticipated (see :func:`_anticipate`).
+        self.anticipation = feedforward and preview
         self._mode = np.array(
-            [float(feedforward), float(tension_guarantee), self.guarantee_lookahead * params.control_period]
+            [
+                float(feedforward),
+                float(tension_guarantee),
+                self.guarantee_lookahead * params.control_period,
+                float(self.anticipation),
+                params.control_period,
+            ]
         )
+        self._saturation_map = np.zeros((3, 3))
+        if self.anticipation:
+            _, steps = prediction_matrices(self.A, self.B_bar, self.C, n_p, n_p)  # a move at every sample
+            pulses = steps.copy()
+            pulses[:, :-3] -= steps[:, 3:]  # a pulse at j: a step at j minus a step at j + 1
+            self._saturation_map = np.ascontiguousarray((self._phi_r @ pulses) * self._scale)
+        self._points = np.zeros((3, 3))
         s = observation_structure
         target = s["preview"] if preview else s["reference_position"]
         self._layout = np.array(
@@ -711,8 +800,18 @@ class MPC(Controller):
         arrays = self._qp_arrays()
         quadratic, change_weight, free_response, _ = self._kernel_terms
         _qp_terms(
-            pos, chi, ref, self._prm, quadratic, change_weight, free_response, target_map, prev, self._bounds,
-            *arrays, self._scratch,
+            pos,
+            chi,
+            ref,
+            self._prm,
+            quadratic,
+            change_weight,
+            free_response,
+            target_map,
+            prev,
+            self._bounds,
+            *arrays,
+            self._scratch,
         )
         if self.solver == BOX_QP_SOLVER:  # qpsolvers' form of the same problem
             hessian, linear, lower, upper = arrays
@@ -723,11 +822,7 @@ class MPC(Controller):
         """The optimal ΔT_{N_c} (N) by the named solver, or None when it finds no finite solution."""
         if self.solver == BOX_QP_SOLVER:
             assert problem.lb is not None and problem.ub is not None
-            moves = np.empty((2, 3))
-            arrays = [np.ascontiguousarray(a, dtype=float) for a in (problem.P, problem.q, problem.lb, problem.ub)]
-            if not _box_qp3(*arrays, moves, np.empty((4, 3))):
-                return None
-            return moves[0].copy()
+            return solve_box_qp3(problem.P, problem.q, problem.lb, problem.ub)
         try:
             solution = qpsolvers.solve_problem(problem, solver=self.solver)
         except _SOLVE_ERRORS:
@@ -770,7 +865,7 @@ class MPC(Controller):
         Eq. 15 (with the reference's motor motion, or the plant's with ``tension_guarantee``)."""
         args = self._kernel_arguments(observation)
         if self.solver == BOX_QP_SOLVER:
-            violation = _box_step(*args, self._moves, self._torques)
+            violation = _box_step(*(args + (self._moves, self._torques, self._saturation_map, self._points)))
         elif not _prepare(*args):
             violation = -2.0
         else:
@@ -778,13 +873,34 @@ class MPC(Controller):
             assert problem is not None
             if self._sparse:
                 problem.P = scipy.sparse.csc_matrix(self._step_arrays[0])
+            if self.anticipation:
+                _anticipate(
+                    observation,
+                    self._layout,
+                    self._prm,
+                    self._mode,
+                    self._memory,
+                    self._bounds,
+                    self._saturation_map,
+                    self._step_arrays[1],
+                    self._rows,
+                    self._points,
+                    self._id_scratch,
+                )
             if self.control_horizon > 1:
                 problem.h = np.concatenate([self._step_arrays[3], -self._step_arrays[2]])
             moves = self.solve(problem)
             solved = moves is not None
             violation = _finish(
-                self._moves[0] if moves is None else moves[:3], solved, self._prm, self._mode, self._bounds,
-                self._memory, self._rows, self._torques, self._id_scratch,
+                self._moves[0] if moves is None else moves[:3],
+                solved,
+                self._prm,
+                self._mode,
+                self._bounds,
+                self._memory,
+                self._rows,
+                self._torques,
+                self._id_scratch,
             )
         if violation == -2.0:
             raise ValueError("observation contains NaN or inf")

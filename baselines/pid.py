@@ -16,6 +16,10 @@ inclusion of a posteriori saturations"). Per control step (period T_s):
 Gains by default from pole placement (:func:`pole_placement_gains`). Two variants: plain
 saturation (the integral keeps integrating while the tensions are clipped: windup) and
 back-calculation anti-windup (``anti_windup=True``).
+
+Beyond the paper, :class:`BoundedPID` (``pid-bounded``) replaces step 4's element-wise clipping
+by the projection of the desired acceleration on the accelerations the bounds allow, adds a
+braking barrier below the workspace's top, and converts with the plant-tension guarantee.
 """
 
 from __future__ import annotations
@@ -29,8 +33,9 @@ from cspr_gym import physics
 from cspr_gym.params import RobotParams
 
 from .base import Controller, FloatArray
+from .boxqp import _box_qp3
 
-__all__ = ["DEFAULT_BANDWIDTH", "PID", "pole_placement_gains", "sampled_axis_loop"]
+__all__ = ["DEFAULT_BANDWIDTH", "PID", "BoundedPID", "guaranteed_torques", "pole_placement_gains", "sampled_axis_loop"]
 
 #: Default closed-loop bandwidth ω_n (rad/s). The unconstrained MPC of the paper (N_p = 90,
 #: R_Y = I, R_ΔT = 1e-3·I), linearized at the home pose, has its dominant poles at
@@ -161,17 +166,33 @@ class PID(Controller):
         #: Control steps of this episode with at least one tension clipped.
         self.saturated_steps = 0
 
-    def control(self, obs: dict[str, FloatArray]) -> FloatArray:
-        """Motor torques (N·m) for one observation."""
-        prm = self.params
+    def desired_acceleration(self, obs: dict[str, FloatArray]) -> tuple[FloatArray, FloatArray]:
+        """p̈_des (m/s²) of steps 1–2 and the position error e = p_ref - p (m)."""
         p, v = obs["position"], obs["velocity"]
         error = obs["reference_position"] - p
         force = self.kp * error + self.ki * self.integral + self.kd * (obs["reference_velocity"] - v)
-        acc = force / prm.mass
+        acc = force / self.params.mass
         if self.acceleration_feedforward:
             acc = acc + obs["reference_acceleration"]
+        return acc, error
+
+    def bounded_tensions(self, obs: dict[str, FloatArray], desired: FloatArray) -> FloatArray:
+        """Step 4: the tensions within [T_min, T_max] (N); here element-wise saturation."""
+        return np.minimum(np.maximum(desired, self.params.tension_min), self.params.tension_max)
+
+    def torques(self, obs: dict[str, FloatArray], tensions: FloatArray) -> FloatArray:
+        """Step 5: Eq. 15 with the reference's motor speeds and accelerations (inverse kinematics)."""
+        return physics.motion_torques(
+            tensions, obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], self.params
+        )
+
+    def control(self, obs: dict[str, FloatArray]) -> FloatArray:
+        """Motor torques (N·m) for one observation."""
+        prm = self.params
+        p = obs["position"]
+        acc, error = self.desired_acceleration(obs)
         desired = physics.inverse_dynamics_tensions(p, acc, prm)  # Eq. 1: V·T = m(g - p̈_des)
-        tensions = np.minimum(np.maximum(desired, prm.tension_min), prm.tension_max)
+        tensions = self.bounded_tensions(obs, desired)
         clipped = bool(np.any(tensions != desired))
         rate = error
         if self.anti_windup and clipped:
@@ -183,7 +204,102 @@ class PID(Controller):
         self.saturated_steps += clipped
         self.last_desired_tensions = desired
         self.last_tensions = tensions
-        # Eq. 15 with the reference's motor speeds and accelerations (inverse kinematics)
-        return physics.motion_torques(
-            tensions, obs["reference_position"], obs["reference_velocity"], obs["reference_acceleration"], prm
-        )
+        return self.torques(obs, tensions)
+
+
+def guaranteed_torques(
+    tensions: FloatArray, position: FloatArray, velocity: FloatArray, params: RobotParams, lookahead: float
+) -> FloatArray:
+    """Eq. 15 with the motor motion the nominal plant will have under ``tensions`` (N): the mass
+    acceleration p̈ = g - V(p)·T/m (Eq. 1) from the measured p (m), ṗ (m/s), taken ``lookahead``
+    s ahead (p + ṗ·τ + p̈·τ²/2, ṗ + p̈·τ); so the nominal plant's tensions are ``tensions``
+    (the plant-tension guarantee; the MPC's compiled form is ``mpc._finish``)."""
+    acc = params.gravity_vector - physics.structure_matrix(position, params) @ tensions / params.mass
+    ahead = position + velocity * lookahead + 0.5 * acc * lookahead**2
+    return physics.motion_torques(tensions, ahead, velocity + acc * lookahead, acc, params)
+
+
+class BoundedPID(PID):
+    """``pid-bounded``: the anti-windup PID made aware of the bounds (beyond the paper).
+
+    Step 4 of :class:`PID` becomes two steps on the desired acceleration a = p̈_des:
+
+    * **Braking barrier below the workspace's top.** A suspended mass cannot be pulled down: with
+      every cable at T_min its downward acceleration is at most
+      ``b(p) = g - T_min·Σ_i |u_i,z|/m`` (Eq. 1). Moving up at ṗ_z > 0 it needs ṗ_z²/(2b) to stop,
+      so with ``h = z_top - z - ṗ_z²/(2b)`` (z_top = workspace top minus ``top_margin``) the
+      barrier condition ḣ >= -γ·h asks ``a_z <= b·(γ·h - ṗ_z)/ṗ_z`` (``barrier_rate`` γ, 1/s);
+      a_z is capped there. This is what keeps a fast upward move from leaving the workspace.
+    * **Projection on the feasible accelerations.** At the pose p the tensions in [T_min, T_max]
+      give the accelerations ``a = g - V(p)·T/m``, a parallelepiped. The closest one to a_des,
+      ``min |V·(T - T_des)|² s.t. T_min <= T <= T_max`` (T_des of Eq. 1 for a_des), is a
+      3-variable box QP solved exactly (:mod:`.boxqp`): the force keeps its direction as well
+      as the bounds allow, instead of the cable-by-cable clipping that turns it.
+
+    The back-calculation anti-windup unwinds the integral by the force the two steps took away.
+    Torques by the plant-tension guarantee (:func:`guaranteed_torques`, mid-period), so the
+    nominal plant's tensions are the bounded ones.
+    """
+
+    name = "pid-bounded"
+
+    def __init__(
+        self,
+        params: RobotParams,
+        observation_structure: dict[str, slice],
+        *,
+        top_margin: float = 0.1,
+        barrier_rate: float = 10.0,
+        guarantee_lookahead: float = 0.5,
+        **pid_options: object,
+    ) -> None:
+        super().__init__(params, observation_structure, anti_windup=True, **pid_options)  # type: ignore[arg-type]
+        for label, value in (("top_margin", top_margin), ("barrier_rate", barrier_rate)):
+            if not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"{label} must be a finite number > 0, got {value!r}")
+        if not (np.isfinite(guarantee_lookahead) and 0.0 <= guarantee_lookahead <= 2.0):
+            raise ValueError(f"guarantee_lookahead must be in [0, 2] control periods, got {guarantee_lookahead!r}")
+        self.top_margin = float(top_margin)
+        self.barrier_rate = float(barrier_rate)
+        self.guarantee_lookahead = float(guarantee_lookahead)
+        self.name = "pid-bounded"
+        self._z_top = params.workspace.z_max - self.top_margin
+        self._qp = (np.empty((3, 3)), np.empty(3), np.full(3, params.tension_min), np.full(3, params.tension_max))
+        self._solution = np.empty((2, 3))
+        self._scratch = np.empty((4, 3))
+
+    def reset(self) -> None:
+        """Forget the episode (see :meth:`PID.reset`); counts barrier steps too."""
+        super().reset()
+        #: Control steps of this episode where the braking barrier capped a_z.
+        self.barrier_steps = 0
+
+    def bounded_tensions(self, obs: dict[str, FloatArray], desired: FloatArray) -> FloatArray:
+        """The barrier on a_z, then the exact projection on the feasible accelerations (N)."""
+        prm = self.params
+        p, v = obs["position"], obs["velocity"]
+        structure = physics.structure_matrix(p, prm)
+        target = desired
+        rising = float(v[2])
+        if rising > 0.0:
+            braking = prm.gravity - prm.tension_min * float(np.sum(np.abs(structure[2]))) / prm.mass
+            if braking > 0.0:
+                margin = self._z_top - float(p[2]) - rising**2 / (2.0 * braking)
+                cap = braking * (self.barrier_rate * margin - rising) / rising
+                acc = prm.gravity_vector - structure @ desired / prm.mass  # the a of T_des (Eq. 1)
+                if acc[2] > cap:
+                    acc[2] = cap
+                    target = physics.inverse_dynamics_tensions(p, acc, prm)
+                    self.barrier_steps += 1
+        hessian, linear, lower, upper = self._qp
+        np.matmul(structure.T, structure, out=hessian)
+        np.matmul(hessian, target, out=linear)
+        np.negative(linear, out=linear)
+        if not _box_qp3(hessian, linear, lower, upper, self._solution, self._scratch):
+            return np.minimum(np.maximum(target, prm.tension_min), prm.tension_max)
+        return self._solution[0].copy()
+
+    def torques(self, obs: dict[str, FloatArray], tensions: FloatArray) -> FloatArray:
+        """Eq. 15 with the plant's motor motion (:func:`guaranteed_torques`)."""
+        tau = self.guarantee_lookahead * self.params.control_period
+        return guaranteed_torques(tensions, obs["position"], obs["velocity"], self.params, tau)

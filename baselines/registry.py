@@ -32,13 +32,13 @@ def _feedforward(params: RobotParams, structure: dict[str, slice]) -> PolicyPred
 def _mpc(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .mpc import MPC
 
-    return MPC(params, structure)
+    return MPC(params, structure, solver="box3")  # the paper's controller, solved exactly
 
 
 def _mpc_np80(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .mpc import MPC
 
-    return MPC(params, structure, prediction_horizon=80)  # Table 1's R_Y = I_240 = I_{3·80}
+    return MPC(params, structure, prediction_horizon=80, solver="box3")  # Table 1's R_Y = I_240 = I_{3·80}
 
 
 def _mpc_preview(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
@@ -47,10 +47,35 @@ def _mpc_preview(params: RobotParams, structure: dict[str, slice]) -> PolicyPred
     return MPC(params, structure, preview=True, control_horizon=5, solver="daqp")
 
 
+def _mpc_guarantee(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from .mpc import MPC
+
+    return MPC(params, structure, tension_guarantee=True)  # the paper's MPC, Eq. 15 with the plant's motion
+
+
+#: The QP bounds of ``mpc-ff`` lie this far inside [T_min, T_max] (N): a servo's Coulomb friction
+#: (about 2 % of its rated torque, 0.7 N of cable tension here) that the nominal model lacks.
+MPC_FF_TENSION_MARGIN = 1.0
+
+
+def _mpc_ff(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from .mpc import MPC
+
+    return MPC(
+        params, structure, feedforward=True, preview=True, tension_guarantee=True, tension_margin=MPC_FF_TENSION_MARGIN
+    )
+
+
 def _pid(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .pid import PID
 
     return PID(params, structure, anti_windup=False)
+
+
+def _pid_bounded(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from .pid import BoundedPID
+
+    return BoundedPID(params, structure)
 
 
 def _rl(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
@@ -71,8 +96,11 @@ CONTROLLERS: dict[str, Factory] = {
     "mpc": _mpc,
     "mpc-np80": _mpc_np80,
     "mpc-preview": _mpc_preview,
+    "mpc-guarantee": _mpc_guarantee,
+    "mpc-ff": _mpc_ff,
     "pid": _pid,
     "pid-antiwindup": _pid_antiwindup,
+    "pid-bounded": _pid_bounded,
     "rl": _rl,
 }
 
@@ -81,6 +109,7 @@ CONTROLLERS: dict[str, Factory] = {
 #: training and the leaderboard add them to the scenario's options when they build the env.
 ENV_REQUIREMENTS: dict[str, dict[str, Any]] = {
     "mpc-preview": MPC.env_requirements(prediction_horizon=90),
+    "mpc-ff": MPC.env_requirements(prediction_horizon=90),
 }
 
 
