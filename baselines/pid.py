@@ -238,7 +238,8 @@ class BoundedPID(PID):
 
     The back-calculation anti-windup unwinds the integral by the force the two steps took away.
     Torques by the plant-tension guarantee (:func:`guaranteed_torques`, mid-period), so the
-    nominal plant's tensions are the bounded ones.
+    nominal plant's tensions are the bounded ones; ``tension_margin`` (N, default 0.01: the
+    guarantee's drift within a period) keeps them inside [T_min, T_max].
     """
 
     name = "pid-bounded"
@@ -251,6 +252,7 @@ class BoundedPID(PID):
         top_margin: float = 0.1,
         barrier_rate: float = 10.0,
         guarantee_lookahead: float = 0.5,
+        tension_margin: float = 0.01,
         **pid_options: object,
     ) -> None:
         super().__init__(params, observation_structure, anti_windup=True, **pid_options)  # type: ignore[arg-type]
@@ -259,12 +261,21 @@ class BoundedPID(PID):
                 raise ValueError(f"{label} must be a finite number > 0, got {value!r}")
         if not (np.isfinite(guarantee_lookahead) and 0.0 <= guarantee_lookahead <= 2.0):
             raise ValueError(f"guarantee_lookahead must be in [0, 2] control periods, got {guarantee_lookahead!r}")
+        span = params.tension_max - params.tension_min
+        if not (np.isfinite(tension_margin) and 0.0 <= tension_margin < span / 2.0):
+            raise ValueError(f"tension_margin must be in [0, {span / 2.0}) N, got {tension_margin!r}")
+        self.tension_margin = float(tension_margin)
         self.top_margin = float(top_margin)
         self.barrier_rate = float(barrier_rate)
         self.guarantee_lookahead = float(guarantee_lookahead)
         self.name = "pid-bounded"
         self._z_top = params.workspace.z_max - self.top_margin
-        self._qp = (np.empty((3, 3)), np.empty(3), np.full(3, params.tension_min), np.full(3, params.tension_max))
+        self._qp = (
+            np.empty((3, 3)),
+            np.empty(3),
+            np.full(3, params.tension_min + self.tension_margin),
+            np.full(3, params.tension_max - self.tension_margin),
+        )
         self._solution = np.empty((2, 3))
         self._scratch = np.empty((4, 3))
 
@@ -296,7 +307,7 @@ class BoundedPID(PID):
         np.matmul(hessian, target, out=linear)
         np.negative(linear, out=linear)
         if not _box_qp3(hessian, linear, lower, upper, self._solution, self._scratch):
-            return np.minimum(np.maximum(target, prm.tension_min), prm.tension_max)
+            return np.clip(target, lower, upper)
         return self._solution[0].copy()
 
     def torques(self, obs: dict[str, FloatArray], tensions: FloatArray) -> FloatArray:

@@ -63,7 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         default=None,
         help="num_threads of the vector env (default: its own choice, measured while it runs)",
     )
-    p.add_argument("--controllers", default="mpc,pid", help="controllers to time, comma-separated (default: mpc,pid)")
+    p.add_argument("--controllers", default="mpc,mpc-ff,pid,pid-bounded", help="controllers to time, comma-separated")
     p.add_argument("--reference", default="circle", help="reference of the closed-loop episodes (default: circle)")
     p.add_argument(
         "--controller-steps", type=int, default=None, help="cut the closed-loop episodes after this many steps"

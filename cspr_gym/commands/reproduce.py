@@ -6,7 +6,8 @@
 Runs the paper's MPC (N_p = 90 as in its text, and N_p = 80 as Table 1's R_Y = I_240 implies),
 the task-space PID with plain saturation and with anti-windup, and two control experiments (the
 MPC given the reference over its horizon instead of Eq. 14's constant one, ``mpc-preview``; the
-anti-windup PID without the reference-acceleration feed-forward) on the four references of
+anti-windup PID without the reference-acceleration feed-forward), and three controllers beyond
+the paper (``mpc-guarantee``, ``mpc-ff``, ``pid-bounded``: docs/controllers.md) on the four references of
 Section 4.2 (``step``, ``circle``, ``lemniscate``, ``line``), nominal scenario, one seed. Writes
 
 - ``OUT/reproduction.md``: the table, paper vs ours (``docs/reproduction.md`` shows it);
@@ -76,6 +77,12 @@ COLUMNS = (
     Column("pid", "PID, plain saturation", CONTROLLERS["pid"]),  # on the paths: = anti-windup (no saturation)
     Column("pid-antiwindup", "PID, anti-windup", CONTROLLERS["pid-antiwindup"]),
     Column("pid-antiwindup-no-ff", "PID, anti-windup, no p̈_ref feed-forward", _pid_without_feedforward),
+    # beyond the paper (docs/controllers.md)
+    Column(
+        "mpc-guarantee", "MPC, Eq. 15 with the plant's motor motion (not the paper's)", CONTROLLERS["mpc-guarantee"]
+    ),
+    Column("mpc-ff", "MPC + feed-forward, preview, guarantee, 1 N margin (not the paper's)", CONTROLLERS["mpc-ff"]),
+    Column("pid-bounded", "PID, bound-aware: barrier + projection (not the paper's)", CONTROLLERS["pid-bounded"]),
 )
 #: Columns compared with the paper in % (the paper's controller).
 COMPARED = ("mpc", "mpc-np80")
