@@ -158,14 +158,42 @@ def _polyline_distances(points: FloatArray, data: FloatArray, n_vertices: int, o
         out[k] = polyline_distance(points[k, 0], points[k, 1], points[k, 2], data, 0, n_vertices, -1)[0]
 
 
-def _capsule(points: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """The two packed rows of the capsule of a piece of polyline (see :func:`_capsule_bound`)."""
-    a, chord = points[0], points[-1] - points[0]
-    bb = float(chord @ chord)
+@njit_noalloc
+def _write_capsule(v: FloatArray, first: int, last: int, packed: FloatArray, row: int) -> None:
+    """The two packed rows (see :func:`_capsule_bound`) of the capsule of vertices ``v[first]``
+    to ``v[last]`` into ``packed[row]`` and ``packed[row + 1]``: the chord from the first to the
+    last vertex, 1/|chord|² (0 for a point), and the largest distance of the vertices from it."""
+    ax, ay, az = v[first, 0], v[first, 1], v[first, 2]
+    cx, cy, cz = v[last, 0] - ax, v[last, 1] - ay, v[last, 2] - az
+    bb = cx * cx + cy * cy + cz * cz
     inv = 1.0 / bb if bb > 0.0 else 0.0
-    t = np.clip((points - a) @ chord * inv, 0.0, 1.0)
-    radius = float(np.max(np.linalg.norm(points - a - t[:, None] * chord, axis=1)))
-    return np.array([*a, radius]), np.array([*chord, inv])
+    radius = 0.0
+    for k in range(first, last + 1):
+        wx, wy, wz = v[k, 0] - ax, v[k, 1] - ay, v[k, 2] - az
+        t = min(max((wx * cx + wy * cy + wz * cz) * inv, 0.0), 1.0)
+        ex, ey, ez = wx - t * cx, wy - t * cy, wz - t * cz
+        radius = max(radius, math.sqrt(ex * ex + ey * ey + ez * ez))
+    packed[row, 0], packed[row, 1], packed[row, 2], packed[row, 3] = ax, ay, az, radius
+    packed[row + 1, 0], packed[row + 1, 1], packed[row + 1, 2], packed[row + 1, 3] = cx, cy, cz, inv
+
+
+@njit_noalloc
+def _pack_polyline(v: FloatArray, packed: FloatArray) -> None:
+    """The vertices and the three levels of capsules of :class:`Polyline` into ``packed``."""
+    n_vertices = v.shape[0]
+    n_seg = n_vertices - 1
+    for k in range(n_vertices):
+        for a in range(3):
+            packed[k, a] = v[k, a]
+        packed[k, 3] = 0.0
+    row = n_vertices
+    size = _CHUNK
+    for _ in range(3):  # chunks, middle nodes, top nodes
+        count = (n_seg + size - 1) // size
+        for k in range(count):
+            _write_capsule(v, k * size, min((k + 1) * size, n_seg), packed, row)
+            row += 2
+        size *= _FAN
 
 
 class Polyline:
@@ -174,7 +202,7 @@ class Polyline:
     ``packed`` holds it for the compiled kernels, in rows of 4 floats: the M vertices
     (x, y, z, 0), then two rows per node of the capsule tree (see :func:`_capsule_bound`): the
     chunks of 16 segments, the middle nodes of 8 chunks, the top nodes of 8 middle nodes;
-    :func:`polyline_distance` reads it.
+    :func:`polyline_distance` reads it. It is built when first needed.
     """
 
     def __init__(self, vertices: ArrayLike) -> None:
@@ -182,18 +210,21 @@ class Polyline:
         if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 1:
             raise ValueError(f"vertices must be an (M, 3) array with M >= 1, got shape {v.shape}")
         self.vertices = v
-        n_seg = v.shape[0] - 1
-        n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
-        n_mids = (n_chunks + _FAN - 1) // _FAN
-        n_tops = (n_mids + _FAN - 1) // _FAN
-        packed = np.zeros((v.shape[0] + 2 * (n_chunks + n_mids + n_tops), 4))
-        packed[: v.shape[0], :3] = v
-        row = v.shape[0]
-        for size, count in ((_CHUNK, n_chunks), (_CHUNK * _FAN, n_mids), (_CHUNK * _FAN * _FAN, n_tops)):
-            for k in range(count):
-                packed[row : row + 2] = _capsule(v[k * size : min((k + 1) * size, n_seg) + 1])
-                row += 2
-        self.packed = packed
+        self._packed: FloatArray | None = None
+
+    @property
+    def packed(self) -> FloatArray:
+        """The vertices and the capsule tree in rows of 4 floats (see the class)."""
+        if self._packed is None:
+            v = self.vertices
+            n_seg = v.shape[0] - 1
+            n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
+            n_mids = (n_chunks + _FAN - 1) // _FAN
+            n_tops = (n_mids + _FAN - 1) // _FAN
+            packed = np.empty((v.shape[0] + 2 * (n_chunks + n_mids + n_tops), 4))
+            _pack_polyline(v, packed)
+            self._packed = packed
+        return self._packed
 
     def distance(self, points: ArrayLike) -> FloatArray:
         """Distance (m) from each point (``(3,)`` or ``(N, 3)``) to the nearest point of the path."""
@@ -249,13 +280,20 @@ class Reference(ABC):
     def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Position, velocity, acceleration at time(s) t, each ``(..., 3)``."""
 
+    def positions(self, t: ArrayLike) -> FloatArray:
+        """Position at time(s) t, ``(..., 3)``: the first of :meth:`sample` (which a subclass may
+        compute alone, faster)."""
+        return self.sample(t)[0]
+
     def check_inside(self, workspace: Workspace) -> None:
         """Raise ValueError if the reference ever leaves ``workspace``."""
         times = np.linspace(0.0, self.duration, max(int(self.duration / 1e-3), 2))
-        pts = np.concatenate([self.sample(times)[0], self.path.vertices, self.initial_position[None]])
-        inside = workspace.contains(pts)
-        if not np.all(inside):
-            bad = pts[int(np.argmin(inside))]
+        low, high = workspace.low, workspace.high
+        for pts in (self.positions(times), self.path.vertices, self.initial_position[None]):
+            k = _first_outside(np.ascontiguousarray(pts, dtype=np.float64), low, high)
+            if k < 0:
+                continue
+            bad = pts[k]
             raise ValueError(
                 f"reference {self.name!r} leaves the workspace at {np.round(bad, 4).tolist()} m; "
                 f"the workspace is x in [{workspace.x_min}, {workspace.x_max}], "
@@ -264,6 +302,17 @@ class Reference(ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, duration={self.duration})"
+
+
+@njit_noalloc
+def _first_outside(points: FloatArray, low: FloatArray, high: FloatArray) -> int:
+    """Index of the first point (row) outside the box [low, high] (bounds included; NaN is
+    outside), or -1: :meth:`Workspace.contains` for a check that stops at the first one."""
+    for k in range(points.shape[0]):
+        for a in range(3):
+            if not (points[k, a] >= low[a] and points[k, a] <= high[a]):
+                return k
+    return -1
 
 
 def _point(value: ArrayLike, name: str) -> FloatArray:
@@ -341,8 +390,11 @@ CurveFn = Callable[[FloatArray], tuple[FloatArray, FloatArray, FloatArray]]
 class TimedPath(Reference):
     """A geometric curve c(s), s ∈ [0, 1], run with the 5th-degree timing law and rests.
 
-    ``curve(s)`` returns c(s), dc/ds and d²c/ds², each ``(..., 3)``. Then
-    p = c(s), ṗ = c'·ṡ, p̈ = c''·ṡ² + c'·s̈ with s = s(τ), τ = (t - rest_before)/motion_time.
+    ``curve(s)`` returns c(s), dc/ds and d²c/ds², each ``(..., 3)`` (and, if the curve has a
+    ``position(s)`` method, that gives c(s) alone). Then p = c(s), ṗ = c'·ṡ,
+    p̈ = c''·ṡ² + c'·s̈ with s = s(τ), τ = (t - rest_before)/motion_time. The geometric path is
+    built when first needed. ``check_workspace=False`` skips the workspace check (the caller
+    then calls :meth:`check_inside` itself, e.g. after cheaper tests).
     """
 
     def __init__(
@@ -353,6 +405,8 @@ class TimedPath(Reference):
         rest_after: float = 1.0,
         workspace: Workspace | None = None,
         name: str = "path",
+        *,
+        check_workspace: bool = True,
     ) -> None:
         self.name = name
         self.curve = curve
@@ -362,10 +416,25 @@ class TimedPath(Reference):
         self.duration = self.rest_before + self.motion_time + self.rest_after
         self.motion_start = self.rest_before
         self.motion_end = self.rest_before + self.motion_time
-        s = np.linspace(0.0, 1.0, PATH_RESOLUTION)
-        self.path = Polyline(curve(s)[0])
+        self._path: Polyline | None = None
         self.initial_position = curve(np.zeros(1))[0][0]
-        self.check_inside(workspace or RobotParams().workspace)
+        if check_workspace:
+            self.check_inside(workspace or RobotParams().workspace)
+
+    @property
+    def path(self) -> Polyline:
+        """The geometric path: the curve at ``PATH_RESOLUTION`` evenly spaced s (built on first use)."""
+        if self._path is None:
+            self._path = Polyline(self._curve_positions(np.linspace(0.0, 1.0, PATH_RESOLUTION)))
+        return self._path
+
+    @path.setter
+    def path(self, value: Polyline) -> None:
+        self._path = value
+
+    def _curve_positions(self, s: FloatArray) -> FloatArray:
+        position = getattr(self.curve, "position", None)
+        return position(s) if callable(position) else self.curve(s)[0]
 
     def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Position, velocity, acceleration at time(s) t, each ``(..., 3)``."""
@@ -376,6 +445,11 @@ class TimedPath(Reference):
         sdot = (ds / self.motion_time)[..., None]
         sddot = (dds / self.motion_time**2)[..., None]
         return c, dc * sdot, ddc * sdot**2 + dc * sddot
+
+    def positions(self, t: ArrayLike) -> FloatArray:
+        """Position at time(s) t, ``(..., 3)`` (the curve's positions only)."""
+        tau = (np.asarray(t, dtype=float) - self.rest_before) / self.motion_time
+        return self._curve_positions(quintic_timing(tau)[0])
 
 
 @dataclass(frozen=True)
@@ -459,13 +533,56 @@ class SplineCurve:
         if np.any(np.diff(chord) <= 0.0):
             raise ValueError("consecutive waypoints must differ")
         self.waypoints = w
-        self._spline = CubicSpline(chord / chord[-1], w, bc_type="natural")
-        self._d1 = self._spline.derivative(1)
-        self._d2 = self._spline.derivative(2)
+        spline = CubicSpline(chord / chord[-1], w, bc_type="natural")
+        # The pieces' coefficients of c, c' and c'' (scipy's PPoly layout), evaluated compiled.
+        self._breaks = np.ascontiguousarray(spline.x, dtype=np.float64)
+        self._coefficients = tuple(
+            np.ascontiguousarray(p.c, dtype=np.float64) for p in (spline, spline.derivative(1), spline.derivative(2))
+        )
 
     def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
-        return self._spline(s), self._d1(s), self._d2(s)
+        return self._evaluate(s, 0), self._evaluate(s, 1), self._evaluate(s, 2)
+
+    def position(self, s: FloatArray) -> FloatArray:
+        """c(s) at s ∈ [0, 1] alone."""
+        return self._evaluate(s, 0)
+
+    def _evaluate(self, s: FloatArray, derivative: int) -> FloatArray:
+        arr = np.asarray(s, dtype=np.float64)
+        flat = np.ascontiguousarray(arr.ravel())
+        values = np.empty((flat.shape[0], 3))
+        _piecewise_polynomial(self._coefficients[derivative], self._breaks, flat, values)
+        return values.reshape(arr.shape + (3,))
+
+
+@njit_noalloc
+def _piecewise_polynomial(c: FloatArray, breaks: FloatArray, s: FloatArray, out: FloatArray) -> None:
+    """``out[k]`` = the piecewise polynomial of coefficients ``c`` (degree, piece, axis; highest
+    degree first, as scipy's ``PPoly.c``) on the pieces between ``breaks``, at ``s[k]``.
+
+    The same arithmetic as ``PPoly.__call__`` (so the same bits): the piece i with
+    breaks[i] <= s < breaks[i + 1] (the last one from the last break on, the first one below
+    the first break), then Σ_j c[degree - j]·(s - breaks[i])^j summed from j = 0 up, the powers
+    by repeated products.
+    """
+    last = breaks.shape[0] - 2
+    degree = c.shape[0] - 1
+    for k in range(s.shape[0]):
+        x = s[k]
+        i = 0
+        while i < last and x >= breaks[i + 1]:
+            i += 1
+        d = x - breaks[i]
+        vx, vy, vz = 0.0, 0.0, 0.0
+        z = 1.0
+        for j in range(degree + 1):
+            vx = vx + c[degree - j, i, 0] * z
+            vy = vy + c[degree - j, i, 1] * z
+            vz = vz + c[degree - j, i, 2] * z
+            if j < degree:
+                z *= d
+        out[k, 0], out[k, 1], out[k, 2] = vx, vy, vz
 
 
 def circle(workspace: Workspace | None = None) -> TimedPath:
@@ -575,12 +692,15 @@ def random_reference(seed: int, params: RobotParams | None = None, config: Rando
         if np.any(np.linalg.norm(np.diff(waypoints, axis=0), axis=1) < 0.05):
             continue
         motion_time = float(rng.uniform(*cfg.motion_time_range))
+        name = f"random-{seed}"
+        ref = TimedPath(
+            SplineCurve(waypoints), motion_time, cfg.rest_before, cfg.rest_after, name=name, check_workspace=False
+        )
+        if not is_feasible(ref, prm, cfg.tension_margin):  # the common rejection, and cheaper to test
+            continue
         try:
-            ref = TimedPath(
-                SplineCurve(waypoints), motion_time, cfg.rest_before, cfg.rest_after, prm.workspace, f"random-{seed}"
-            )
+            ref.check_inside(prm.workspace)
         except ValueError:
             continue
-        if is_feasible(ref, prm, cfg.tension_margin):
-            return ref
+        return ref
     raise ValueError(f"no feasible random path found in {cfg.max_attempts} attempts (seed {seed})")

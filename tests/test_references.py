@@ -248,6 +248,23 @@ def test_random_reference_is_seeded() -> None:
     assert named.name == "random-5"
 
 
+def test_spline_curve_gives_scipys_numbers_bit_for_bit() -> None:
+    # the compiled evaluation of the pieces replaces the calls of scipy's PPoly and its derivatives
+    from scipy.interpolate import CubicSpline
+
+    rng = np.random.default_rng(4)
+    for k in (2, 3, 5):
+        waypoints = rng.uniform(-0.4, 0.4, size=(k, 3))
+        curve = R.SplineCurve(waypoints)
+        chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))])
+        spline = CubicSpline(chord / chord[-1], waypoints, bc_type="natural")
+        s = np.concatenate([np.linspace(0.0, 1.0, 501), spline.x, [-0.1, 1.1], rng.uniform(0.0, 1.0, 50)])
+        for ours, theirs in zip(curve(s), (spline(s), spline.derivative(1)(s), spline.derivative(2)(s)), strict=True):
+            np.testing.assert_array_equal(ours, theirs)
+        np.testing.assert_array_equal(curve.position(s), spline(s))
+        assert curve(s[:500].reshape(5, 100))[1].shape == (5, 100, 3)
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_random_reference_inside_and_feasible(seed: int) -> None:
     ref = R.random_reference(seed, PARAMS)
