@@ -54,10 +54,7 @@ class RLController(Controller):
     ) -> None:
         super().__init__(params, observation_structure)
         directory = Path(agent)
-        config_path = directory / "config.yml"
-        if not config_path.is_file():
-            raise ValueError(f"agent directory {str(directory)!r} has no config.yml (written by cspr train)")
-        config = yaml.safe_load(config_path.read_text())
+        config = read_agent_config(directory)
         self.config = config
         env_kwargs = dict(config.get("env_kwargs") or {})
         for key in ("preview_steps", "preview_stride"):
@@ -93,27 +90,24 @@ class RLController(Controller):
                 raise ValueError(f"RLController cannot reproduce the training wrapper {name!r}")
 
         try:
-            from stable_baselines3 import PPO, SAC, TD3
+            import stable_baselines3  # noqa: F401
         except ImportError as exc:
             raise ImportError(
                 f"the RL controller needs Stable-Baselines3 and torch: pip install 'cspr-gym[rl]' ({exc})"
             ) from exc
 
-        algo = str(config.get("args", {}).get("algo", "sac"))
-        algos: dict[str, Any] = {"sac": SAC, "td3": TD3, "ppo": PPO}
-        if algo not in algos:
-            raise ValueError(f"agent algo must be one of {sorted(algos)}, got {algo!r}")
+        algo = agent_algo(config, directory / "config.yml")
         model_path = directory / "model.zip"
         if not model_path.is_file():
             raise ValueError(f"agent directory {str(directory)!r} has no model.zip")
-        self.model = algos[algo].load(str(model_path), device="cpu")
+        self.model = load_model(algo, model_path, device="cpu")
         self.normalizer: Any = None
         stats = directory / "vecnormalize.pkl"
         if config.get("normalize"):
             if not stats.is_file():
                 raise ValueError(f"agent directory {str(directory)!r} has no vecnormalize.pkl")
-            with stats.open("rb") as fh:
-                self.normalizer = pickle.load(fh)  # SB3's VecNormalize, without its env
+            # SB3's VecNormalize, without its env
+            self.normalizer = load_normalizer(stats, observation_space=self.model.observation_space)
         self._count = 0
         self._torque = np.zeros(3)
 
@@ -190,22 +184,15 @@ def load_agent(
         ``"random"`` paths).
     """
     import gymnasium as gym
-    from stable_baselines3 import PPO, SAC, TD3
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     from cspr_gym.scenarios import scenario_env_kwargs
     from cspr_gym.wrappers import apply_wrappers
 
     directory = Path(agent)
-    config_path = directory / "config.yml"
-    if not config_path.is_file():
-        raise ValueError(f"agent directory {str(directory)!r} has no config.yml (written by cspr train)")
-    config = yaml.safe_load(config_path.read_text())
-    algos: dict[str, Any] = {"sac": SAC, "td3": TD3, "ppo": PPO}
-    algo = str(config.get("args", {}).get("algo", "sac"))
-    if algo not in algos:
-        raise ValueError(f"{str(config_path)!r}: algo must be one of {sorted(algos)}, got {algo!r}")
+    config = read_agent_config(directory)
+    algo = agent_algo(config, directory / "config.yml")
     world = scenario if scenario is not None else config.get("scenario") or "nominal"
     kwargs = {**scenario_env_kwargs(world), **dict(config.get("env_kwargs") or {}), **env_kwargs}
     wrappers = config.get("env_wrapper")
@@ -221,11 +208,100 @@ def load_agent(
     if config.get("normalize"):
         if not stats.is_file():
             raise ValueError(f"agent directory {str(directory)!r} has no vecnormalize.pkl")
-        venv = VecNormalize.load(str(stats), venv)
+        venv = load_normalizer(stats, venv)
         venv.training = False
         venv.norm_reward = False
     model_path = directory / "model.zip"
     if not model_path.is_file():
         raise ValueError(f"agent directory {str(directory)!r} has no model.zip")
-    model = algos[algo].load(str(model_path), env=venv, device="cpu")
-    return model, venv
+    return load_model(algo, model_path, env=venv, device="cpu"), venv
+
+
+# --- agent folders: each file read with an error that names it ------------------------------------
+
+#: Where SB3 keeps each algorithm's policies (the ``__module__`` saved in ``model.zip``'s ``data``).
+_POLICY_MODULES = {"sac": "stable_baselines3.sac.", "td3": "stable_baselines3.td3.", "ppo": "stable_baselines3.common."}
+
+
+def _one_line(exc: BaseException, limit: int = 200) -> str:
+    """An exception as ``Type: message`` on one line, cut at ``limit`` characters."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def read_agent_config(directory: str | Path) -> dict[str, Any]:
+    """The ``config.yml`` of an agent folder as a mapping; ValueError naming the file otherwise."""
+    path = Path(directory) / "config.yml"
+    if not path.is_file():
+        raise ValueError(f"agent directory {str(directory)!r} has no config.yml (written by cspr train)")
+    try:
+        config = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{str(path)!r} is not valid YAML ({_one_line(exc)})") from exc
+    if not isinstance(config, dict):
+        raise ValueError(f"{str(path)!r} must be a mapping (as cspr train writes it), got a {type(config).__name__}")
+    for key in ("args", "env_kwargs"):
+        if not isinstance(config.get(key) or {}, dict):
+            raise ValueError(f"{str(path)!r}: {key} must be a mapping, got {config[key]!r}")
+    return config
+
+
+def agent_algo(config: dict[str, Any], config_path: str | Path) -> str:
+    """The algorithm a ``config.yml`` names (``args.algo``), checked against the ones we load."""
+    algo = str((config.get("args") or {}).get("algo", "sac"))
+    if algo not in _POLICY_MODULES:
+        raise ValueError(f"{str(config_path)!r}: algo must be one of {sorted(_POLICY_MODULES)}, got {algo!r}")
+    return algo
+
+
+def load_model(algo: str, path: str | Path, **kwargs: Any) -> Any:
+    """``SB3_ALGO.load(path, **kwargs)`` with a ValueError naming the file if it is not a model of ``algo``
+    (not a zip, a truncated ``policy.pth`` inside it, a policy of another algorithm)."""
+    import json
+    import zipfile
+
+    from stable_baselines3 import PPO, SAC, TD3
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"model {str(path)!r} does not exist")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            saved = json.loads(archive.read("data")).get("policy_class", {}).get("__module__", "")
+    except (zipfile.BadZipFile, KeyError, ValueError, AttributeError) as exc:
+        raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model archive ({_one_line(exc)})") from exc
+    if saved and not str(saved).startswith(_POLICY_MODULES[algo]):
+        holds = next((name for name, prefix in _POLICY_MODULES.items() if str(saved).startswith(prefix)), saved)
+        raise ValueError(f"{str(path)!r} holds a {holds} policy ({saved}), but the agent's algo is {algo!r}")
+    algos: dict[str, Any] = {"sac": SAC, "td3": TD3, "ppo": PPO}
+    try:
+        return algos[algo].load(str(path), **kwargs)
+    except Exception as exc:
+        raise ValueError(f"cannot load {str(path)!r} as a {algo} model ({_one_line(exc)})") from exc
+
+
+def load_normalizer(path: str | Path, venv: Any = None, observation_space: Any = None) -> Any:
+    """SB3 ``VecNormalize`` statistics from ``path``, around ``venv`` if given; ValueError naming the
+    file if it is truncated, not a ``VecNormalize``, or made for other observations than ``venv``'s
+    or ``observation_space``'s."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"VecNormalize statistics {str(path)!r} do not exist")
+    try:
+        with path.open("rb") as fh:
+            stats = pickle.load(fh)
+    except Exception as exc:  # truncated, foreign, or from a library that is not installed
+        raise ValueError(f"{str(path)!r} is not VecNormalize statistics ({_one_line(exc)})") from exc
+    if not isinstance(stats, VecNormalize):
+        raise ValueError(f"{str(path)!r} holds a {type(stats).__name__}, expected SB3's VecNormalize statistics")
+    space = venv.observation_space if venv is not None else observation_space
+    if space is not None and stats.observation_space.shape != space.shape:
+        raise ValueError(
+            f"{str(path)!r} normalizes observations of shape {stats.observation_space.shape}, "
+            f"but the agent's observations have shape {space.shape}"
+        )
+    if venv is not None:
+        stats.set_venv(venv)
+    return stats

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 from cspr_gym.baselines.registry import CONTROLLERS, evaluate
 from cspr_gym.commands._output import output_file, seed_argument
@@ -72,6 +73,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the metrics as JSON here")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE", help="write the figure here (one .png)")
     p.add_argument(
+        "--agent",
+        default=None,
+        metavar="DIR",
+        help="with --controller rl: the agent folder to run (model.zip, vecnormalize.pkl, config.yml; "
+        "default: the shipped baselines/agents/ppo-residual)",
+    )
+    p.add_argument(
         "--episode-timeout",
         type=float,
         default=None,
@@ -92,6 +100,16 @@ def format_table(metrics: dict[str, float | int | None]) -> str:
     return "\n".join(rows)
 
 
+def _agent_factory(agent: str) -> Any:
+    """A factory ``(params, observation_structure) -> RLController`` of an agent folder."""
+    from cspr_gym.baselines.rl import RLController
+
+    def factory(params: Any, structure: dict[str, slice]) -> Any:
+        return RLController(params, structure, agent=agent)
+
+    return factory
+
+
 def run(args: argparse.Namespace) -> int:
     """Evaluate, print, and write the requested files."""
     if args.plot is not None and args.plot.suffix.lower() != ".png":
@@ -102,8 +120,13 @@ def run(args: argparse.Namespace) -> int:
         output_file(args.plot, "--plot")
     if args.episode_timeout is not None and not args.episode_timeout > 0:
         raise ValueError(f"--episode-timeout must be a positive number of seconds, got {args.episode_timeout}")
+    controller: Any = args.controller
+    if args.agent is not None:
+        if args.controller != "rl":
+            raise ValueError(f"--agent goes with --controller rl, got --controller {args.controller!r}")
+        controller = _agent_factory(args.agent)
     episode, metrics = evaluate(
-        args.controller,
+        controller,
         args.reference,
         seed=args.seed,
         timeout=args.episode_timeout,

@@ -327,6 +327,8 @@ def train(args: Args, command: str) -> Path:
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from cspr_gym.baselines.rl import load_model, load_normalizer
+
     torch.set_num_threads(args.threads)
     torch.use_deterministic_algorithms(True)
     set_random_seed(args.seed)
@@ -378,7 +380,7 @@ def train(args: Args, command: str) -> Path:
         if normalize is not None:
             if stats is None:
                 raise ValueError(f"no VecNormalize statistics beside {str(resume)!r}")
-            venv = VecNormalize.load(str(stats), venv)
+            venv = load_normalizer(stats, venv)
     elif normalize is not None:
         venv = VecNormalize(venv, **normalize)
     if normalize is not None:
@@ -389,7 +391,7 @@ def train(args: Args, command: str) -> Path:
     if hp.get("noise_type") == "normal":
         kwargs["action_noise"] = NormalActionNoise(np.zeros(3), float(hp.get("noise_std", 0.1)) * np.ones(3))
     if args.resume:
-        model = algo_cls.load(args.resume, env=venv, device=args.device, tensorboard_log=str(out / "tb"))
+        model = load_model(args.algo, args.resume, env=venv, device=args.device, tensorboard_log=str(out / "tb"))
     else:
         model = algo_cls(
             hp.get("policy", "MlpPolicy"),
