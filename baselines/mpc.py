@@ -219,8 +219,8 @@ def _qp_terms(
             hessian[k, j] = mean
             hessian[j, k] = mean
     for k in range(m):
-        lower[k] = bounds[0] - previous[k % 3]
-        upper[k] = bounds[1] - previous[k % 3]
+        lower[k] = bounds[0, k % 3] - previous[k % 3]
+        upper[k] = bounds[1, k % 3] - previous[k % 3]
 
 
 @njit_noalloc_using(physics)
@@ -235,9 +235,9 @@ def _first_move(moves: FloatArray, previous: FloatArray, bounds: FloatArray, ten
     for i in range(3):
         t = previous[i] + moves[i]
         finite = finite and math.isfinite(t)
-        violation = max(violation, bounds[0] - t, t - bounds[1])
-        tensions[i] = min(max(t, bounds[0]), bounds[1])  # removes the solver's tolerance only
-    if not finite or violation > bounds[2]:
+        violation = max(violation, bounds[0, i] - t, t - bounds[1, i])
+        tensions[i] = min(max(t, bounds[0, i]), bounds[1, i])  # removes the solver's tolerance only
+    if not finite or violation > bounds[2, 0]:
         for i in range(3):
             tensions[i] = previous[i]  # the last feasible tensions
         return -1.0
@@ -254,8 +254,10 @@ ROWS = 16
 M_STATE, M_HAS_STATE, M_TENSIONS, M_HAS_TENSIONS, M_OFFSET = 0, 6, 7, 10, 11
 MEMORY = 14
 #: Layout of ``mode``: feed-forward (1/0), plant-tension guarantee (1/0), look-ahead time (s),
-#: anticipation of the future bounds (1/0), control period (s).
+#: anticipation of the future bounds (1/0), control period (s), T_min, T_max, the margin (N),
+#: the friction allowance (N) and its speed scale (rad/s).
 O_FEEDFORWARD, O_GUARANTEE, O_LOOKAHEAD, O_ANTICIPATE, O_PERIOD = 0, 1, 2, 3, 4
+O_T_MIN, O_T_MAX, O_MARGIN, O_FRICTION_MARGIN, O_FRICTION_SCALE = 5, 6, 7, 8, 9
 
 
 @njit_noalloc_using(physics)
@@ -297,6 +299,10 @@ def _prepare(
         rows[R_REF_VEL, a] = obs[layout[3] + a]
         rows[R_REF_ACC, a] = obs[layout[4] + a]
         rows[R_ZERO, a] = 0.0
+    for i in range(3):  # the bounds of this step (N): margin, and the friction allowance by speed
+        winding = math.tanh(obs[layout[7] + i] / mode[O_FRICTION_SCALE])
+        bounds[0, i] = mode[O_T_MIN] + mode[O_MARGIN] + mode[O_FRICTION_MARGIN] * max(winding, 0.0)
+        bounds[1, i] = mode[O_T_MAX] - mode[O_MARGIN] - mode[O_FRICTION_MARGIN] * max(-winding, 0.0)
     feedforward = mode[O_FEEDFORWARD] > 0.5
     for a in range(3):
         velocity, position = rows[R_VEL, a], rows[R_POS, a]
@@ -326,7 +332,7 @@ def _prepare(
                 rows[R_POS : R_POS + 1], rows[R_ZERO : R_ZERO + 1], prm, rows[R_PREVIOUS : R_PREVIOUS + 1], w_id
             )
             for a in range(3):
-                rows[R_PREVIOUS, a] = min(max(rows[R_PREVIOUS, a], bounds[0]), bounds[1])
+                rows[R_PREVIOUS, a] = min(max(rows[R_PREVIOUS, a], bounds[0, a]), bounds[1, a])
         target = obs[layout[5] : layout[5] + layout[6]]
     _qp_terms(
         rows[R_POS],
@@ -372,7 +378,7 @@ def _finish(
     violation = _first_move(moves, rows[R_PREVIOUS], bounds, tensions) if solved else -1.0
     if violation < 0.0:
         for a in range(3):
-            tensions[a] = min(max(rows[R_PREVIOUS, a], bounds[0]), bounds[1])
+            tensions[a] = min(max(rows[R_PREVIOUS, a], bounds[0, a]), bounds[1, a])
     for a in range(3):
         memory[M_TENSIONS + a] = tensions[a]
         if mode[O_FEEDFORWARD] > 0.5:
@@ -453,7 +459,7 @@ def _anticipate(
         extra = False
         for a in range(3):
             total = points[2, a] + memory[M_OFFSET + a]
-            points[2, a] = min(max(total, bounds[0]), bounds[1]) - total  # s_j
+            points[2, a] = min(max(total, bounds[0, a]), bounds[1, a]) - total  # s_j
             extra = extra or points[2, a] != 0.0
         if not extra:
             continue
@@ -569,7 +575,7 @@ class MPC(Controller):
             the previewed reference's future tensions are checked against the bounds and the
             predicted effect of their projection enters Eq. 13 (:func:`_anticipate`), so the MPC
             corrects before the reference becomes infeasible. Registered as ``mpc-ff`` with the
-            preview, the guarantee and a 1 N ``tension_margin``.
+            preview, the guarantee, a 0.01 N ``tension_margin`` and a 1 N ``friction_margin``.
         tension_guarantee: beyond the paper. Eq. 15 with the motor motion the plant will have
             (see :func:`_finish`) instead of the reference's: on the nominal robot the plant's
             tensions are then the optimal tensions up to their drift within one control period,
@@ -579,6 +585,11 @@ class MPC(Controller):
         tension_margin: the QP's bounds are [T_min + margin, T_max - margin] (N), room for what the
             nominal model does not know (friction, payload) between the optimal and the plant's
             tensions.
+        friction_margin: more room where friction the nominal model lacks acts on the tension: a
+            drum winding in (θ̇_i > 0) loses tension to friction, one paying out gains it, so cable
+            i's bounds are ``T_min + margin + μ_f·max(0, tanh(θ̇_i/ω_s))`` and
+            ``T_max - margin - μ_f·max(0, -tanh(θ̇_i/ω_s))`` (N; θ̇ the measured motor speed,
+            ω_s the nominal ``coulomb_velocity_scale``).
 
     The QP's scale is irrelevant to its minimizer, so it is normalized to unit-size Hessian
     entries (solver tolerances then mean the same for every backend). A failed solve keeps the
@@ -603,6 +614,7 @@ class MPC(Controller):
         tension_guarantee: bool = False,
         guarantee_lookahead: float = 0.5,
         tension_margin: float = 0.0,
+        friction_margin: float = 0.0,
     ) -> None:
         super().__init__(params, observation_structure)
         n_p = _horizon(prediction_horizon, "prediction_horizon")
@@ -632,6 +644,13 @@ class MPC(Controller):
                 f"tension_margin must be in [0, {span / 2.0}) N (half of T_max - T_min), got {tension_margin!r}"
             )
         self.tension_margin = float(tension_margin)
+        if not (math.isfinite(friction_margin) and 0.0 <= friction_margin < span / 2.0 - self.tension_margin):
+            raise ValueError(
+                f"friction_margin must be in [0, {span / 2.0 - self.tension_margin}) N, got {friction_margin!r}"
+            )
+        if friction_margin > 0.0 and "motor_speeds" not in observation_structure:
+            raise ValueError("friction_margin needs the observation's 'motor_speeds'")
+        self.friction_margin = float(friction_margin)
         n_c = _horizon(control_horizon, "control_horizon")
         if n_c > n_p:
             raise ValueError(f"control_horizon ({n_c}) must be <= prediction_horizon ({n_p})")
@@ -686,8 +705,13 @@ class MPC(Controller):
         #: Φ̄ᵀ R_Y (normalized): the map of a reference per predicted sample (preview).
         self._phi_r_horizon = np.ascontiguousarray(self._phi_r * self._scale)
         #: The QP's tension bounds (N) and the tolerance beyond which a solution counts as failed (N).
+        #: Rows: lower and upper bound per cable (refilled every step), then the tolerance.
         self._bounds = np.array(
-            [self._t_min + self.tension_margin, self._t_max - self.tension_margin, _BOUND_TOLERANCE]
+            [
+                np.full(3, self._t_min + self.tension_margin),
+                np.full(3, self._t_max - self.tension_margin),
+                np.full(3, _BOUND_TOLERANCE),
+            ]
         )
         self._scratch = np.empty((5 + n_c, 3))
         self._id_scratch = np.empty((8, 3))
@@ -703,6 +727,11 @@ class MPC(Controller):
                 self.guarantee_lookahead * params.control_period,
                 float(self.anticipation),
                 params.control_period,
+                self._t_min,
+                self._t_max,
+                self.tension_margin,
+                self.friction_margin,
+                params.coulomb_velocity_scale,
             ]
         )
         self._saturation_map = np.zeros((3, 3))
@@ -723,6 +752,7 @@ class MPC(Controller):
                 s["reference_acceleration"].start,
                 target.start,
                 target.stop - target.start,
+                s["motor_speeds"].start if "motor_speeds" in s else s["velocity"].start,
             ],
             dtype=np.int64,
         )

@@ -53,16 +53,25 @@ def _mpc_guarantee(params: RobotParams, structure: dict[str, slice]) -> PolicyPr
     return MPC(params, structure, tension_guarantee=True)  # the paper's MPC, Eq. 15 with the plant's motion
 
 
-#: The QP bounds of ``mpc-ff`` lie this far inside [T_min, T_max] (N): a servo's Coulomb friction
-#: (about 2 % of its rated torque, 0.7 N of cable tension here) that the nominal model lacks.
-MPC_FF_TENSION_MARGIN = 1.0
+#: ``mpc-ff``'s QP bounds lie this far inside [T_min, T_max] (N): the plant-tension guarantee's
+#: drift within one control period.
+MPC_FF_TENSION_MARGIN = 0.01
+#: ... and up to this much more on a cable whose drum winds in (N): a servo's Coulomb friction
+#: (about 2 % of its rated torque, 0.7 N of cable tension here), which the nominal model lacks.
+MPC_FF_FRICTION_MARGIN = 1.0
 
 
 def _mpc_ff(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .mpc import MPC
 
     return MPC(
-        params, structure, feedforward=True, preview=True, tension_guarantee=True, tension_margin=MPC_FF_TENSION_MARGIN
+        params,
+        structure,
+        feedforward=True,
+        preview=True,
+        tension_guarantee=True,
+        tension_margin=MPC_FF_TENSION_MARGIN,
+        friction_margin=MPC_FF_FRICTION_MARGIN,
     )
 
 

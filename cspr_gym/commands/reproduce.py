@@ -81,7 +81,9 @@ COLUMNS = (
     Column(
         "mpc-guarantee", "MPC, Eq. 15 with the plant's motor motion (not the paper's)", CONTROLLERS["mpc-guarantee"]
     ),
-    Column("mpc-ff", "MPC + feed-forward, preview, guarantee, 1 N margin (not the paper's)", CONTROLLERS["mpc-ff"]),
+    Column(
+        "mpc-ff", "MPC + feed-forward, preview, guarantee, friction margin (not the paper's)", CONTROLLERS["mpc-ff"]
+    ),
     Column("pid-bounded", "PID, bound-aware: barrier + projection (not the paper's)", CONTROLLERS["pid-bounded"]),
 )
 #: Columns compared with the paper in % (the paper's controller).
