@@ -13,7 +13,7 @@ import cspr_gym  # noqa: F401
 from cspr_gym.envs import CSPREnv, CSPRVectorEnv
 from cspr_gym.envs.simulation import MAX_THREADS, PARALLEL_MIN_ROBOTS, Simulation
 from cspr_gym.envs.threads import usable_cpus
-from cspr_gym.references import Hold
+from cspr_gym.references import Hold, make_reference
 from cspr_gym.scenarios import scenario_env_kwargs
 
 SHORT = Hold((0.05, 0.1, -0.7), duration=0.06)  # 30 steps: truncations come quickly
@@ -374,6 +374,7 @@ def test_bench_cli_smoke(tmp_path: Any) -> None:
 
     out = tmp_path / "bench.json"
     argv = ["bench", "--steps", "40", "--vector-sizes", "1,3", "--vector-robot-steps", "30", "--repeats", "1"]
+    argv += ["--train-timesteps", "0"]
     argv += ["--controllers", "pid,no-such-controller", "--controller-steps", "5", "--json", str(out)]
     assert main(argv) == 0
     record = json.loads(out.read_text())
@@ -393,6 +394,7 @@ def test_bench_threads_and_busy_cores(tmp_path: Any) -> None:
 
     out = tmp_path / "bench.json"
     argv = ["bench", "--steps", "20", "--vector-sizes", "3", "--vector-robot-steps", "30", "--repeats", "1"]
+    argv += ["--train-timesteps", "0"]
     assert main([*argv, "--controllers", "", "--num-threads", "2", "--busy-cores", "1", "--json", str(out)]) == 0
     record = json.loads(out.read_text())
     assert record["busy_cores"] == 1 and record["vector_num_threads_argument"] == 2
@@ -408,6 +410,56 @@ def test_bench_profile_writes_reports(tmp_path: Any) -> None:
     from cspr_gym.cli import main
 
     argv = ["bench", "--steps", "20", "--vector-sizes", "1,3", "--vector-robot-steps", "30", "--repeats", "1"]
+    argv += ["--train-timesteps", "0"]
     assert main([*argv, "--controllers", "", "--profile", str(tmp_path)]) == 0
     assert "env_steps_per_s" in (tmp_path / "profile_single.txt").read_text()
     assert "vector_steps_per_s" in (tmp_path / "profile_vector_3.txt").read_text()
+
+
+@pytest.mark.slow
+def test_bench_measures_training_side_by_side_with_pendulum() -> None:
+    pytest.importorskip("stable_baselines3")
+    from cspr_gym.commands import bench
+
+    rate, share = bench.train_steps_per_s("CSPR-v0", 1, 1, seed=0)  # one rollout of the shipped settings
+    pendulum, pendulum_share = bench.train_steps_per_s("Pendulum-v1", 1, 1, seed=0)
+    assert rate > 0 and pendulum > 0 and 0 < share < 1 and 0 < pendulum_share < 1
+    record = {
+        "machine": {"cpu_count": 2, "load_average_before": [1.0], "load_average_after": [1.0]},
+        "env_steps_per_s": 2.0,
+        "env_step_us": 5e5,
+        "pendulum_steps_per_s": 1.0,
+        "pendulum_step_us": 1e6,
+        "env_vs_pendulum": 2.0,
+        "vector_steps_per_s": {"1024": 1e6},
+        "vector_threads": {"1024": 1},
+        "train_steps_per_s": rate,
+        "pendulum_train_steps_per_s": pendulum,
+        "train_vs_pendulum": rate / pendulum,
+        "train_env_share": share,
+        "pendulum_train_env_share": pendulum_share,
+        "controllers_skipped": {},
+    }
+    report = bench.format_report(record)
+    assert "CSPR-v0 / Pendulum-v1           2.00  (target >= 1.5: met)" in report
+    assert "robot-steps/s  (1 thread)  (target >= 3,000,000: not met)" in report
+    assert "(target >= 0.9: " in report and "(target <= 0.2: " in report
+
+
+def test_one_call_step_gives_the_numbers_of_the_separate_kernels() -> None:
+    # without per-period hooks a step is one compiled call (step_robots); the separate kernels
+    # (command, advance, evaluate, observe), which the hooks need, must give the same bits
+    config = CSPRVectorEnv(1, reference="random", frame_skip=3, preview_steps=2).config
+    fused, split = Simulation(config, 5), Simulation(config, 5)
+    split._hooks = True  # white box: take the path of the hooks with none of them
+    for sim in (fused, split):
+        rng = np.random.default_rng(0)
+        for i in range(5):
+            sim.reset_robot(i, make_reference(f"random-{i}"), rng)
+    np.testing.assert_array_equal(fused.observe(), split.observe())
+    for a in _actions(120, 5, seed=4):
+        x, y = fused.step(a), split.step(a)
+        np.testing.assert_array_equal(x.out, y.out)
+        np.testing.assert_array_equal(x.flags, y.flags)
+        np.testing.assert_array_equal(fused.observe(), split.observe())
+        np.testing.assert_array_equal(fused.observation_clipped, split.observation_clipped)

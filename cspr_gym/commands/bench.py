@@ -6,16 +6,21 @@ Measures, on this machine and in this run:
 
 * ``gym.make("CSPR-v0")`` and ``gym.make("Pendulum-v1")``: the same number of steps with random
   actions drawn beforehand from each action space, reset when an episode ends; steps/s and
-  their ratio (the issue's target: CSPR-v0 >= 0.5 × Pendulum-v1);
+  their ratio;
 * the native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``) at
-  N = 1, 64, 1024 robots: robot-steps/s (target >= 1,000,000 at N = 1024), with its default
-  threads and, where that is more than one, with one thread too;
-* the MPC and PID control step over one closed-loop episode on the circle: median and p99 of
+  N = 1, 64, 1024, 4096 robots: robot-steps/s, with its default threads and, where that is more
+  than one, with one thread too;
+* training: SB3's PPO with the shipped agent's hyperparameters (``train/hyperparams/ppo.yml``)
+  on CSPR-v0 as ``cspr train --vec-env native`` builds it, and the same PPO (n_envs, n_steps,
+  batch, epochs, network, VecNormalize) on ``Pendulum-v1`` in a ``DummyVecEnv``: env-steps/s of
+  ``learn``, their ratio, and the share of the learn time spent in the envs;
+* the controllers' control step over one closed-loop episode on the circle: median and p99 of
   the time of ``predict`` (µs), and how many times they fit in the 2 ms control period.
 
-Each timing is the best of ``--repeats`` runs (other processes on the machine only ever slow a
-run down); the load average before and after is reported, because it is what makes numbers
-from a busy machine low. A controller that is missing or fails is reported as skipped.
+Each figure is printed with its target (:data:`TARGETS`, issue 15). Each timing is the best of
+``--repeats`` runs (other processes on the machine only ever slow a run down); the load average
+before and after is reported, because it is what makes numbers from a busy machine low. A
+controller that is missing or fails is reported as skipped.
 """
 
 from __future__ import annotations
@@ -40,6 +45,16 @@ from cspr_gym.sensors import check_count
 
 #: The control period of the paper's robot (s): the real-time budget of one control step.
 BUDGET_S = RobotParams().control_period
+#: The targets the report prints next to each figure: (comparison, value).
+TARGETS: dict[str, tuple[str, float]] = {
+    "env_vs_pendulum": (">=", 1.5),
+    "vector_steps_per_s/1024": (">=", 3e6),
+    "vector_steps_per_s/4096": (">=", 4e6),
+    "train_vs_pendulum": (">=", 0.9),
+    "train_env_share": ("<=", 0.2),
+    "mpc_step_median_us": ("<=", 15.0),
+    "mpc_step_p99_us": ("<=", 60.0),
+}
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -48,8 +63,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--steps", type=int, default=20000, help="steps of CSPR-v0 and of Pendulum-v1 (default: 20000)")
     p.add_argument(
         "--vector-sizes",
-        default="1,64,1024",
-        help="robot counts of the native vector env, comma-separated (default: 1,64,1024)",
+        default="1,64,1024,4096",
+        help="robot counts of the native vector env, comma-separated (default: 1,64,1024,4096)",
     )
     p.add_argument(
         "--vector-robot-steps",
@@ -62,6 +77,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         type=int,
         default=None,
         help="num_threads of the vector env (default: its own choice, measured while it runs)",
+    )
+    p.add_argument(
+        "--train-timesteps",
+        type=int,
+        default=8192,
+        help="env-steps of each PPO learn (CSPR-v0 and Pendulum-v1), rounded up to whole rollouts; "
+        "0 skips the training measurement (default: 8192, two rollouts)",
     )
     p.add_argument("--controllers", default="mpc,mpc-ff,pid,pid-bounded", help="controllers to time, comma-separated")
     p.add_argument("--reference", default="circle", help="reference of the closed-loop episodes (default: circle)")
@@ -146,6 +168,79 @@ def vector_steps_per_s(
     return num_envs * steps / elapsed, int(vector.num_threads), choice.parallel_steps / choice.steps
 
 
+class _EnvClock:
+    """Wall time (s) spent in the ``step_wait`` and ``reset`` of a VecEnv: the env side of a learn."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    def wrap(self, venv: Any) -> Any:
+        """``venv`` with its ``step_wait`` and ``reset`` timed into :attr:`seconds`."""
+        from stable_baselines3.common.vec_env import VecEnvWrapper
+
+        clock = self
+
+        class Timed(VecEnvWrapper):
+            def reset(self) -> Any:
+                t0 = time.perf_counter()
+                obs = self.venv.reset()
+                clock.seconds += time.perf_counter() - t0
+                return obs
+
+            def step_wait(self) -> Any:
+                t0 = time.perf_counter()
+                out = self.venv.step_wait()
+                clock.seconds += time.perf_counter() - t0
+                return out
+
+        return Timed(venv)
+
+
+def train_steps_per_s(env_id: str, timesteps: int, repeats: int, seed: int) -> tuple[float, float]:
+    """Env-steps/s of SB3's ``PPO.learn`` for ``timesteps`` steps, and the share of its time spent
+    in the envs (their ``step_wait`` and ``reset``, VecNormalize included); best of ``repeats``
+    fresh models.
+
+    PPO takes the shipped agent's hyperparameters (``train/hyperparams/ppo.yml``). ``CSPR-v0``:
+    the envs of ``cspr train --vec-env native`` (the native vector env, the file's wrappers,
+    VecNormalize); ``Pendulum-v1``: a ``DummyVecEnv`` of as many single envs and the same
+    VecNormalize. torch runs in one thread, deterministic, as ``cspr train`` sets it.
+    """
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from cspr_gym.commands.train import HYPERPARAMS_DIR, _algo_kwargs, _normalize_kwargs, load_hyperparams, make_envs
+
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    hp = load_hyperparams(HYPERPARAMS_DIR / "ppo.yml")
+    n_envs = int(hp.get("n_envs", 1))
+    best_rate, share = 0.0, 0.0
+    for _ in range(repeats):
+        if env_id == cspr_gym.ENV_ID:
+            env_kwargs = {"reference": "random", **dict(hp.get("env_kwargs") or {})}
+            venv = make_envs(env_kwargs, hp.get("env_wrapper"), n_envs, seed, None, None, "native")
+        else:
+            venv = make_vec_env(env_id, n_envs=n_envs, seed=seed, vec_env_cls=DummyVecEnv)
+        normalize = _normalize_kwargs(hp)
+        if normalize is not None:
+            venv = VecNormalize(venv, **normalize)
+        clock = _EnvClock()
+        model = PPO(
+            hp.get("policy", "MlpPolicy"), clock.wrap(venv), seed=seed, device="cpu", verbose=0, **_algo_kwargs(hp)
+        )
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=timesteps)
+        elapsed = time.perf_counter() - t0
+        rate = model.num_timesteps / elapsed
+        if rate > best_rate:
+            best_rate, share = rate, clock.seconds / elapsed
+        venv.close()
+    return best_rate, share
+
+
 def controller_step_times(name: str, reference: str, max_steps: int | None, seed: int) -> np.ndarray:
     """Wall time (s) of each ``predict`` call of controller ``name`` over one closed-loop episode."""
     from cspr_gym.baselines.registry import controller_env_kwargs, make_controller
@@ -225,6 +320,19 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         if threads > 1:
             one_thread, _, _ = vector_steps_per_s(n, robot_steps, repeats, args.seed, 1)
             record["vector_steps_per_s_one_thread"][str(n)] = one_thread
+    train_timesteps = args.train_timesteps
+    if not isinstance(train_timesteps, int) or train_timesteps < 0:
+        raise ValueError(f"--train-timesteps must be an integer >= 0, got {train_timesteps!r}")
+    if train_timesteps > 0:
+        rate, env_share = train_steps_per_s(cspr_gym.ENV_ID, train_timesteps, repeats, args.seed)
+        pendulum, pendulum_share = train_steps_per_s("Pendulum-v1", train_timesteps, repeats, args.seed)
+        record.update(
+            train_steps_per_s=rate,
+            pendulum_train_steps_per_s=pendulum,
+            train_vs_pendulum=rate / pendulum,
+            train_env_share=env_share,
+            pendulum_train_env_share=pendulum_share,
+        )
     record["controller_reference"] = args.reference
     record["controllers_skipped"] = {}
     for name in [c for c in args.controllers.split(",") if c]:
@@ -244,7 +352,18 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         record[f"{key}_budget_ratio"] = BUDGET_S / median  # this many steps fit in one control period
     record["machine"]["load_average_after"] = list(os.getloadavg())
     record["busy_cores"] = args.busy_cores
+    record["targets"] = {key: f"{op} {value:g}" for key, (op, value) in TARGETS.items()}
     return record
+
+
+def _target(key: str, value: float | None) -> str:
+    """`` (target >= 1.5: met)`` for a figure with a target, else nothing."""
+    if key not in TARGETS or value is None:
+        return ""
+    op, goal = TARGETS[key]
+    met = value >= goal if op == ">=" else value <= goal
+    shown = f"{goal:,.0f}" if goal >= 1000 else f"{goal:g}"
+    return f"  (target {op} {shown}: {'met' if met else 'not met'})"
 
 
 def format_report(record: dict[str, Any]) -> str:
@@ -257,27 +376,43 @@ def format_report(record: dict[str, Any]) -> str:
         f"gym.make('CSPR-v0')     {record['env_steps_per_s']:>12,.0f} steps/s  ({record['env_step_us']:.1f} µs/step)",
         f"gym.make('Pendulum-v1') {record['pendulum_steps_per_s']:>12,.0f} steps/s  "
         f"({record['pendulum_step_us']:.1f} µs/step)",
-        f"CSPR-v0 / Pendulum-v1   {record['env_vs_pendulum']:>12.2f}   (target >= 0.5)",
+        f"CSPR-v0 / Pendulum-v1   {record['env_vs_pendulum']:>12.2f}"
+        + _target("env_vs_pendulum", record["env_vs_pendulum"]),
     ]
     for n, rate in record["vector_steps_per_s"].items():
         threads = record["vector_threads"][n]
+        target = _target(f"vector_steps_per_s/{n}", rate)
         if threads == 1:
-            lines.append(f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  (1 thread)")
+            lines.append(f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  (1 thread){target}")
             continue
         share = record["vector_parallel_share"][n]
         where = "" if share == 1.0 else f" on {100 * share:.0f} % of the steps, the rest in one"
         lines.append(
             f"vector env, N = {n:<5}   {rate:>12,.0f} robot-steps/s  ({threads} threads{where}; "
-            f"one thread only: {record['vector_steps_per_s_one_thread'][n]:,.0f})"
+            f"one thread only: {record['vector_steps_per_s_one_thread'][n]:,.0f}){target}"
         )
+    if "train_steps_per_s" in record:
+        lines += [
+            f"PPO learn, CSPR-v0      {record['train_steps_per_s']:>12,.0f} env-steps/s  "
+            f"(envs {100 * record['train_env_share']:.0f} % of the time)"
+            + _target("train_env_share", record["train_env_share"]),
+            f"PPO learn, Pendulum-v1  {record['pendulum_train_steps_per_s']:>12,.0f} env-steps/s  "
+            f"(envs {100 * record['pendulum_train_env_share']:.0f} % of the time)",
+            f"CSPR-v0 / Pendulum-v1   {record['train_vs_pendulum']:>12.2f}"
+            + _target("train_vs_pendulum", record["train_vs_pendulum"]),
+        ]
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")
     for key in [k[: -len("_step_median_us")] for k in record if k.endswith("_step_median_us")]:
         if record[f"{key}_step_median_us"] is None:
             continue
+        median, p99 = record[f"{key}_step_median_us"], record[f"{key}_step_p99_us"]
         lines.append(
-            f"{key} step on {record['controller_reference']}: median {record[f'{key}_step_median_us']:.1f} µs, "
-            f"p99 {record[f'{key}_step_p99_us']:.1f} µs over {record[f'{key}_steps']} steps; "
+            f"{key} step on {record['controller_reference']}: median {median:.1f} µs"
+            + _target(f"{key}_step_median_us", median)
+            + f", p99 {p99:.1f} µs"
+            + _target(f"{key}_step_p99_us", p99)
+            + f" over {record[f'{key}_steps']} steps; "
             f"{record[f'{key}_budget_ratio']:.0f}× inside the {1e3 * BUDGET_S:.0f} ms budget"
         )
     return "\n".join(lines)

@@ -21,6 +21,7 @@ from cspr_gym.sensors import SensorConfig
 INFO_BOUNDS = ("tension_min", "tension_max")
 TERMINATED = STEP_FLAGS["terminated"].start
 TRUNCATED = STEP_FLAGS["truncated"].start
+REWARD = STEP_FLOATS["reward"].start
 
 
 class ConfigView:
@@ -262,6 +263,7 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.render_mode = render_mode
         self.default_reference = check_reference(reference, self.params)
         self._sim = Simulation(self.config, 1)
+        self._tension_bounds = (self.params.tension_min, self.params.tension_max)
         limit = np.full(3, self.params.motor_torque_limit, dtype=np.float32)
         self.action_space = spaces.Box(-limit, limit, dtype=np.float32)
         high = self.config.observation_high
@@ -314,18 +316,16 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise ValueError(f"action must be motor torques of shape (3,) (N·m), got shape {np.shape(action)}")
         out = self._sim.step(action)
         obs = self._sim.observe()[0]
-        flags = out.flags[0]
         info = out.info(0)
-        info["tension_min"] = self.params.tension_min
-        info["tension_max"] = self.params.tension_max
+        info["tension_min"], info["tension_max"] = self._tension_bounds
         info["termination_reason"] = termination_reason(out, 0)
         info["observation_clipped"] = bool(self._sim.observation_clipped[0])
         if self.render_mode is not None:
             self._trace.append(self._sim.state[0, :3].copy())
             if self.render_mode == "human":
                 self.render()
-        reward = float(out.out[0, STEP_FLOATS["reward"].start])
-        return obs, reward, bool(flags[TERMINATED]), bool(flags[TRUNCATED]), info
+        flags = out.flags[0].tolist()
+        return obs, out.out[0, REWARD].item(), flags[TERMINATED], flags[TRUNCATED], info
 
     def render(self) -> NDArray[np.uint8] | None:
         """Render the current frame (Gymnasium API)."""

@@ -285,6 +285,130 @@ def observe(
                 clipped[n] = True
 
 
+#: Entries of the ``constants`` (float) and ``settings`` (int) arrays of :func:`step_robots`.
+C_TORQUE_LIMIT, C_CONTROL_PERIOD, C_TENSION_MIN, C_TENSION_MAX, C_AGENT_PERIOD = 0, 1, 2, 3, 4
+S_SUBSTEPS, S_PERIODS, S_PREVIEW_STEPS, S_PREVIEW_STRIDE = 0, 1, 2, 3
+
+
+@njit_noalloc_using(physics, references, layout)
+def step_robots(
+    lo: int,
+    hi: int,
+    thread: int,
+    actions: FloatArray,
+    constants: FloatArray,
+    settings: NDArray[np.int64],
+    torque: FloatArray,
+    previous: FloatArray,
+    state: FloatArray,
+    force: FloatArray,
+    packed: FloatArray,
+    tensions: FloatArray,
+    slack: BoolArray,
+    step_index: NDArray[np.int64],
+    n_steps: NDArray[np.int64],
+    table_start: NDArray[np.int64],
+    path_start: NDArray[np.int64],
+    path_vertices: NDArray[np.int64],
+    path_hint: NDArray[np.int64],
+    tables: FloatArray,
+    paths: FloatArray,
+    bounds: FloatArray,
+    weights: FloatArray,
+    nominal: FloatArray,
+    high: NDArray[np.float32],
+    pose: FloatArray,
+    work: FloatArray,
+    stages: FloatArray,
+    out: FloatArray,
+    flags: BoolArray,
+    obs: NDArray[np.float32],
+    clipped: NDArray[np.bool_],
+) -> bool:
+    """A whole agent step of robots ``lo`` to ``hi - 1`` in one call, when nothing happens between
+    the control periods (no delays, disturbances or sensor models): :func:`command` (``torque``,
+    the commanded torques, updated in place; the last ones copied to ``previous``), then
+    :func:`advance`, :func:`evaluate` and :func:`observe` with the true encoder readings, exactly
+    as the separate calls do. False, before anything moves, if an action is not finite.
+    ``constants`` and ``settings`` hold the scalars at the ``C_*`` and ``S_*`` entries."""
+    for n in range(lo, hi):
+        for i in range(3):
+            if not math.isfinite(actions[n, i]):
+                return False
+    limit = constants[C_TORQUE_LIMIT]
+    for n in range(lo, hi):
+        for i in range(3):
+            a = actions[n, i]
+            c = min(max(a, -limit), limit)
+            previous[n, i] = torque[n, i]
+            torque[n, i] = c
+            flags[n, _SATURATED + i] = c != a
+    advance(
+        lo,
+        hi,
+        thread,
+        state,
+        torque,
+        force,
+        packed,
+        constants[C_CONTROL_PERIOD],
+        settings[S_SUBSTEPS],
+        settings[S_PERIODS],
+        constants[C_TENSION_MIN],
+        constants[C_TENSION_MAX],
+        tensions,
+        slack,
+        out,
+        flags,
+        work,
+        stages,
+    )
+    evaluate(
+        lo,
+        hi,
+        thread,
+        state,
+        torque,
+        previous,
+        torque,
+        force,
+        tensions,
+        step_index,
+        n_steps,
+        tables,
+        table_start,
+        paths,
+        path_start,
+        path_vertices,
+        path_hint,
+        bounds,
+        weights,
+        constants[C_AGENT_PERIOD],
+        out,
+        flags,
+    )
+    observe(
+        lo,
+        hi,
+        thread,
+        state[:, 6:9],
+        state[:, 9:12],
+        nominal,
+        step_index,
+        tables,
+        table_start,
+        settings[S_PREVIEW_STEPS],
+        settings[S_PREVIEW_STRIDE],
+        high,
+        pose[0],
+        pose[1],
+        work,
+        obs,
+        clipped,
+    )
+    return True
+
+
 # One parallel form per kernel, not one generic form taking the kernel as an argument: numba
 # does not cache a function that takes another compiled function (it would compile anew in
 # every process).
@@ -309,9 +433,23 @@ def observe_ranges(bounds: NDArray[np.int64], *args: Any) -> None:
         observe(bounds[k], bounds[k + 1], k, *args)
 
 
+@njit_noalloc_using(physics, references, layout, parallel=True)
+def step_robots_ranges(bounds: NDArray[np.int64], actions: FloatArray, *args: Any) -> bool:
+    """:func:`step_robots` on the robot ranges ``bounds[k]`` to ``bounds[k + 1] - 1``, in numba's
+    threads; False, before anything moves, if any action is not finite."""
+    for n in range(actions.shape[0]):
+        for i in range(3):
+            if not math.isfinite(actions[n, i]):
+                return False
+    for k in prange(bounds.shape[0] - 1):
+        step_robots(bounds[k], bounds[k + 1], k, actions, *args)
+    return True
+
+
 #: Each kernel of one agent step and its multi-threaded form.
-IN_RANGES: dict[Callable[..., None], Callable[..., None]] = {
+IN_RANGES: dict[Callable[..., Any], Callable[..., Any]] = {
     advance: advance_ranges,
     evaluate: evaluate_ranges,
     observe: observe_ranges,
+    step_robots: step_robots_ranges,
 }

@@ -7,6 +7,7 @@ by name, and the envs turn them into reward, flags and ``info``.
 
 from __future__ import annotations
 
+import operator
 from typing import Any
 
 import numpy as np
@@ -84,11 +85,11 @@ class StepResult:
 
     def info(self, i: int) -> dict[str, Any]:
         """The ``info`` entries of robot i: Python floats and bools for scalars, (3,) arrays otherwise."""
-        values = self.out[i].tolist()
-        row, flags = self.out[i], self.flags[i]
-        info: dict[str, Any] = {name: values[c] for name, c in INFO_FLOAT_SCALARS}
+        row = self.out[i]
+        info: dict[str, Any] = dict(zip(_SCALAR_NAMES, _scalar_values(row.tolist()), strict=True))
         for name, sl in INFO_FLOAT_VECTORS:
             info[name] = row[sl]
+        flags = self.flags[i]
         for name, sl in INFO_FLAG_VECTORS:
             info[name] = flags[sl]
         return info
@@ -105,6 +106,8 @@ def _info_columns(columns: dict[str, slice], width: int) -> list[tuple[str, Any]
 INFO_FLOAT_SCALARS = _info_columns(STEP_FLOATS, 1)
 INFO_FLOAT_VECTORS = _info_columns(STEP_FLOATS, 3)
 INFO_FLAG_VECTORS = _info_columns(STEP_FLAGS, 3)
+_SCALAR_NAMES = tuple(name for name, _ in INFO_FLOAT_SCALARS)
+_scalar_values = operator.itemgetter(*(c for _, c in INFO_FLOAT_SCALARS))
 assert not _info_columns(STEP_FLAGS, 1), "a scalar flag in info needs a line in StepResult.info"
 
 

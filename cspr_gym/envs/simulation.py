@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 from cspr_gym import physics
 from cspr_gym.config import SimulationConfig
 from cspr_gym.disturbances import ForceProfiles, randomize_params
-from cspr_gym.envs.kernels import IN_RANGES, advance, command, evaluate, observe
+from cspr_gym.envs.kernels import IN_RANGES, advance, command, evaluate, observe, step_robots
 from cspr_gym.envs.layout import N_STEP_FLAGS, N_STEP_FLOATS, StepResult
 from cspr_gym.envs.rows import SharedRows
 from cspr_gym.envs.threads import ParallelState, ThreadChoice, thread_scratch, usable_cpus
@@ -28,6 +28,7 @@ from cspr_gym.references import Reference
 from cspr_gym.sensors import DelayLine, EncoderSensors, check_count
 
 FloatArray = NDArray[np.float64]
+_FLOAT_DTYPES = (np.dtype(np.float64), np.dtype(np.float32))
 
 #: From this many robots on, a Simulation steps them in threads by default (at most MAX_THREADS;
 #: the README's speed page shows the measurements behind it).
@@ -93,6 +94,19 @@ class Simulation:
         self.disturbance = (
             ForceProfiles(config.disturbances, num_envs, p.control_period) if config.disturbances.active else None
         )
+        # Per-period work between physics steps (delays, disturbances, sensors) splits the agent
+        # step into several kernel calls; without it one call (step_robots) does the whole step.
+        self._hooks = self._torque_line is not None or self.disturbance is not None or self.sensors is not None
+        self._previous = np.zeros((num_envs, 3))
+        self._constants = np.array(
+            [p.motor_torque_limit, p.control_period, p.tension_min, p.tension_max, config.agent_period]
+        )
+        self._settings = np.array(
+            [self._substeps, config.frame_skip, config.preview_steps, config.preview_stride], dtype=np.int64
+        )
+        self._step_args: tuple[Any, ...] = ()
+        #: The observation the last one-call step computed, until ``observe`` returns it.
+        self._pending: tuple[NDArray[np.float32], NDArray[np.bool_]] | None = None
 
     # --- episodes -------------------------------------------------------------------------
     def _reference_table(self, reference: Reference) -> FloatArray:
@@ -111,6 +125,7 @@ class Simulation:
         disturbances, sensor noise); it is drawn from in that order, and not at all without them.
         """
         cfg = self.config
+        self._pending = None
         old = self.references[i]
         table = self._tables.acquire(reference, lambda: self._reference_table(reference))
         path = self._paths.acquire(reference.path, lambda: reference.path.packed)
@@ -172,6 +187,10 @@ class Simulation:
         ``observation_clipped`` (N,) then says which robots' observation had a value outside the
         Box (clipped to it) or NaN (read as 0), e.g. the encoders' pose while a cable is slack.
         """
+        if self._pending is not None:  # computed by the step that just ran
+            obs, self.observation_clipped = self._pending
+            self._pending = None
+            return obs
         cfg = self.config
         if self.sensors is None:
             angles = self.state[:, physics.S_ANGLE]
@@ -200,7 +219,7 @@ class Simulation:
         self.observation_clipped = clipped
         return obs
 
-    def _for_robots(self, kernel: Callable[..., None], *args: Any) -> None:
+    def _for_robots(self, kernel: Callable[..., Any], *args: Any) -> Any:
         """``kernel(lo, hi, thread, *args)`` on every robot range: one call for all robots when
         the step runs in one thread (``self.threads``; always in a child forked after OpenMP
         started, see :class:`~cspr_gym.envs.threads.ParallelState`), else the ranges in parallel
@@ -210,16 +229,21 @@ class Simulation:
         t0 = time.perf_counter() if self.threads.adaptive else 0.0
         if self.threads.parallel:
             ParallelState.started = True
-            IN_RANGES[kernel](self._range_bounds, *args)
+            result = IN_RANGES[kernel](self._range_bounds, *args)
         else:
-            kernel(0, self.num_envs, 0, *args)
+            result = kernel(0, self.num_envs, 0, *args)
         if self.threads.adaptive:
             self.threads.add(time.perf_counter() - t0)
+        return result
 
     # --- one agent step ------------------------------------------------------------------
     def _shaped_actions(self, actions: object) -> FloatArray:
-        """Actions as a float64 (N, 3) array; ValueError for a wrong shape."""
-        arr = np.asarray(actions, dtype=np.float64)
+        """Actions as a float (N, 3) array (float32 arrays stay float32: the kernels read them
+        as float64, exactly); ValueError for a wrong shape."""
+        if type(actions) is np.ndarray and actions.dtype in _FLOAT_DTYPES and actions.flags.c_contiguous:
+            arr = actions
+        else:
+            arr = np.ascontiguousarray(actions, dtype=np.float64)
         expected = (self.num_envs, 3)
         if arr.shape != expected:
             if not (self.num_envs == 1 and arr.shape == (3,)):
@@ -242,15 +266,16 @@ class Simulation:
         self.threads.begin_step()
         out = np.zeros((n, N_STEP_FLOATS))
         flags = np.zeros((n, N_STEP_FLAGS), dtype=bool)
-        commanded = np.empty((n, 3))
         arr = self._shaped_actions(actions)
+        if not self._hooks:
+            return self._step_in_one_call(arr, out, flags)
+        commanded = np.empty((n, 3))
         if not command(arr, self._torque_limit, commanded, flags):
             raise ValueError(f"action must be finite motor torques (N·m), got {arr.tolist()}")
         previous = self.torque
         self.torque = commanded
         acting = commanded
-        # Per-period work between physics steps (delays, disturbances, sensors) splits the agent step.
-        hooks = self._torque_line is not None or self.disturbance is not None or self.sensors is not None
+        hooks = self._hooks
         for j in range(cfg.frame_skip if hooks else 1):
             if self._torque_line is not None:
                 acting = self._torque_line.push(commanded)
@@ -299,3 +324,50 @@ class Simulation:
             flags,
         )
         return StepResult(out, flags)
+
+    def _step_in_one_call(self, actions: FloatArray, out: FloatArray, flags: NDArray[np.bool_]) -> StepResult:
+        """The whole agent step (and the observation after it) in one kernel call (no per-period hooks)."""
+        n = self.num_envs
+        obs = np.empty((n, self._obs_high.shape[0]), dtype=np.float32)
+        clipped = np.empty(n, dtype=np.bool_)
+        args = self._step_args
+        if not args or args[-2] is not self._tables.data or args[-1] is not self._paths.data:
+            args = self._step_args = self._pack_step_args()
+        if not self._for_robots(step_robots, actions, *args[:-2], out, flags, obs, clipped):
+            raise ValueError(f"action must be finite motor torques (N·m), got {actions.tolist()}")
+        self._pending = (obs, clipped)
+        return StepResult(out, flags)
+
+    def _pack_step_args(self) -> tuple[Any, ...]:
+        """The arguments of :func:`~cspr_gym.envs.kernels.step_robots` that stay the same from step
+        to step (packed once, again when the shared tables move), then the tables and paths arrays
+        they hold, to tell when they moved."""
+        tables, paths = self._tables.data, self._paths.data
+        return (
+            self._constants,
+            self._settings,
+            self.torque,
+            self._previous,
+            self.state,
+            self.force,
+            self.packed,
+            self.tensions,
+            self.slack,
+            self.step_index,
+            self.n_steps,
+            self._table_start,
+            self._path_start,
+            self._path_vertices,
+            self._path_hint,
+            tables,
+            paths,
+            self._bounds,
+            self._weights,
+            self.nominal_packed,
+            self._obs_high,
+            self._pose,
+            self._work,
+            self._stages,
+            tables,
+            paths,
+        )
