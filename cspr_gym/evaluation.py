@@ -197,7 +197,13 @@ def _run(
         reference=reference,
         termination_reason=info.get("termination_reason"),
         commanded_tensions=None if any(c is None for c in commanded) else np.asarray(commanded, dtype=float),
+        qp_failures=_count(getattr(controller, "qp_failures", None)),
     )
+
+
+def _count(value: Any) -> int | None:
+    """A controller's counter (e.g. ``qp_failures``) as an int, or None if it has none."""
+    return int(value) if isinstance(value, (int, np.integer)) and not isinstance(value, bool) else None
 
 
 def build_controller(controller: Any, env: gym.Env[Any, Any]) -> Any:

@@ -66,6 +66,7 @@ METRIC_KEYS = (
     "duration_s",
     "steps",
     "terminated",
+    "qp_failures",
 )
 
 
@@ -90,6 +91,8 @@ class Episode:
         commanded_tensions: ``(N, 3)`` the tensions the controller commanded (N), when it reports
             them as ``last_tensions`` (the MPC and the PID do), else None. Eq. 15 turns them into
             torques; the plant's tensions differ from them by the drums' inertia and friction.
+        qp_failures: QPs the controller could not solve in the episode, when it counts them as
+            ``qp_failures`` (the MPCs do), else None.
     """
 
     time: FloatArray
@@ -108,6 +111,7 @@ class Episode:
     reference: Reference = field(repr=False)
     termination_reason: str | None = None
     commanded_tensions: FloatArray | None = None
+    qp_failures: int | None = None
 
     def __post_init__(self) -> None:
         n = np.shape(self.time)
@@ -366,6 +370,7 @@ def episode_metrics(episode: Episode, bound_tolerance: float = BOUND_TOLERANCE_N
     - ``compute_time_*_us``: per ``predict`` call.
     - ``duration_s``, ``steps``: what was simulated; ``terminated``: 1 if the env ended the
       episode early (left the workspace, non-finite state), else 0.
+    - ``qp_failures``: QPs the controller could not solve (the MPCs count them), else None.
     """
     ref = episode.reference
     moving = episode.motion_mask
@@ -425,5 +430,6 @@ def episode_metrics(episode: Episode, bound_tolerance: float = BOUND_TOLERANCE_N
     out: dict[str, float | int | None] = {key: _json_float(v) for key, v in values.items()}
     out["steps"] = int(episode.time.size)
     out["terminated"] = int(episode.termination_reason is not None)
+    out["qp_failures"] = episode.qp_failures
     assert tuple(out) == METRIC_KEYS
     return out

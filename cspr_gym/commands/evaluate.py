@@ -51,6 +51,7 @@ DISPLAY: dict[str, tuple[str, float, str]] = {
     "duration_s": ("simulated time", 1.0, "s"),
     "steps": ("steps", 1.0, ""),
     "terminated": ("ended early (1 = yes)", 1.0, ""),
+    "qp_failures": ("QPs not solved (MPC)", 1.0, ""),
 }
 
 
