@@ -250,3 +250,9 @@ def test_negative_seed_is_refused(capsys: pytest.CaptureFixture[str], argv: list
 def test_train_negative_seed_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     code, err = _run(["train", "--seed", "-1"], capsys)
     assert code == 2 and "--seed must be a non-negative integer seed, got -1" in err
+
+
+def test_train_defaults_to_the_shipped_agents_algorithm() -> None:
+    from cspr_gym.baselines.rl import DEFAULT_AGENT, read_agent_config
+
+    assert train.Args().algo == read_agent_config(DEFAULT_AGENT)["args"]["algo"] == "ppo"

@@ -59,8 +59,8 @@ DEFAULT_EVAL_SEED = 1_000_000
 class Args:
     """Train an SB3 agent on CSPR-v0 (random reference paths; evaluation on held-out random paths)."""
 
-    algo: str = "sac"
-    """algorithm: sac, td3 or ppo"""
+    algo: str = "ppo"
+    """algorithm: ppo (the shipped agent's), sac or td3"""
     seed: int = 0
     """seed of everything: torch, numpy, the envs' random paths and randomized robots"""
     total_timesteps: int | None = None
