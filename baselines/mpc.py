@@ -713,6 +713,8 @@ class MPC(Controller):
                 np.full(3, _BOUND_TOLERANCE),
             ]
         )
+        #: The same without the friction margin (for :meth:`qp`, which has no motor speeds).
+        self._static_bounds = self._bounds.copy()
         self._scratch = np.empty((5 + n_c, 3))
         self._id_scratch = np.empty((8, 3))
         #: The QP of each control step, refilled in place (qpsolvers keeps the arrays it is given).
@@ -839,7 +841,7 @@ class MPC(Controller):
             free_response,
             target_map,
             prev,
-            self._bounds,
+            self._static_bounds,
             *arrays,
             self._scratch,
         )

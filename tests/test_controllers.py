@@ -245,6 +245,11 @@ def test_mpc_options_are_checked() -> None:
         MPC(PARAMS, structure, feedforward=1)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="needs an observation 'preview'"):
         MPC(PARAMS, structure, feedforward=True, preview=True)
+    with pytest.raises(ValueError, match="friction_margin must be in"):
+        MPC(PARAMS, structure, friction_margin=float("nan"))
+    without_speeds = {k: v for k, v in structure.items() if k != "motor_speeds"}
+    with pytest.raises(ValueError, match="friction_margin needs the observation's 'motor_speeds'"):
+        MPC(PARAMS, without_speeds, friction_margin=1.0)
     with pytest.raises(ValueError, match="top_margin must be"):
         BoundedPID(PARAMS, structure, top_margin=0.0)
 
@@ -272,3 +277,21 @@ def print_table(controllers: tuple[str, ...] = ("mpc", "mpc-ff", "pid-antiwindup
 
 if __name__ == "__main__":
     print_table()
+
+
+def test_friction_margin_follows_the_drum_direction() -> None:
+    """Cable i's lower bound rises by μ_f·tanh(θ̇_i/ω_s) while its drum winds in, the upper one
+    falls while it pays out (docs/controllers.md, Margins)."""
+    env = make_env("circle", **controller_env_kwargs("mpc-ff"))
+    u = env.unwrapped
+    ctrl = make_controller("mpc-ff", u.nominal_params, u.observation_structure)
+    obs, _ = env.reset(seed=0)
+    speeds = np.array([3.0, -3.0, 0.0])
+    obs = obs.copy()
+    obs[u.observation_structure["motor_speeds"]] = speeds
+    ctrl.predict(obs)
+    lower, upper = ctrl._bounds[0], ctrl._bounds[1]
+    winding = np.tanh(speeds / PARAMS.coulomb_velocity_scale)
+    np.testing.assert_allclose(lower, PARAMS.tension_min + 0.01 + np.maximum(winding, 0.0), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(upper, PARAMS.tension_max - 0.01 - np.maximum(-winding, 0.0), rtol=0, atol=1e-12)
+    assert ctrl.last_tensions is not None and np.all(ctrl.last_tensions >= lower - 1e-12)
