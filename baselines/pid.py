@@ -224,6 +224,9 @@ class BoundedPID(PID):
 
     Step 4 of :class:`PID` becomes two steps on the desired acceleration a = p̈_des:
 
+    * **Ceiling.** The reference is followed up to ``top_margin`` below the workspace's top (its z
+      held there): near the anchors' plane the cables are almost horizontal, the tensions that
+      hold the mass exceed T_max and the encoders' forward kinematics is ill-conditioned.
     * **Braking barrier below the workspace's top.** A suspended mass cannot be pulled down: with
       every cable at T_min its downward acceleration is at most
       ``b(p) = g - T_min·Σ_i |u_i,z|/m`` (Eq. 1). Moving up at ṗ_z > 0 it needs ṗ_z²/(2b) to stop,
@@ -249,7 +252,7 @@ class BoundedPID(PID):
         params: RobotParams,
         observation_structure: dict[str, slice],
         *,
-        top_margin: float = 0.1,
+        top_margin: float = 0.3,
         barrier_rate: float = 10.0,
         guarantee_lookahead: float = 0.5,
         tension_margin: float = 0.01,
@@ -284,6 +287,29 @@ class BoundedPID(PID):
         super().reset()
         #: Control steps of this episode where the braking barrier capped a_z.
         self.barrier_steps = 0
+        #: Control steps where V(p) at the measured pose was singular (the last torques were held).
+        self.singular_steps = 0
+        self._last_torques: FloatArray | None = None
+
+    def control(self, obs: dict[str, FloatArray]) -> FloatArray:
+        """:meth:`PID.control` on the reference held below the ceiling (``z_top``: its z there,
+        ṙ_z = r̈_z = 0); where the measured pose makes V(p) singular, the last torques."""
+        if obs["reference_position"][2] > self._z_top:
+            obs = dict(obs)
+            for name in ("reference_position", "reference_velocity", "reference_acceleration"):
+                obs[name] = obs[name].copy()
+            obs["reference_position"][2] = self._z_top
+            obs["reference_velocity"][2] = 0.0
+            obs["reference_acceleration"][2] = 0.0
+        try:
+            torques = super().control(obs)
+        except np.linalg.LinAlgError:
+            self.singular_steps += 1
+            if self._last_torques is None:
+                raise
+            return self._last_torques
+        self._last_torques = torques
+        return torques
 
     def bounded_tensions(self, obs: dict[str, FloatArray], desired: FloatArray) -> FloatArray:
         """The barrier on a_z, then the exact projection on the feasible accelerations (N)."""

@@ -295,3 +295,14 @@ def test_friction_margin_follows_the_drum_direction() -> None:
     np.testing.assert_allclose(lower, PARAMS.tension_min + 0.01 + np.maximum(winding, 0.0), rtol=0, atol=1e-12)
     np.testing.assert_allclose(upper, PARAMS.tension_max - 0.01 - np.maximum(-winding, 0.0), rtol=0, atol=1e-12)
     assert ctrl.last_tensions is not None and np.all(ctrl.last_tensions >= lower - 1e-12)
+
+
+@pytest.mark.slow
+def test_pid_bounded_holds_below_the_ceiling_on_the_realistic_robot() -> None:
+    """A dwell 1 cm below the workspace's top needs more than T_max (cables almost horizontal);
+    the ceiling keeps ``pid-bounded`` 0.3 m below the top there, and it finishes."""
+    top = VerticalMoves([-0.5, -0.06, -0.5], move_time=1.5, dwell=0.5)
+    episode, metrics = evaluate("pid-bounded", top, seed=0, scenario="realistic")
+    assert episode.termination_reason is None
+    assert episode.position[:, 2].max() < PARAMS.workspace.z_max - 0.25
+    assert metrics["tension_max_n"] is not None and metrics["tension_max_n"] < PARAMS.tension_max
