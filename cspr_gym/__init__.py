@@ -16,4 +16,8 @@ if ENV_ID not in registry:
         vector_entry_point="cspr_gym.envs:CSPRVectorEnv",
         # One episode per reference; the env truncates at the reference's end itself.
         max_episode_steps=None,
+        # Gymnasium's PassiveEnvChecker is left broken by a first reset that raises (a bad option):
+        # every later step fails with "cannot unpack non-iterable NoneType". The env passes
+        # gymnasium.utils.env_checker.check_env in tests/test_env.py instead.
+        disable_env_checker=True,
     )

@@ -8,7 +8,8 @@ both build on this module and neither imports the other.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,6 +51,11 @@ def column_slices(*blocks: tuple[str, int]) -> dict[str, slice]:
     return out
 
 
+#: The largest reward weight: with it the reward terms stay far from float64's overflow for any
+#: finite state (tracking errors of metres, violations of kN, torque changes of N·m).
+MAX_REWARD_WEIGHT = 1e12
+
+
 @dataclass(frozen=True)
 class RewardWeights:
     """Weights of the reward r = -(w_tracking·|e| + w_tension·Σ violation + w_torque_change·|ΔC|²).
@@ -66,8 +72,28 @@ class RewardWeights:
     def __post_init__(self) -> None:
         for name in ("tracking", "tension", "torque_change"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"reward weight {name} must be a finite number >= 0, got {v!r}")
+            number = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+            if not (number and math.isfinite(v) and 0.0 <= v <= MAX_REWARD_WEIGHT):
+                raise ValueError(
+                    f"reward weight {name} must be a number in [0, {MAX_REWARD_WEIGHT:g}] (larger ones let the "
+                    f"reward overflow to -inf), got {v!r}"
+                )
+
+
+def reward_weights_from(value: RewardWeights | Mapping[str, float] | None) -> RewardWeights:
+    """``value`` as :class:`RewardWeights`: None gives the defaults, a mapping of its fields (as in
+    an rl-zoo YAML's ``env_kwargs``) the weights it names over the defaults."""
+    if value is None:
+        return RewardWeights()
+    if isinstance(value, RewardWeights):
+        return value
+    if isinstance(value, Mapping):
+        known = {f.name for f in fields(RewardWeights)}
+        unknown = sorted(str(k) for k in value if k not in known)
+        if unknown:
+            raise ValueError(f"reward_weights has unknown key(s) {unknown}; expected some of {sorted(known)}")
+        return RewardWeights(**value)
+    raise ValueError(f"reward_weights must be a RewardWeights or a mapping of its fields, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -120,6 +146,20 @@ class SimulationConfig:
         if self.randomization is not None and not isinstance(self.randomization, RandomizationConfig):
             raise ValueError(f"randomization must be a RandomizationConfig or None, got {self.randomization!r}")
         check_count("torque_delay", self.torque_delay, 0)
+        if self.randomization is not None:
+            self._check_anchor_offset(self.randomization.anchor_offset)
+
+    def _check_anchor_offset(self, offset: float) -> None:
+        """ValueError if a drawn anchor could lie at or below the workspace's top (a robot that the
+        draw at some reset could not build), so the error comes now rather than at some seed."""
+        lowest = float(self.params.anchor_array[:, 2].min()) - offset
+        if offset > 0.0 and lowest < self.params.workspace_z_max:
+            room = float(self.params.anchor_array[:, 2].min()) - self.params.workspace_z_max
+            raise ValueError(
+                f"randomization.anchor_offset={offset!r} m can move an anchor down to z = {lowest:g} m, "
+                f"below the workspace's top workspace_z_max = {self.params.workspace_z_max:g} m; "
+                f"expected an offset of at most {room:g} m"
+            )
 
     @property
     def nominal(self) -> RobotParams:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -30,6 +31,9 @@ def _in_unit(unit: str | None) -> str:
 
 def check_finite(name: str, value: float, unit: str | None = None) -> float:
     """``value`` as a float; ValueError naming ``name`` (and its SI ``unit``) unless it is finite."""
+    scalar_array = isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf"
+    if isinstance(value, (bool, np.bool_)) or not (isinstance(value, numbers.Real) or scalar_array):
+        raise ValueError(f"{name} must be a number{_in_unit(unit)}, got {value!r} ({type(value).__name__})")
     if not math.isfinite(value):
         raise ValueError(f"{name} must be a finite number{_in_unit(unit)}, got {value!r}")
     return float(value)

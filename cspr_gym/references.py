@@ -637,7 +637,11 @@ def make_reference(reference: str | Reference, params: RobotParams | None = None
             try:
                 seed = int(reference.removeprefix("random-"))
             except ValueError:
-                raise ValueError(f"random reference name must be 'random-<seed>', got {reference!r}") from None
+                seed = -1
+            if seed < 0:
+                raise ValueError(
+                    f"random reference name must be 'random-<seed>', got {reference!r}; expected an integer seed >= 0"
+                )
             return random_reference(seed, params)
         if reference in REFERENCES:
             return REFERENCES[reference](ws)

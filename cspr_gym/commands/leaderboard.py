@@ -32,6 +32,7 @@ import joblib
 import numpy as np
 
 from cspr_gym.baselines.registry import evaluate
+from cspr_gym.commands._output import seed_argument
 from cspr_gym.commands.provenance import git_commit, package_versions
 from cspr_gym.metrics import METRIC_KEYS
 from cspr_gym.references import PAPER_REFERENCES
@@ -396,7 +397,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--only", nargs="+", default=None, metavar="NAME", help="run only these controllers instead of the defaults"
     )
-    p.add_argument("--seeds", nargs="+", type=int, default=None, help="episode seeds (default 0 1 2; --quick: 0)")
+    p.add_argument(
+        "--seeds", nargs="+", type=seed_argument, default=None, help="episode seeds, >= 0 (default 0 1 2; --quick: 0)"
+    )
     p.set_defaults(func=run)
 
 

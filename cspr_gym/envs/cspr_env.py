@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -9,7 +10,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from cspr_gym.config import RewardWeights, SimulationConfig
+from cspr_gym.config import RewardWeights, SimulationConfig, reward_weights_from
 from cspr_gym.disturbances import DisturbanceConfig, RandomizationConfig
 from cspr_gym.envs.layout import STEP_FLAGS, STEP_FLOATS, termination_reason
 from cspr_gym.envs.simulation import Simulation
@@ -84,8 +85,12 @@ def reset_info(sim: Simulation, i: int) -> dict[str, Any]:
     reference = sim.references[i]
     assert reference is not None
     true = sim.true_params[i]
+    state = sim.state[i]
     return {
         "reference_name": reference.name,
+        "position": state[:3].copy(),
+        "motor_angles": state[6:9].copy(),
+        "motor_speeds": state[9:12].copy(),
         "tensions": sim.tensions[i].copy(),
         "tension_min": sim.config.params.tension_min,
         "tension_max": sim.config.params.tension_max,
@@ -163,8 +168,14 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     the last control period: after saturation and `torque_delay`), `commanded_torque` (N·m, the
     saturated action), `torque_saturated`, `disturbance_force` (N, the external force on the mass
     in the last control period), the reward terms, and `termination_reason` (None,
-    "left_workspace" or "non_finite_state"). `reset` returns `true_params`: the `RobotParams` of
-    this episode's true robot (for logging; controllers must use `nominal_params` only).
+    "left_workspace" or "non_finite_state"). On the step that ends an episode with
+    "non_finite_state", and only there, the state-derived `position`, `motor_angles`,
+    `motor_speeds`, `tracking_error`, `contour_error` and `reward_tracking` may be NaN or ±inf
+    (the state they describe is not finite; the reward is -1000 and the observation is clipped,
+    NaN read as 0); every other value of `info` is finite. `reset` returns `reference_name`, the
+    starting `position` (m), `motor_angles` (rad) and `motor_speeds` (rad/s), `tensions` (N) and
+    their bounds, `time` (0 s), and `true_params`: the `RobotParams` of this episode's true robot
+    (for logging; controllers must use `nominal_params` only).
 
     ## Starting State
 
@@ -203,14 +214,17 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     - `frame_skip`: control periods (2 ms each) per agent step.
     - `substeps`: RK4 sub-steps per control period (default 1 rigid, 20 elastic cables).
     - `reward_weights`: a `RewardWeights`.
-    - `render_mode`: `"rgb_array"` or `"human"` (matplotlib 3-D view).
+    - `render_mode`: `"rgb_array"` or `"human"` (matplotlib 3-D view, one frame per agent
+      step; `metadata["render_fps"]` is 1 / agent period, so a video of the frames, e.g.
+      Gymnasium's `RecordVideo`, plays in real time).
 
     ## Version History
 
     - v0: initial version.
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 25}  # noqa: RUF012 (an instance variable in gym.Env)
+    # render_fps: one frame per agent step in real time at the default 2 ms; each env sets its own
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 500}  # noqa: RUF012 (an instance variable in gym.Env)
 
     def __init__(
         self,
@@ -221,7 +235,7 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         preview_stride: int = 1,
         frame_skip: int = 1,
         substeps: int | None = None,
-        reward_weights: RewardWeights | None = None,
+        reward_weights: RewardWeights | Mapping[str, float] | None = None,
         render_mode: str | None = None,
         sensors: SensorConfig | None = None,
         torque_delay: int = 0,
@@ -246,16 +260,16 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             randomization = named["randomization"]
         self.scenario = scenario
         self.config = SimulationConfig(
-            params=params or RobotParams(),
+            params=RobotParams() if params is None else params,
             nominal_params=nominal_params,
             preview_steps=preview_steps,
             preview_stride=preview_stride,
             frame_skip=frame_skip,
             substeps=substeps,
-            reward_weights=reward_weights or RewardWeights(),
-            sensors=sensors or SensorConfig(),
+            reward_weights=reward_weights_from(reward_weights),
+            sensors=SensorConfig() if sensors is None else sensors,
             torque_delay=torque_delay,
-            disturbances=disturbances or DisturbanceConfig(),
+            disturbances=DisturbanceConfig() if disturbances is None else disturbances,
             randomization=randomization,
         )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -270,6 +284,9 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self._renderer: Any = None
         self._trace: list[NDArray[np.float64]] = []
+        # one rendered frame per agent step: a video at this rate plays in real time
+        self.metadata = {**type(self).metadata, "render_fps": 1.0 / self.dt}
+        self._time = 0.0
 
     # --- what users and controllers may read (and ConfigView's params, nominal_params, ...) --
     @property
@@ -300,6 +317,7 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         chosen = episode_reference(self.default_reference, options, self.np_random, self.params)
         self._sim.reset_robot(0, chosen, self.np_random)
         self._trace = [self._sim.state[0, :3].copy()]
+        self._time = 0.0
         obs = self._sim.observe()[0]
         info = reset_info(self._sim, 0)
         if self.render_mode == "human":
@@ -320,6 +338,7 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         info["tension_min"], info["tension_max"] = self._tension_bounds
         info["termination_reason"] = termination_reason(out, 0)
         info["observation_clipped"] = bool(self._sim.observation_clipped[0])
+        self._time = float(info["time"])
         if self.render_mode is not None:
             self._trace.append(self._sim.state[0, :3].copy())
             if self.render_mode == "human":
@@ -343,6 +362,7 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             path=None if ref is None else ref.path.vertices,
             reference_position=self._sim.reference_now()[0, :3],
             trace=np.asarray(self._trace),
+            time=self._time,
         )
         return frame if self.render_mode == "rgb_array" else None
 

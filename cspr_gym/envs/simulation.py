@@ -239,11 +239,17 @@ class Simulation:
     # --- one agent step ------------------------------------------------------------------
     def _shaped_actions(self, actions: object) -> FloatArray:
         """Actions as a float (N, 3) array (float32 arrays stay float32: the kernels read them
-        as float64, exactly); ValueError for a wrong shape."""
+        as float64, exactly); ValueError for a wrong shape, a masked array (its mask would be
+        ignored), complex values (their imaginary part would be dropped) or non-numbers."""
         if type(actions) is np.ndarray and actions.dtype in _FLOAT_DTYPES and actions.flags.c_contiguous:
             arr = actions
         else:
-            arr = np.ascontiguousarray(actions, dtype=np.float64)
+            if isinstance(actions, np.ma.MaskedArray):
+                raise ValueError("action must be a plain array of motor torques (N·m), got a masked array")
+            raw = np.asarray(actions)
+            if raw.dtype.kind not in "iuf":
+                raise ValueError(f"action must be real motor torques (N·m), got {raw.dtype} values {raw.tolist()!r}")
+            arr = np.ascontiguousarray(raw, dtype=np.float64)
         expected = (self.num_envs, 3)
         if arr.shape != expected:
             if not (self.num_envs == 1 and arr.shape == (3,)):
