@@ -21,15 +21,25 @@ from typing import Any
 import numpy as np
 import yaml
 
+from cspr_gym.bounded_residual import BoundedFeedback
 from cspr_gym.params import RobotParams
 from cspr_gym.wrappers import Residual, TrackingFeatures, wrapper_specs
 
 from .base import Controller, FloatArray
 
-#: The agent shipped with the package (its ``config.yml``, ``command.txt`` and ``metrics.json`` say how it was made).
-DEFAULT_AGENT = Path(__file__).resolve().parent / "agents" / "ppo-residual"
-#: Wrappers that only shape the training reward: nothing to apply at deployment.
-TRAINING_ONLY_WRAPPERS = ("cspr_gym.wrappers.AliveBonus",)
+#: The agents shipped with the package (their ``config.yml``, ``command.txt`` and ``metrics.json`` say how
+#: they were made): ``rl`` is the first one (residual on the feed-forward, smooth paths only), ``rl-bounded``
+#: the one trained on the training distribution with the bounds in the learning problem.
+AGENTS_DIR = Path(__file__).resolve().parent / "agents"
+DEFAULT_AGENT = AGENTS_DIR / "ppo-residual"
+BOUNDED_AGENT = AGENTS_DIR / "ppo-bounded"
+#: Wrappers that only shape the training reward or choose its paths: nothing to apply at deployment.
+TRAINING_ONLY_WRAPPERS = (
+    "cspr_gym.wrappers.AliveBonus",
+    "cspr_gym.bounded_residual.PlantBoundsCost",
+    "cspr_gym.bounded_residual.LogTrackingReward",
+    "cspr_gym.training_paths.TrainingPaths",
+)
 
 
 class RLController(Controller):
@@ -37,7 +47,9 @@ class RLController(Controller):
 
     Arguments: the *nominal* robot, the env's ``observation_structure``, ``agent``: the agent
     directory (``model.zip``, ``vecnormalize.pkl`` if trained with normalization, ``config.yml``),
-    and ``call_period``: time between two ``predict`` calls (s; default the control period).
+    ``call_period``: time between two ``predict`` calls (s; default the control period), and
+    ``base_only``: run the agent's residual transform with a zero action, without the network (what
+    the agent starts from: the feed-forward for ``rl``, the bounded PD law for ``rl-bounded``).
     """
 
     name = "rl"
@@ -51,8 +63,10 @@ class RLController(Controller):
         observation_structure: dict[str, slice],
         agent: str | Path = DEFAULT_AGENT,
         call_period: float | None = None,
+        base_only: bool = False,
     ) -> None:
         super().__init__(params, observation_structure)
+        self.base_only = bool(base_only)
         directory = Path(agent)
         config = read_agent_config(directory)
         self.config = config
@@ -82,12 +96,16 @@ class RLController(Controller):
                 continue
             if short == "ResidualFeedForward":
                 self.residual = Residual(params, observation_structure, **kwargs)
+            elif short == "BoundedResidualFeedback":
+                self.residual = BoundedFeedback(params, observation_structure, **kwargs)
             elif short == "TrackingErrorObservation":
                 self.features = TrackingFeatures(observation_structure, agent_period, **kwargs)
             elif short == "RescaleAction":
                 self.rescale = (float(kwargs.get("min_action", -1.0)), float(kwargs.get("max_action", 1.0)))
             else:
                 raise ValueError(f"RLController cannot reproduce the training wrapper {name!r}")
+        if self.base_only and self.residual is None:
+            raise ValueError("base_only needs an agent trained with a residual wrapper (it has no base law)")
 
         try:
             import stable_baselines3  # noqa: F401
@@ -144,8 +162,11 @@ class RLController(Controller):
         x = self.features(raw) if self.features is not None else raw.astype(np.float32)
         if self.normalizer is not None:
             x = self.normalizer.normalize_obs(x[None])[0]
-        action, _ = self.model.predict(x.astype(np.float32), deterministic=True)
-        a = np.asarray(action, dtype=np.float64).reshape(3)
+        if self.base_only:
+            a = np.zeros(3)
+        else:
+            action, _ = self.model.predict(x.astype(np.float32), deterministic=True)
+            a = np.asarray(action, dtype=np.float64).reshape(3)
         if self.residual is not None:
             feedforward, correction = self.residual.torques(raw, a)
             return np.asarray(feedforward + correction, dtype=np.float64)
@@ -188,6 +209,7 @@ def load_agent(
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from cspr_gym.scenarios import scenario_env_kwargs
+    from cspr_gym.training_paths import evaluation_wrappers
     from cspr_gym.wrappers import apply_wrappers
 
     directory = Path(agent)
@@ -195,7 +217,7 @@ def load_agent(
     algo = agent_algo(config, directory / "config.yml")
     world = scenario if scenario is not None else config.get("scenario") or "nominal"
     kwargs = {**scenario_env_kwargs(world), **dict(config.get("env_kwargs") or {}), **env_kwargs}
-    wrappers = config.get("env_wrapper")
+    wrappers = evaluation_wrappers(config.get("env_wrapper"))  # the paths are the caller's
     venv: Any = make_vec_env(
         lambda **kw: gym.make(str(config.get("env_id", "CSPR-v0")), **kw),
         n_envs=n_envs,

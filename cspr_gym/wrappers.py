@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from cspr_gym import physics
 from cspr_gym.params import RobotParams, check_positive
+from cspr_gym.references import Reference
 
 FloatArray = NDArray[np.float64]
 
@@ -323,17 +324,19 @@ class TrackingErrorObservation(gym.Wrapper[NDArray[np.float32], Any, NDArray[np.
 
 
 class FixedReferences(gym.Wrapper[Any, Any, Any, Any]):
-    """Cycle through a fixed list of references, one per episode (e.g. held-out ``random-<seed>``).
+    """Cycle through a fixed list of references (names or objects), one per episode (e.g. held-out ``random-<seed>``).
 
     Each ``reset`` passes the next name as ``options["reference"]`` and, if ``seeds`` are given,
     the next seed (so randomized robots and disturbances repeat too): an evaluation callback then
     compares checkpoints on the same episodes every time.
     """
 
-    def __init__(self, env: gym.Env[Any, Any], references: Sequence[str], seeds: Sequence[int] | None = None) -> None:
+    def __init__(
+        self, env: gym.Env[Any, Any], references: Sequence[str | Reference], seeds: Sequence[int] | None = None
+    ) -> None:
         super().__init__(env)
-        if len(references) == 0 or not all(isinstance(r, str) for r in references):
-            raise ValueError(f"references must be a non-empty list of reference names, got {references!r}")
+        if len(references) == 0 or not all(isinstance(r, (str, Reference)) for r in references):
+            raise ValueError(f"references must be a non-empty list of reference names or objects, got {references!r}")
         if seeds is not None and len(seeds) != len(references):
             raise ValueError(f"seeds must have one seed per reference ({len(references)}), got {len(seeds)}")
         self.references = list(references)

@@ -185,11 +185,19 @@ def test_alive_bonus_and_fixed_references() -> None:
 
 
 def test_wrapper_specs_follow_rl_zoo() -> None:
-    hp = load_hyperparams(HYPERPARAMS / "sac.yml")
+    hp = load_hyperparams(HYPERPARAMS / "ppo-residual.yml")
     specs = wrapper_specs(hp["env_wrapper"])
     assert [name.rpartition(".")[2] for name, _ in specs] == [
         "ResidualFeedForward",
         "TrackingErrorObservation",
+        "AliveBonus",
+    ]
+    bounded = wrapper_specs(load_hyperparams(HYPERPARAMS / "ppo.yml")["env_wrapper"])
+    assert [name.rpartition(".")[2] for name, _ in bounded] == [
+        "TrainingPaths",
+        "BoundedResidualFeedback",
+        "TrackingErrorObservation",
+        "PlantBoundsCost",
         "AliveBonus",
     ]
     env = apply_wrappers(_env(), hp["env_wrapper"])
@@ -201,20 +209,34 @@ def test_wrapper_specs_follow_rl_zoo() -> None:
         apply_wrappers(_env(), "cspr_gym.wrappers.NoSuchWrapper")
 
 
-@pytest.mark.parametrize("algo", ["sac", "td3", "ppo"])
-def test_hyperparameter_files_train_on_random_paths(algo: str) -> None:
-    hp = load_hyperparams(HYPERPARAMS / f"{algo}.yml")
+@pytest.mark.parametrize(
+    "name", ["ppo.yml", "ppo-residual.yml", "ablations/ppo-no-cost.yml", "ablations/ppo-no-margin.yml"]
+)
+def test_hyperparameter_files_train_on_random_paths(name: str) -> None:
+    hp = load_hyperparams(HYPERPARAMS / name)
     assert hp["env_kwargs"]["reference"] == "random"
     assert hp["policy"] == "MlpPolicy"
+    env = apply_wrappers(_env(reference="random", frame_skip=5), hp["env_wrapper"])
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+
+
+def test_ppo_is_the_only_algorithm(tmp_path: Path) -> None:
+    # SAC and TD3 never reached a working agent (docs/rl.md): not offered
+    assert Args().algo == "ppo"
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--algo", "sac", "--out", str(tmp_path / "s")])
+    assert exc.value.code == 2
+    assert not (HYPERPARAMS / "sac.yml").exists() and not (HYPERPARAMS / "td3.yml").exists()
 
 
 # --- training smoke run (the same code path as the full run) --------------------------------
 
 
 def _small_hyperparams(tmp_path: Path) -> Path:
-    data = yaml.safe_load((HYPERPARAMS / "sac.yml").read_text())
-    data["CSPR-v0"].update(learning_starts=300, batch_size=64, n_envs=2, policy_kwargs="dict(net_arch=[32, 32])")
-    path = tmp_path / "sac_small.yml"
+    data = yaml.safe_load((HYPERPARAMS / "ppo.yml").read_text())
+    data["CSPR-v0"].update(n_steps=150, batch_size=100, n_epochs=1, n_envs=2, policy_kwargs="dict(net_arch=[16, 16])")
+    path = tmp_path / "ppo_small.yml"
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -223,7 +245,7 @@ def _small_hyperparams(tmp_path: Path) -> Path:
 def test_training_smoke_run_is_complete_and_reproducible(tmp_path: Path) -> None:
     hp = _small_hyperparams(tmp_path)
     common: dict[str, Any] = dict(
-        algo="sac",
+        algo="ppo",
         seed=3,
         total_timesteps=1200,
         hyperparams=str(hp),
@@ -253,14 +275,16 @@ def test_training_smoke_run_is_complete_and_reproducible(tmp_path: Path) -> None
     assert versions["seed"] == 3 and "stable-baselines3" in versions and "git_commit" in versions
     config = yaml.safe_load((out / "config.yml").read_text())
     assert config["env_kwargs"]["reference"] == "random" and config["scenario"] == "randomized"
-    assert all(r.startswith("random-") for r in config["eval_references"])
+    assert [r.rpartition("-")[0] for r in config["eval_references"]] == ["validation-1000000"]
+    summary = json.loads((out / "training.json").read_text())
+    assert summary["cpu_time_s"] > 0 and summary["wall_time_s"] > 0
 
     # same seed, same agent
     again = train(Args(**common, out=str(tmp_path / "b")), "test")  # type: ignore[arg-type]
-    from stable_baselines3 import SAC
+    from stable_baselines3 import PPO
 
-    pa = SAC.load(out / "final_model.zip").policy.state_dict()
-    pb = SAC.load(again / "final_model.zip").policy.state_dict()
+    pa = PPO.load(out / "final_model.zip").policy.state_dict()
+    pb = PPO.load(again / "final_model.zip").policy.state_dict()
     assert all(np.array_equal(pa[k].numpy(), pb[k].numpy()) for k in pa)
 
     # resume from a checkpoint
@@ -282,6 +306,37 @@ def test_training_smoke_run_is_complete_and_reproducible(tmp_path: Path) -> None
     obs, _ = env.reset(seed=0)
     action, state = ctrl.predict(obs)
     assert action.shape == (3,) and action.dtype == np.float32 and state is None
+    _controller_reproduces_the_training_pipeline(agent)
+
+
+def _controller_reproduces_the_training_pipeline(agent: Path) -> None:
+    """RLController on raw observations at 2 ms = the model on the wrapped env at its frame_skip."""
+    import pickle
+
+    from stable_baselines3 import PPO
+
+    from cspr_gym.baselines.registry import evaluate
+    from cspr_gym.scenarios import scenario_env_kwargs
+    from cspr_gym.training_paths import evaluation_wrappers
+
+    config = yaml.safe_load((agent / "config.yml").read_text())
+    kwargs = scenario_env_kwargs("realistic")
+    env = apply_wrappers(
+        gym.make("CSPR-v0", reference="step", frame_skip=5, **kwargs), evaluation_wrappers(config["env_wrapper"])
+    )
+    with (agent / "vecnormalize.pkl").open("rb") as fh:
+        normalizer = pickle.load(fh)
+    model = PPO.load(agent / "model.zip")
+    obs, _ = env.reset(seed=4)
+    positions = []
+    while True:
+        action, _ = model.predict(normalizer.normalize_obs(obs[None])[0].astype(np.float32), deterministic=True)
+        obs, _, terminated, truncated, info = env.step(action)
+        positions.append(info["position"])
+        if terminated or truncated:
+            break
+    episode, _ = evaluate(lambda p, s: RLController(p, s, agent), "step", seed=4, **kwargs)
+    np.testing.assert_array_equal(episode.position[4::5], np.array(positions))
 
 
 def test_training_errors(tmp_path: Path) -> None:
@@ -290,7 +345,7 @@ def test_training_errors(tmp_path: Path) -> None:
     (tmp_path / "bad.yml").write_text("Pendulum-v1: {}\n")
     with pytest.raises(ValueError, match="no entry 'CSPR-v0'"):
         load_hyperparams(tmp_path / "bad.yml")
-    data = yaml.safe_load((HYPERPARAMS / "sac.yml").read_text())
+    data = yaml.safe_load((HYPERPARAMS / "ppo.yml").read_text())
     data["CSPR-v0"]["env_kwargs"]["reference"] = "circle"
     (tmp_path / "circle.yml").write_text(yaml.safe_dump(data))
     with pytest.raises(ValueError, match=r"reference=.random"):
@@ -392,7 +447,7 @@ def test_agent_report_covers_the_four_paths_in_both_scenarios(tmp_path: Path) ->
 @pytest.mark.slow
 def test_native_vec_env_trains_the_same_agent(tmp_path: Path) -> None:
     # one batched simulation (--vec-env native) gives the agent DummyVecEnv's numbers: same weights
-    data = yaml.safe_load((HYPERPARAMS / "ppo.yml").read_text())
+    data = yaml.safe_load((HYPERPARAMS / "ppo-residual.yml").read_text())  # TrainingPaths needs single envs
     data["CSPR-v0"].update(n_envs=3, n_steps=64, batch_size=64, n_epochs=2, policy_kwargs="dict(net_arch=[16, 16])")
     hp = tmp_path / "ppo_small.yml"
     hp.write_text(yaml.safe_dump(data))

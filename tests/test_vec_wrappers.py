@@ -15,7 +15,7 @@ from cspr_gym.commands.train import (
 from cspr_gym.scenarios import scenario_env_kwargs
 from cspr_gym.vec_wrappers import VecAliveBonus, apply_vec_wrappers
 
-PPO = load_hyperparams(HYPERPARAMS_DIR / "ppo.yml")
+PPO = load_hyperparams(HYPERPARAMS_DIR / "ppo-residual.yml")  # the native pipeline's wrappers
 
 
 @pytest.mark.parametrize("scenario", ["nominal", "randomized"])

@@ -15,7 +15,7 @@ pytest.importorskip("moviepy")
 from cspr_gym.commands.zoo import _with_saved_env_kwargs, main
 
 ROOT = Path(__file__).resolve().parents[1]
-PPO_YML = ROOT / "train" / "hyperparams" / "ppo.yml"
+PPO_YML = ROOT / "train" / "hyperparams" / "ppo-residual.yml"  # ppo.yml draws its own paths (TrainingPaths)
 #: A budget that only checks the pipeline: one rollout of 128 steps in one env, one epoch.
 TINY = ["-n", "128", "--hyperparams", "n_envs:1", "n_steps:128", "batch_size:64", "n_epochs:1"]
 

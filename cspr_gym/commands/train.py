@@ -1,20 +1,28 @@
-"""``cspr train``: train an SB3 agent (SAC, TD3 or PPO) on CSPR-v0, read top to bottom.
+"""``cspr train``: train a PPO agent on CSPR-v0, read top to bottom.
 
-    cspr train --algo sac --seed 0 --scenario randomized --out runs/sac-seed0
+    cspr train --seed 0 --scenario randomized --out runs/ppo-seed0
 
 1. Arguments: one dataclass, :class:`Args` (field docstrings are the ``--help``).
 2. Hyperparameters: rl-zoo's YAML layout keyed by env id (``train/hyperparams/<algo>.yml``), so
-   ``python -m rl_zoo3.train --algo sac --env CSPR-v0 --gym-packages cspr_gym --conf-file
-   train/hyperparams/sac.yml`` trains the same agent. ``env_kwargs`` go to ``gym.make``,
+   ``python -m rl_zoo3.train --algo ppo --env CSPR-v0 --gym-packages cspr_gym --conf-file
+   train/hyperparams/ppo.yml`` trains with the same files. ``env_kwargs`` go to ``gym.make``,
    ``env_wrapper`` lists the wrappers of :mod:`cspr_gym.wrappers`, ``normalize`` configures
    ``VecNormalize``; every other key is an argument of the algorithm.
-3. Envs: seeded random reference paths (``reference="random"``), the scenario's world
-   (``--scenario``), Monitor, the wrappers, ``VecNormalize``. Evaluation envs run held-out random
-   paths (``random-<eval_seed + k>``), never the paper's four.
+3. Envs: seeded random reference paths (``reference="random"``, or the training distribution of
+   :mod:`cspr_gym.training_paths` when the wrappers start with ``TrainingPaths``), the scenario's
+   world (``--scenario``), Monitor, the wrappers, ``VecNormalize``. The evaluation env, which
+   picks the best model, runs its own selection set: paths of the training distribution drawn
+   with seeds ``eval_seed + k`` (``--eval-paths training``), or held-out random splines
+   ``random-<eval_seed + k>`` (``--eval-paths random``); never the paper's four, never a
+   leaderboard path.
 4. Callbacks: EvalCallback keeping the best model (with its VecNormalize statistics), periodic
    checkpoints (model + VecNormalize), SB3's progress bar; TensorBoard logs in ``<out>/tb``.
 5. Provenance beside the model: ``config.yml`` (resolved), ``command.txt``, ``versions.json``
-   (packages, git commit), and ``learning_curve.png`` (Monitor and evaluation logs).
+   (packages, git commit), ``training.json`` (agent steps, wall and CPU time), and
+   ``learning_curve.png`` (Monitor and evaluation logs).
+
+Only PPO is offered: SAC and TD3 ran through the same pipeline but never reached a working agent
+(docs/rl.md says what was measured), so they are not in the CLI.
 """
 
 from __future__ import annotations
@@ -43,8 +51,11 @@ from cspr_gym import ENV_ID
 from cspr_gym.commands._output import output_folder, seed_argument
 from cspr_gym.commands.provenance import git_commit, package_versions
 from cspr_gym.scenarios import scenario_env_kwargs
+from cspr_gym.training_paths import evaluation_wrappers
 
-ALGOS = ("sac", "td3", "ppo")
+ALGOS = ("ppo",)
+#: Selection sets of the evaluation callback: `--eval-paths`.
+EVAL_PATHS = ("training", "random")
 #: Kinds of training VecEnv: `--vec-env`.
 VEC_ENVS = ("dummy", "native")
 #: The shipped hyperparameter files (the repository's ``train/hyperparams``, installed as ``cspr_gym.train``).
@@ -57,10 +68,10 @@ DEFAULT_EVAL_SEED = 1_000_000
 
 @dataclass
 class Args:
-    """Train an SB3 agent on CSPR-v0 (random reference paths; evaluation on held-out random paths)."""
+    """Train a PPO agent on CSPR-v0 (training paths; the best model picked on a selection set of its own)."""
 
     algo: str = "ppo"
-    """algorithm: ppo (the shipped agent's), sac or td3"""
+    """algorithm: ppo (SAC and TD3 never reached a working agent; see docs/rl.md)"""
     seed: int = 0
     """seed of everything: torch, numpy, the envs' random paths and randomized robots"""
     total_timesteps: int | None = None
@@ -80,10 +91,13 @@ class Args:
     simulation, cspr_gym.envs.sb3.CSPRVecEnv with cspr_gym.vec_wrappers; the same episodes)"""
     eval_freq: int = 20_000
     """evaluate every this many agent steps (summed over the training envs)"""
-    eval_episodes: int = 4
-    """held-out random paths per evaluation"""
+    eval_episodes: int = 10
+    """selection paths per evaluation"""
     eval_seed: int = DEFAULT_EVAL_SEED
-    """first seed of the held-out evaluation paths random-<eval_seed + k>"""
+    """first seed of the selection paths (path k drawn with seed eval_seed + k)"""
+    eval_paths: str = "training"
+    """selection paths: training (the training distribution, cspr_gym.training_paths.validation_paths)
+    or random (held-out random splines random-<eval_seed + k>, as the ppo-residual agent was selected)"""
     checkpoint_freq: int = 100_000
     """save a checkpoint every this many agent steps"""
     progress_bar: bool = True
@@ -127,6 +141,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(flag, choices=ALGOS, default=default, help=help_text)
         elif f.name == "vec_env":
             parser.add_argument(flag, choices=VEC_ENVS, default=default, help=help_text)
+        elif f.name == "eval_paths":
+            parser.add_argument(flag, choices=EVAL_PATHS, default=default, help=help_text)
         else:
             kind = int if "int" in str(f.type) else str
             parser.add_argument(flag, type=kind, default=default, help=help_text)
@@ -139,6 +155,8 @@ def args_from_namespace(ns: argparse.Namespace) -> Args:
         raise ValueError(f"algo must be one of {ALGOS}, got {args.algo!r}")
     if args.vec_env not in VEC_ENVS:
         raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {args.vec_env!r}")
+    if args.eval_paths not in EVAL_PATHS:
+        raise ValueError(f"eval_paths must be one of {EVAL_PATHS}, got {args.eval_paths!r}")
     for name in ("eval_freq", "eval_episodes", "checkpoint_freq", "threads"):
         if getattr(args, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(args, name)}")
@@ -204,7 +222,7 @@ def make_envs(
     n_envs: int,
     seed: int,
     monitor_dir: str | None,
-    references: list[str] | None,
+    references: list[Any] | None,
     vec_env: str = "dummy",
 ) -> Any:
     """A ``DummyVecEnv`` of ``n_envs`` CSPR-v0 envs: Monitor then the ``env_wrapper`` chain
@@ -318,12 +336,22 @@ def vecnormalize_beside(model_path: Path) -> Path | None:
     return next((c for c in candidates if c.is_file()), None)
 
 
+def selection_paths(args: Args, scenario_kwargs: dict[str, Any]) -> list[Any]:
+    """The evaluation callback's paths: ``validation_paths(eval_seed, eval_episodes)`` of the
+    training distribution, or the names ``random-<eval_seed + k>`` (``--eval-paths random``)."""
+    from cspr_gym.training_paths import validation_paths
+
+    if args.eval_paths == "random":
+        return [f"random-{args.eval_seed + k}" for k in range(args.eval_episodes)]
+    nominal = scenario_kwargs.get("nominal_params") or scenario_kwargs.get("params")
+    return list(validation_paths(args.eval_seed, args.eval_episodes, nominal))
+
+
 def train(args: Args, command: str) -> Path:
     """Train one agent; returns the output directory."""
     import torch
-    from stable_baselines3 import PPO, SAC, TD3
+    from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
-    from stable_baselines3.common.noise import NormalActionNoise
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -344,8 +372,8 @@ def train(args: Args, command: str) -> Path:
         )
     scenario_kwargs = scenario_env_kwargs(args.scenario)
     env_kwargs = {**env_kwargs, **scenario_kwargs}
-    eval_references = [f"random-{args.eval_seed + k}" for k in range(args.eval_episodes)]
     wrappers = hp.get("env_wrapper")
+    eval_references = selection_paths(args, scenario_kwargs)
     normalize = _normalize_kwargs(hp)
     out = output_folder(args.out or f"runs/{args.algo}-{args.scenario}-seed{args.seed}", "--out")
     out.mkdir(parents=True, exist_ok=True)
@@ -360,7 +388,7 @@ def train(args: Args, command: str) -> Path:
         "n_envs": n_envs,
         "scenario": args.scenario,
         "env_kwargs": {k: v for k, v in env_kwargs.items() if k not in scenario_kwargs},
-        "eval_references": eval_references,
+        "eval_references": [r if isinstance(r, str) else r.name for r in eval_references],
         "env_wrapper": wrappers,
         "normalize": normalize,
     }
@@ -371,7 +399,7 @@ def train(args: Args, command: str) -> Path:
     )
 
     venv = make_envs(env_kwargs, wrappers, n_envs, args.seed, str(out / "monitor"), None, args.vec_env)
-    eval_env = make_envs(env_kwargs, wrappers, 1, args.eval_seed, None, eval_references)
+    eval_env = make_envs(env_kwargs, evaluation_wrappers(wrappers), 1, args.eval_seed, None, eval_references)
     if args.resume:
         resume = Path(args.resume)
         if not resume.is_file():
@@ -386,10 +414,8 @@ def train(args: Args, command: str) -> Path:
     if normalize is not None:
         eval_env = VecNormalize(eval_env, training=False, norm_obs=normalize.get("norm_obs", True), norm_reward=False)
 
-    algo_cls: Any = {"sac": SAC, "td3": TD3, "ppo": PPO}[args.algo]
+    algo_cls: Any = {"ppo": PPO}[args.algo]
     kwargs = _algo_kwargs(hp)
-    if hp.get("noise_type") == "normal":
-        kwargs["action_noise"] = NormalActionNoise(np.zeros(3), float(hp.get("noise_std", 0.1)) * np.ones(3))
     if args.resume:
         model = load_model(args.algo, args.resume, env=venv, device=args.device, tensorboard_log=str(out / "tb"))
     else:
@@ -428,7 +454,7 @@ def train(args: Args, command: str) -> Path:
             save_vecnormalize=True,
         ),
     ]
-    t0 = time.time()
+    t0, cpu0 = time.time(), time.process_time()
     model.learn(
         total_timesteps=total,
         callback=callbacks,
@@ -436,16 +462,22 @@ def train(args: Args, command: str) -> Path:
         reset_num_timesteps=not args.resume,
         tb_log_name=args.algo,
     )
-    wall = time.time() - t0
+    wall, cpu = time.time() - t0, time.process_time() - cpu0
     model.save(str(out / "final_model"))
     if normalize is not None:
         vn = model.get_vec_normalize_env()
         assert vn is not None
         vn.save(str(out / "final_vecnormalize.pkl"))
-    summary = {"total_timesteps": int(model.num_timesteps), "wall_time_s": round(wall, 1), "threads": args.threads}
+    summary = {
+        "total_timesteps": int(model.num_timesteps),
+        "wall_time_s": round(wall, 1),
+        "cpu_time_s": round(cpu, 1),  # this process's CPU time: what the run costs on a shared machine
+        "load_average_after": [round(x, 2) for x in os.getloadavg()],
+        "threads": args.threads,
+    }
     (out / "training.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot_learning_curve(out, f"{args.algo.upper()} on {ENV_ID} ({args.scenario}), seed {args.seed}")
-    print(f"trained {model.num_timesteps} steps in {wall:.0f} s; best model and logs in {out}")
+    print(f"trained {model.num_timesteps} steps in {wall:.0f} s wall, {cpu:.0f} s CPU; best model and logs in {out}")
     return out
 
 
@@ -482,10 +514,12 @@ def export_agent(run_dir: str | Path, agent_dir: str | Path) -> Path:
 
 
 def agent_report(agent_dir: str | Path, seed: int = 0) -> dict[str, Any]:
-    """The agent and feed-forward alone on the paper's four paths in ``nominal`` and ``realistic``
-    (``cspr_gym.baselines.evaluate``); written to ``<agent_dir>/metrics.json``."""
+    """The agent (``rl``) and its base law alone (a zero action: ``feedforward`` for a residual on the
+    feed-forward, ``bounded-pd`` for a residual on the bounded PD law) on the paper's four paths in
+    ``nominal`` and ``realistic`` (``cspr_gym.baselines.evaluate``); written to ``<agent_dir>/metrics.json``."""
     from cspr_gym.baselines.registry import evaluate
     from cspr_gym.baselines.rl import RLController
+    from cspr_gym.bounded_residual import BoundedFeedback
     from cspr_gym.references import PAPER_REFERENCES
     from cspr_gym.scenarios import make_env
 
@@ -493,10 +527,15 @@ def agent_report(agent_dir: str | Path, seed: int = 0) -> dict[str, Any]:
     for scenario in REPORT_SCENARIOS:
         kwargs = scenario_env_kwargs(scenario)
         env = make_env(PAPER_REFERENCES[0], **kwargs)  # the agent sees the scenario's nominal robot, whatever the path
-        agent = RLController(env.unwrapped.nominal_params, env.unwrapped.observation_structure, agent_dir)  # type: ignore[attr-defined]
+        nominal, structure = env.unwrapped.nominal_params, env.unwrapped.observation_structure  # type: ignore[attr-defined]
         env.close()
+        agent = RLController(nominal, structure, agent_dir)
+        base: Any = "feedforward"
+        if isinstance(agent.residual, BoundedFeedback):
+            base = RLController(nominal, structure, agent_dir, base_only=True)
+        base_name = "feedforward" if isinstance(base, str) else "bounded-pd"
         for reference in PAPER_REFERENCES:
-            for name, controller in (("rl", agent), ("feedforward", "feedforward")):
+            for name, controller in (("rl", agent), (base_name, base)):
                 episode, metrics = evaluate(controller, reference, seed=seed, **kwargs)
                 results.append(
                     {
@@ -517,16 +556,95 @@ def report_table(report: dict[str, Any]) -> str:
     """The report as a Markdown table (contour error RMS/max in mm, slack and out-of-bounds time in s)."""
     lines = [
         "| scenario | path | controller | contour RMS (mm) | contour max (mm) | time slack (s) "
-        "| time outside bounds (s) | end |",
-        "|---|---|---|---|---|---|---|---|",
+        "| time outside bounds (s) | step overshoot (%) | step settling (s) | end |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report["results"]:
         m = r["metrics"]
+        overshoot, settling = m.get("overshoot_pct"), m.get("settling_time_s")
         lines.append(
             f"| {r['scenario']} | {r['reference']} | {r['controller']} | {1e3 * m['contour_error_rms_m']:.2f} | "
             f"{1e3 * m['contour_error_max_m']:.2f} | {m['time_slack_s']:.3f} | {m['time_outside_bounds_s']:.3f} | "
+            f"{'–' if overshoot is None else f'{overshoot:.2f}'} | {'–' if settling is None else f'{settling:.3f}'} | "
             f"{r['termination_reason'] or 'path done'} |"
         )
+    return "\n".join(lines)
+
+
+# --- agents against each other on paths of the training distribution ------------------------------
+
+#: Metrics of the test-path report, per episode.
+COMPARISON_METRICS = ("contour_error_rms_m", "time_outside_bounds_s", "time_slack_s", "tension_min_n", "overshoot_pct")
+
+
+def _comparison_controller(spec: str) -> tuple[str, Any]:
+    """A controller of the test-path report: a registered name, an agent directory, or
+    ``base:<agent directory>`` (the agent's residual transform with a zero action)."""
+    from cspr_gym.baselines.registry import check_controller
+    from cspr_gym.baselines.rl import RLController
+
+    base = spec.startswith("base:")
+    path = Path(spec.removeprefix("base:"))
+    if (path / "config.yml").is_file():
+        name = f"{path.name} (base law)" if base else path.name
+
+        def factory(params: Any, structure: dict[str, slice]) -> Any:
+            return RLController(params, structure, path, base_only=base)
+
+        return name, factory
+    if base:
+        raise ValueError(f"base:{path} is not an agent directory (no config.yml)")
+    check_controller(spec)
+    return spec, spec
+
+
+def compare_on_test_paths(
+    controllers: list[str], count: int, scenario: str = "realistic", first_seed: int | None = None
+) -> dict[str, Any]:
+    """Each controller on ``count`` paths of the training distribution drawn with seeds
+    ``first_seed + k`` (default :data:`cspr_gym.training_paths.TEST_SEED`), episode k seeded
+    ``first_seed + k`` too; never trained or selected on. Rows: controller, path, family, metrics."""
+    from cspr_gym.baselines.registry import evaluate
+    from cspr_gym.training_paths import TEST_SEED, validation_paths
+
+    seed0 = TEST_SEED if first_seed is None else int(first_seed)
+    kwargs = scenario_env_kwargs(scenario)
+    paths = validation_paths(seed0, count, kwargs.get("nominal_params"))
+    rows: list[dict[str, Any]] = []
+    for spec in controllers:
+        name, controller = _comparison_controller(spec)
+        for k, reference in enumerate(paths):
+            episode, metrics = evaluate(controller, reference, seed=seed0 + k, **kwargs)
+            rows.append(
+                {
+                    "controller": name,
+                    "path": reference.name,
+                    "family": reference.name.rpartition("-")[2],
+                    "ended_early": episode.termination_reason is not None,
+                    **{key: metrics.get(key) for key in COMPARISON_METRICS},
+                }
+            )
+    return {"scenario": scenario, "first_seed": seed0, "count": count, "rows": rows}
+
+
+def comparison_table(report: dict[str, Any]) -> str:
+    """Per controller and family: mean contour RMS (mm), summed plant time outside the bounds and
+    slack time (s), episodes ended early."""
+    rows = report["rows"]
+    families = sorted({r["family"] for r in rows}) + ["all"]
+    lines = [
+        "| controller | family | paths | contour RMS (mm) | plant outside bounds (s) | slack (s) | ended early |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in dict.fromkeys(r["controller"] for r in rows):
+        for fam in families:
+            sub = [r for r in rows if r["controller"] == c and (fam == "all" or r["family"] == fam)]
+            rms = [r["contour_error_rms_m"] for r in sub if r["contour_error_rms_m"] is not None]
+            early = sum(r["ended_early"] for r in sub)
+            score = f"{1e3 * float(np.mean(rms)):.2f}" if rms and not early else "–"
+            outside = sum(r["time_outside_bounds_s"] or 0.0 for r in sub)
+            slack = sum(r["time_slack_s"] or 0.0 for r in sub)
+            lines.append(f"| {c} | {fam} | {len(sub)} | {score} | {outside:.3f} | {slack:.3f} | {early} |")
     return "\n".join(lines)
 
 
@@ -535,7 +653,7 @@ def report_table(report: dict[str, Any]) -> str:
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add the ``train`` subcommand."""
-    p = sub.add_parser("train", help="train an SB3 agent (sac, td3, ppo) on random paths", description=Args.__doc__)
+    p = sub.add_parser("train", help="train a PPO agent on the training paths", description=Args.__doc__)
     add_arguments(p)
     p.set_defaults(func=run)
     q = sub.add_parser(
@@ -547,6 +665,22 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     q.add_argument("agent", help="agent directory (model.zip, vecnormalize.pkl, config.yml), or the run with --to")
     q.add_argument("--to", default=None, help="export the run directory AGENT into this agent directory first")
     q.add_argument("--seed", type=seed_argument, default=0, help="seed of the evaluation episodes, >= 0 (default: 0)")
+    q.add_argument(
+        "--test-paths",
+        type=int,
+        default=0,
+        metavar="N",
+        help="instead: the agent (and --compare) on N test paths of the training distribution (seeds "
+        "2,000,000 + k, never trained or selected on), a table per family; writes test_paths.json",
+    )
+    q.add_argument(
+        "--compare",
+        nargs="*",
+        default=["pid-antiwindup"],
+        help="with --test-paths: other controllers (names, agent directories, or base:<agent directory> for an "
+        "agent's base law with a zero action) (default: pid-antiwindup)",
+    )
+    q.add_argument("--scenario", default="realistic", help="with --test-paths: the scenario (default: realistic)")
     q.set_defaults(func=run_report)
 
 
@@ -555,6 +689,14 @@ def run_report(ns: argparse.Namespace) -> int:
     if ns.to:
         output_folder(ns.to, "--to")
     agent = export_agent(ns.agent, ns.to) if ns.to else Path(ns.agent)
+    if ns.test_paths:
+        if ns.test_paths < 1:
+            raise ValueError(f"--test-paths must be >= 1, got {ns.test_paths}")
+        report = compare_on_test_paths([str(agent), *ns.compare], ns.test_paths, ns.scenario)
+        (agent / "test_paths.json").write_text(json.dumps(report, indent=2) + "\n")
+        print(comparison_table(report))
+        print(f"wrote {agent / 'test_paths.json'}")
+        return 0
     print(report_table(agent_report(agent, seed=ns.seed)))
     print(f"wrote {agent / 'metrics.json'}")
     return 0

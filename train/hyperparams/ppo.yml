@@ -1,18 +1,35 @@
-# PPO on CSPR-v0, rl-zoo layout (keyed by env id). Used by `cspr train --algo ppo` and by
+# PPO on CSPR-v0, rl-zoo layout (keyed by env id): the rl-bounded agent (baselines/agents/ppo-bounded).
+# Used by `cspr train` (the default) and by
 # `python -m rl_zoo3.train --algo ppo --env CSPR-v0 --gym-packages cspr_gym --conf-file train/hyperparams/ppo.yml`.
-# Same env and wrappers as sac.yml; on-policy, so more envs and more steps.
+# The present agent, rl (baselines/agents/ppo-residual), was trained with ppo-residual.yml.
 CSPR-v0:
-  n_timesteps: !!float 2e6
+  n_timesteps: !!float 1.5e6
   policy: MlpPolicy
   n_envs: 8
   env_kwargs:
     reference: random
     frame_skip: 5
   env_wrapper:
-    - cspr_gym.wrappers.ResidualFeedForward: {mode: force, limit: 20.0, bound_tensions: true}
+    # a new path of the training distribution every episode: smooth and fast random splines, circles and
+    # lemniscates at random phases and speeds, steps, point-to-point moves (cspr_gym/training_paths.py)
+    - cspr_gym.training_paths.TrainingPaths: {smooth: 0.3, fast: 0.2, curves: 0.2, steps: 0.15, moves: 0.15}
+    # the agent's force (|F| <= 20 N per axis) corrects a PD law (error limited to 0.2 m) with acceleration
+    # feed-forward at the measured pose; the commanded tensions are projected onto [T_min + 0.4 N, T_max - 5 N]
+    # (clipped), then Eq. 15 with the reference's motor motion (cspr_gym/bounded_residual.py)
+    - cspr_gym.bounded_residual.BoundedResidualFeedback:
+        {limit: 20.0, bandwidth: 10.0, error_limit: 0.2, margin_low: 0.4, margin_high: 5.0, projection: clip,
+         motor_motion: reference}
+    # it observes only p_ref - p, v_ref - v and their clamped integral (symlog, 1 mm, 1 cm/s, 0.1 mm·s resolution),
+    # clipped at 0.5 m and 2 m/s so that a step's distance to go stays visible: with zero errors it adds a constant
+    # that the integral removes
     - cspr_gym.wrappers.TrackingErrorObservation:
-        {integral: true, keep: [], error_limit: 0.1, velocity_error_limit: 1.0, integral_limit: 0.02,
+        {integral: true, keep: [], error_limit: 0.5, velocity_error_limit: 2.0, integral_limit: 0.02,
          resolution: [0.001, 0.01, 0.0001]}
+    # the tracking term on a log scale, -0.2·log(1 + |e|/1 mm), instead of the env's -10·|e|
+    - cspr_gym.bounded_residual.LogTrackingReward: {weight: 0.2, scale: 0.001}
+    # the plant's tensions outside [T_min, T_max] cost 0.5 per N (worst over the step), a slack cable 1 per step
+    - cspr_gym.bounded_residual.PlantBoundsCost: {weight: 0.5, slack_penalty: 1.0}
+    # +1 per step alive, -300 for leaving the workspace (the env's reward is never positive)
     - cspr_gym.wrappers.AliveBonus: {bonus: 1.0, termination_penalty: 300.0}
   normalize: "{'norm_obs': True, 'norm_reward': True}"
   n_steps: 512

@@ -1,0 +1,304 @@
+"""The distribution of reference paths an RL agent trains on, and the wrapper that draws from it.
+
+The leaderboard asks a controller for smooth paths, paths whose inverse-dynamics tensions leave
+[T_min, T_max] (the bounds bind), fast and slow motions, steps and point-to-point moves, closed
+curves started anywhere on them. :func:`sample_training_path` draws one path of five families,
+each with its own ranges (:class:`TrainingPathConfig`):
+
+* ``smooth``: a random cubic spline as :func:`cspr_gym.references.random_reference` draws them
+  (feasible with a 2 N margin), but with motion times from 2 to 6 s;
+* ``fast``: random splines with short motion times (1.5-4 s) and no feasibility check, so
+  that the inverse-dynamics tensions often leave the bounds;
+* ``curves``: horizontal circles and Gerono lemniscates of random centre, size, start phase and
+  motion time (1.2-6 s), part of a turn to 1.5 turns;
+* ``steps``: a position step (:class:`cspr_gym.references.Step`) between two random points of
+  the core box, 0.1-1.1 m long, half of them vertical;
+* ``moves``: 1-4 rest-to-rest point-to-point moves (:class:`MoveSequence`) of 0.3-2 s with
+  dwells, half of them vertical up-and-down sequences.
+
+Nothing is drawn by name: no ``random-<seed>`` path of the leaderboard (or any other named
+path) is ever a training path. The paths come from a generator the caller seeds;
+:class:`TrainingPaths` seeds its own at the env's first seeded reset, so a run's paths repeat
+exactly with its seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import ArrayLike
+
+from cspr_gym.params import RobotParams
+from cspr_gym.references import (
+    CircleCurve,
+    FloatArray,
+    GeronoCurve,
+    Polyline,
+    RandomPathConfig,
+    Reference,
+    SplineCurve,
+    Step,
+    TimedPath,
+    is_feasible,
+    quintic_timing,
+)
+from cspr_gym.wrappers import wrapper_specs
+
+#: The families of :func:`sample_training_path`, in the order of :class:`TrainingPathConfig`'s weights.
+FAMILIES = ("smooth", "fast", "curves", "steps", "moves")
+#: Seeds of the agent's *selection* paths (``cspr train``'s evaluation callback): one path per
+#: seed, ``validation_paths(VALIDATION_SEED + k)``. Training draws its paths from the training
+#: envs' generators (seeded with the run's seed), never with these seeds.
+VALIDATION_SEED = 1_000_000
+#: Seeds of the paths that compare agents and controllers after training (``cspr agent-report
+#: --test-paths``, docs/rl.md): ``validation_paths(TEST_SEED + k)``, never trained or selected on.
+TEST_SEED = 2_000_000
+
+
+class MoveSequence(Reference):
+    """Rest-to-rest straight moves through ``waypoints`` (m), each with the 5th-degree timing law.
+
+    Move k goes from waypoint k to k + 1 in ``move_times[k]`` s and is followed by a dwell of
+    ``dwells[k]`` s; the sequence starts after ``rest_before`` s at the first waypoint. The path
+    is the polyline of the waypoints (a move that comes back along a segment adds nothing to it).
+    """
+
+    def __init__(
+        self,
+        waypoints: ArrayLike,
+        move_times: ArrayLike,
+        dwells: ArrayLike,
+        rest_before: float = 0.5,
+        name: str = "moves",
+        params: RobotParams | None = None,
+    ) -> None:
+        w = np.asarray(waypoints, dtype=float)
+        if w.ndim != 2 or w.shape[1] != 3 or w.shape[0] < 2 or not np.all(np.isfinite(w)):
+            raise ValueError(f"waypoints must be a finite (K >= 2, 3) array (m), got shape {w.shape}")
+        times, rests = np.asarray(move_times, dtype=float), np.asarray(dwells, dtype=float)
+        if times.shape != (w.shape[0] - 1,) or not np.all(np.isfinite(times)) or np.any(times <= 0.0):
+            raise ValueError(f"move_times must be {w.shape[0] - 1} positive times (s), got {move_times!r}")
+        if rests.shape != times.shape or not np.all(np.isfinite(rests)) or np.any(rests < 0.0):
+            raise ValueError(f"dwells must be {times.size} non-negative times (s), got {dwells!r}")
+        if not (math.isfinite(rest_before) and rest_before >= 0.0):
+            raise ValueError(f"rest_before must be a non-negative time (s), got {rest_before!r}")
+        self.name = name
+        self.waypoints = w
+        self.move_times = times
+        #: Start time of each move (s).
+        self.starts = rest_before + np.concatenate([[0.0], np.cumsum(times + rests)[:-1]])
+        self.duration = float(rest_before + np.sum(times + rests))
+        self.motion_start, self.motion_end = float(rest_before), float(self.starts[-1] + times[-1])
+        self.initial_position = w[0].copy()
+        self.path = Polyline(w)
+        self.check_inside((params or RobotParams()).workspace)
+
+    def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position, velocity, acceleration at time(s) t, each ``(..., 3)``."""
+        tt = np.asarray(t, dtype=float)
+        k = np.clip(np.searchsorted(self.starts, tt, side="right") - 1, 0, len(self.move_times) - 1)
+        duration = self.move_times[k]
+        s, ds, dds = quintic_timing((tt - self.starts[k]) / duration)
+        delta = self.waypoints[k + 1] - self.waypoints[k]
+        before = (tt < self.starts[0])[..., None]
+        p = np.where(before, self.waypoints[0], self.waypoints[k] + s[..., None] * delta)
+        v = np.where(before, 0.0, (ds / duration)[..., None] * delta)
+        a = np.where(before, 0.0, (dds / duration**2)[..., None] * delta)
+        return p, v, a
+
+
+@dataclass(frozen=True)
+class TrainingPathConfig:
+    """Weights of the families (any non-negative numbers, normalized) and the box of the paths (m)."""
+
+    smooth: float = 0.3
+    fast: float = 0.2
+    curves: float = 0.2
+    steps: float = 0.15
+    moves: float = 0.15
+    #: The box every waypoint, step end and curve centre is drawn in (the random paths' box).
+    x_range: tuple[float, float] = (-0.35, 0.35)
+    y_range: tuple[float, float] = (-0.25, 0.45)
+    z_range: tuple[float, float] = (-1.3, -0.4)
+    max_attempts: int = 100
+
+    def __post_init__(self) -> None:
+        weights = self.weights
+        if not all(math.isfinite(w) and w >= 0.0 for w in weights) or sum(weights) <= 0.0:
+            raise ValueError(
+                f"family weights must be finite, >= 0 and not all 0, got {dict(zip(FAMILIES, weights, strict=True))}"
+            )
+        for name in ("x_range", "y_range", "z_range"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"{name} must be (low, high) with low < high (m), got {getattr(self, name)!r}")
+        if self.max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1, got {self.max_attempts}")
+
+    @property
+    def weights(self) -> tuple[float, ...]:
+        """The families' weights, in the order of :data:`FAMILIES`."""
+        return tuple(float(getattr(self, f)) for f in FAMILIES)
+
+    def box(self) -> tuple[FloatArray, FloatArray]:
+        """Low and high corner of the box (m)."""
+        return (
+            np.array([self.x_range[0], self.y_range[0], self.z_range[0]]),
+            np.array([self.x_range[1], self.y_range[1], self.z_range[1]]),
+        )
+
+
+def _spline(
+    rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams, times: tuple[float, float]
+) -> Reference:
+    lo, hi = cfg.box()
+    k = int(rng.integers(3, 6))
+    waypoints = rng.uniform(lo, hi, size=(k, 3))
+    if np.any(np.linalg.norm(np.diff(waypoints, axis=0), axis=1) < 0.05):
+        raise ValueError("waypoints too close")
+    return TimedPath(SplineCurve(waypoints), float(rng.uniform(*times)), 1.0, 1.0, prm.workspace, "training-spline")
+
+
+def _smooth(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
+    ref = _spline(rng, cfg, prm, (2.0, 6.0))
+    if not is_feasible(ref, prm, RandomPathConfig().tension_margin):
+        raise ValueError("not feasible")
+    return ref
+
+
+def _fast(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
+    return _spline(rng, cfg, prm, (1.5, 4.0))
+
+
+def _curves(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
+    lo, hi = cfg.box()
+    size = float(rng.uniform(0.1, 0.45))
+    centre = (float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.05, 0.25)), float(rng.uniform(lo[2], hi[2])))
+    phase = float(rng.uniform(0.0, 2.0 * math.pi))
+    curve: Any
+    if rng.random() < 0.6:
+        curve = CircleCurve(centre, size, phase, turns=float(rng.uniform(0.5, 1.5)))
+    else:
+        curve = GeronoCurve(centre, size, phase)
+    motion = float(rng.uniform(1.2, 6.0))
+    return TimedPath(curve, motion, float(rng.uniform(0.3, 1.0)), 1.0, prm.workspace, "training-curve")
+
+
+def _two_points(rng: np.random.Generator, cfg: TrainingPathConfig, vertical: bool) -> tuple[FloatArray, FloatArray]:
+    lo, hi = cfg.box()
+    a = rng.uniform(lo, hi)
+    if vertical:
+        b = a.copy()
+        b[2] = rng.uniform(lo[2], hi[2])
+    else:
+        b = rng.uniform(lo, hi)
+    return a, b
+
+
+def _steps(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
+    a, b = _two_points(rng, cfg, vertical=bool(rng.random() < 0.5))
+    size = float(np.linalg.norm(b - a))
+    if not 0.1 <= size <= 1.1:
+        raise ValueError("step size out of range")
+    return Step(a, b, float(rng.uniform(2.0, 3.0)), prm.workspace, "training-step")
+
+
+def _moves(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
+    n = int(rng.integers(1, 5))
+    lo, hi = cfg.box()
+    if rng.random() < 0.5:  # vertical up-and-down sequence at one (x, y)
+        xy = rng.uniform(lo[:2], hi[:2])
+        points = [np.array([*xy, z]) for z in rng.uniform(lo[2], hi[2], size=n + 1)]
+    else:
+        points = list(rng.uniform(lo, hi, size=(n + 1, 3)))
+    w = np.array(points)
+    if np.any(np.linalg.norm(np.diff(w, axis=0), axis=1) < 0.05):
+        raise ValueError("waypoints too close")
+    times = rng.uniform(0.3, 2.0, size=n)
+    dwells = rng.uniform(0.0, 1.0, size=n)
+    dwells[-1] = max(dwells[-1], 0.5)  # the last move is followed by a rest long enough to settle
+    return MoveSequence(w, times, dwells, float(rng.uniform(0.2, 0.8)), "training-moves", prm)
+
+
+_DRAW = {"smooth": _smooth, "fast": _fast, "curves": _curves, "steps": _steps, "moves": _moves}
+
+
+def sample_training_path(
+    rng: np.random.Generator, params: RobotParams | None = None, config: TrainingPathConfig | None = None
+) -> tuple[str, Reference]:
+    """One training path: ``(family, reference)``, the family drawn by the config's weights, the
+    path redrawn until it lies inside the workspace (and, for ``smooth``, is feasible)."""
+    prm = params or RobotParams()
+    cfg = config or TrainingPathConfig()
+    weights = np.asarray(cfg.weights) / sum(cfg.weights)
+    family = FAMILIES[int(rng.choice(len(FAMILIES), p=weights))]
+    for _ in range(cfg.max_attempts):
+        try:
+            return family, _DRAW[family](rng, cfg, prm)
+        except ValueError:
+            continue
+    raise ValueError(f"no {family} training path inside the workspace in {cfg.max_attempts} attempts")
+
+
+def validation_paths(
+    first_seed: int, count: int, params: RobotParams | None = None, config: TrainingPathConfig | None = None
+) -> list[Reference]:
+    """``count`` paths of the training distribution, path k drawn from ``default_rng(first_seed + k)``
+    and named ``validation-<seed>-<family>``: a fixed selection set of the same kind as training."""
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    out = []
+    for k in range(count):
+        family, ref = sample_training_path(np.random.default_rng(first_seed + k), params, config)
+        ref.name = f"validation-{first_seed + k}-{family}"
+        out.append(ref)
+    return out
+
+
+#: Wrappers that choose the training episodes' paths: an evaluation (or a deployment) leaves them out.
+PATH_WRAPPERS = ("cspr_gym.training_paths.TrainingPaths",)
+
+
+def evaluation_wrappers(spec: object) -> list[dict[str, dict[str, Any]]]:
+    """rl-zoo's ``env_wrapper`` specification without the wrappers that draw training paths."""
+    return [{name: kwargs} for name, kwargs in wrapper_specs(spec) if name not in PATH_WRAPPERS]
+
+
+class TrainingPaths(gym.Wrapper[Any, Any, Any, Any]):
+    """A new path of the training distribution at every reset (``options["reference"]``).
+
+    Arguments: the family weights of :class:`TrainingPathConfig` (``smooth``, ``fast``,
+    ``curves``, ``steps``, ``moves``). The wrapper's generator is seeded at the first reset
+    that gets a seed (SB3 seeds env i of a run with ``seed + i``), so the paths repeat with the
+    run's seed; ``info["training_family"]`` names the family of the episode's path. A reset
+    given its own ``options["reference"]`` keeps it. Place it directly around the env (or its
+    Monitor): it changes no observation, action or reward.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], **weights: float) -> None:
+        super().__init__(env)
+        known = {f.name for f in fields(TrainingPathConfig)}
+        unknown = sorted(set(weights) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainingPaths arguments {unknown}; expected family weights {list(FAMILIES)}")
+        self.config = TrainingPathConfig(**weights)  # type: ignore[arg-type]
+        self._rng: np.random.Generator | None = None
+        self.family: str | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset the env on a new training path."""
+        if seed is not None or self._rng is None:
+            self._rng = np.random.default_rng(seed)
+        opts = dict(options or {})
+        if "reference" not in opts:
+            nominal = getattr(self.env.unwrapped, "nominal_params", None)
+            self.family, opts["reference"] = sample_training_path(self._rng, nominal, self.config)
+        else:
+            self.family = None
+        obs, info = self.env.reset(seed=seed, options=opts)
+        info["training_family"] = self.family
+        return obs, info
