@@ -197,6 +197,7 @@ def test_wrapper_specs_follow_rl_zoo() -> None:
         "TrainingPaths",
         "BoundedResidualFeedback",
         "TrackingErrorObservation",
+        "LogTrackingReward",
         "PlantBoundsCost",
         "AliveBonus",
     ]
