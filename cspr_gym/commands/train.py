@@ -39,6 +39,8 @@ import os
 import shlex
 import sys
 import time
+import types
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -127,24 +129,34 @@ def _field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+#: Fields of :class:`Args` whose value is one of a fixed set.
+CHOICES: dict[str, tuple[str, ...]] = {"algo": ALGOS, "vec_env": VEC_ENVS, "eval_paths": EVAL_PATHS}
+
+
+def _value_type(annotation: Any) -> type:
+    """The type a flag's text converts to: the field's type, ``X`` for ``X | None``."""
+    union = typing.get_origin(annotation) in (typing.Union, types.UnionType)
+    kinds = [a for a in typing.get_args(annotation) if a is not type(None)] if union else [annotation]
+    if len(kinds) != 1 or kinds[0] not in (bool, int, float, str):
+        raise TypeError(f"Args field of type {annotation!r} has no command-line form")
+    return kinds[0]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """One option per field of :class:`Args`, its docstring as help."""
+    """One option per field of :class:`Args`, typed by its annotation, its docstring as help."""
     docs = _field_docs(Args)
+    hints = typing.get_type_hints(Args)
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
         default = f.default
         doc = docs.get(f.name, "")
         help_text = doc if "default" in doc else f"{doc} (default: {default})"
-        if isinstance(default, bool):
+        kind = _value_type(hints[f.name])
+        if kind is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
-        elif f.name == "algo":
-            parser.add_argument(flag, choices=ALGOS, default=default, help=help_text)
-        elif f.name == "vec_env":
-            parser.add_argument(flag, choices=VEC_ENVS, default=default, help=help_text)
-        elif f.name == "eval_paths":
-            parser.add_argument(flag, choices=EVAL_PATHS, default=default, help=help_text)
+        elif f.name in CHOICES:
+            parser.add_argument(flag, choices=CHOICES[f.name], default=default, help=help_text)
         else:
-            kind = int if "int" in str(f.type) else str
             parser.add_argument(flag, type=kind, default=default, help=help_text)
 
 
