@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from cspr_gym.params import RobotParams
 from cspr_gym.references import make_reference
@@ -45,3 +48,35 @@ def test_reference_drawn_over_the_mass_and_red_cable_explained() -> None:
     _frame(renderer, [20.0, 30.0, 40.0])  # a second frame replaces the legend instead of stacking one
     assert len(renderer.fig.legends) == 1
     assert "cable outside [T_min, T_max]" not in [t.get_text() for t in renderer._legend.get_texts()]
+
+
+@pytest.mark.slow
+def test_record_video_plays_in_real_time(tmp_path: Path) -> None:
+    """Gymnasium's RecordVideo at the env's render_fps: a 3 s episode makes a 3 s video."""
+    pytest.importorskip("moviepy")
+    import gymnasium as gym
+
+    import cspr_gym  # noqa: F401
+
+    env = gym.make("CSPR-v0", reference="hold", frame_skip=20, render_mode="rgb_array")  # 40 ms steps
+    videos = tmp_path / "videos"
+    env = gym.wrappers.RecordVideo(env, str(videos), episode_trigger=lambda episode: episode == 0)
+    env.reset(seed=0)
+    hold = np.asarray(env.unwrapped.reference.initial_position)  # type: ignore[attr-defined]
+    from cspr_gym.physics import holding_torques
+
+    torques = holding_torques(hold, env.unwrapped.params).astype(np.float32)  # type: ignore[attr-defined]
+    steps = 0
+    while True:
+        _, _, terminated, truncated, _ = env.step(torques)
+        steps += 1
+        if terminated or truncated:
+            break
+    env.close()
+    (video,) = videos.glob("*.mp4")
+    from moviepy import VideoFileClip
+
+    with VideoFileClip(str(video)) as clip:
+        assert clip.fps == pytest.approx(25.0)
+        assert clip.duration == pytest.approx(3.0, abs=0.1)  # the hold path's 3 s
+    assert steps == 75
