@@ -10,7 +10,7 @@ in :data:`SCENARIOS`.
   beyond f_v, no delay, no disturbance; controllers know it exactly. Bit-identical to the plain
   ``CSPR-v0``.
 * ``realistic``: what a lab robot of this size does to a controller built from Table 1. The
-  values and the reasons are in :data:`REALISTIC_REASONS` and in the README.
+  values and the reasons are in :data:`REALISTIC_REASONS` and in docs/scenarios.md.
 * ``randomized``: ``realistic`` with the true robot drawn at every reset from ranges that contain
   the ``realistic`` robot (domain randomization for RL training).
 """

@@ -9,7 +9,7 @@ Which controller tracks this robot best, within its tension bounds, and at what 
 Writes ``DIR/leaderboard.md``, ``.csv``, ``.json`` (one row per controller × reference × scenario,
 every metric of ``cspr evaluate`` as mean and standard deviation over the seeds) and PNG plots.
 Episodes run in parallel with joblib; ``--backend`` picks joblib's backend, so the same code runs
-on a Ray or Dask cluster (see the README). A controller that raises is reported as failed in its
+on a Ray or Dask cluster (see docs/leaderboard.md). A controller that raises is reported as failed in its
 rows; the rest of the table is still produced.
 """
 

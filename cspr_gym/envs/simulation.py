@@ -31,7 +31,7 @@ FloatArray = NDArray[np.float64]
 _FLOAT_DTYPES = (np.dtype(np.float64), np.dtype(np.float32))
 
 #: From this many robots on, a Simulation steps them in threads by default (at most MAX_THREADS;
-#: the README's speed page shows the measurements behind it).
+#: docs/speed.md shows the measurements behind it).
 PARALLEL_MIN_ROBOTS = 256
 MAX_THREADS = 8
 
