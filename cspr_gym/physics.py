@@ -394,15 +394,23 @@ def _rk4(
     prm: FloatArray,
     h: float,
     w: FloatArray,
+    known: int,
 ) -> None:
     """One classical RK4 step of length h (s) of the state ``s[ST_STATE]``, in place; the taut
-    set is fixed for the step. ``s``: (N_STAGES, N_STATE) stages; ``w``: (WORK_ROWS, 3) scratch."""
+    set is fixed for the step. ``s``: (N_STAGES, N_STATE) stages; ``w``: (WORK_ROWS, 3) scratch.
+
+    ``known`` >= 0: the first stage is already computed for this state, torque and force (by
+    :func:`_outputs_rows`, which returned this candidate mask): ``s[ST_K1]`` and the tensions in
+    ``w`` are reused instead of computed again (the same numbers). -1: compute it."""
     x = ST_STATE
     carried = w[0]  # tension impulse of each cable over the step (RK4 weights), N·s
     o = 1
     t_row = o + DERIV_TENSIONS
-    candidate = _candidate_mask(s, x, prm, w, o)
-    _derivative_rows(s, x, ST_K1, torque, force, prm, candidate, w, o)
+    if known >= 0:
+        candidate = known
+    else:
+        candidate = _candidate_mask(s, x, prm, w, o)
+        _derivative_rows(s, x, ST_K1, torque, force, prm, candidate, w, o)
     for i in range(3):
         carried[i] = h / 6.0 * w[t_row, i]
     for j in range(N_STATE):
@@ -446,10 +454,13 @@ def _outputs(
 
 
 @njit_noalloc
-def _outputs_rows(s: FloatArray, torque: FloatArray, force: FloatArray, prm: FloatArray, w: FloatArray) -> None:
-    """Instantaneous tensions of the robot at ``s[ST_STATE]``, left in ``w[1 + DERIV_TENSIONS]`` (N)."""
+def _outputs_rows(s: FloatArray, torque: FloatArray, force: FloatArray, prm: FloatArray, w: FloatArray) -> int:
+    """Instantaneous tensions of the robot at ``s[ST_STATE]``, left in ``w[1 + DERIV_TENSIONS]`` (N),
+    with the state derivative in ``s[ST_K1]``: the first RK4 stage from this state under the same
+    torque and force (see :func:`_rk4`'s ``known``). Returns the candidate mask it used."""
     candidate = _candidate_mask(s, ST_STATE, prm, w, 1)
     _derivative_rows(s, ST_STATE, ST_K1, torque, force, prm, candidate, w, 1)
+    return candidate
 
 
 @njit_noalloc
@@ -465,26 +476,30 @@ def step_robot(
     slack: NDArray[np.bool_],
     w: FloatArray,
     s: FloatArray,
-) -> None:
+    known: int = -1,
+) -> int:
     """Advance robot n (``states[n]``, in place) by ``dt`` (s) with zero-order-hold torques.
 
     ``torque`` (3,) in N·m, external ``force`` on the mass (3,) in N, ``prm`` from
     :func:`pack_params`; ``w`` (WORK_ROWS, 3) and ``s`` (N_STAGES, N_STATE) are scratch. On
     return ``tensions[n]`` and ``slack[n]`` hold the cable tensions (N) and slack flags at the
-    end of the step.
+    end of the step. Returns a mask to pass as ``known`` to the next call for the same robot
+    under the same torque, force and parameters, with ``w`` and ``s`` untouched in between: it
+    then reuses the derivative already computed at that state (-1, the default, computes it).
     """
     for j in range(N_STATE):
         s[ST_STATE, j] = states[n, j]
     h = dt / substeps
-    for _ in range(substeps):
-        _rk4(s, torque, force, prm, h, w)
-    _outputs_rows(s, torque, force, prm, w)
+    for k in range(substeps):
+        _rk4(s, torque, force, prm, h, w, known if k == 0 else -1)
+    mask = _outputs_rows(s, torque, force, prm, w)
     for j in range(N_STATE):
         states[n, j] = s[ST_STATE, j]
     for i in range(3):
         t = w[1 + DERIV_TENSIONS, i]
         tensions[n, i] = t
         slack[n, i] = t <= 0.0
+    return mask
 
 
 @njit
@@ -781,9 +796,32 @@ def motion_torques(
     return out.reshape(shape)
 
 
+def feedforward(
+    p: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike, params: RobotParams
+) -> tuple[FloatArray, FloatArray]:
+    """Full inverse dynamics of a reference motion (p, ṗ, p̈) (m, m/s, m/s²): the tensions (N) by
+    Eq. 1 and the motor torques (N·m) by Eq. 15, in one pass over the poses; the numbers of
+    :func:`inverse_dynamics_tensions` and :func:`motion_torques`.
+
+    Raises ``numpy.linalg.LinAlgError`` where V is singular (the mass in the anchors' plane).
+    """
+    shape, (pts, vel, acc) = _rows(
+        _as_points(p), _as_points(velocity, "velocity"), _as_points(acceleration, "acceleration")
+    )
+    prm = _packed(params)
+    w = np.empty((8, 3))
+    tensions = np.empty_like(pts)
+    _inverse_dynamics_rows(pts, acc, prm, tensions, w)
+    if not _all_finite(tensions):
+        raise np.linalg.LinAlgError("Singular matrix: the structure matrix V(p) is singular")
+    torques = np.empty_like(pts)
+    motion_torques_rows(tensions, pts, vel, acc, prm, torques, w)
+    return tensions.reshape(shape), torques.reshape(shape)
+
+
 def feedforward_torques(p: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike, params: RobotParams) -> FloatArray:
     """Full inverse dynamics of a reference motion: tensions by Eq. 1, then torques by Eq. 15."""
-    return motion_torques(inverse_dynamics_tensions(p, acceleration, params), p, velocity, acceleration, params)
+    return feedforward(p, velocity, acceleration, params)[1]
 
 
 def forward_kinematics(angles: ArrayLike, params: RobotParams) -> FloatArray:

@@ -102,7 +102,7 @@ class Residual:
         s = self.structure
         p = obs[..., s["reference_position"]]
         v, acc = obs[..., s["reference_velocity"]], obs[..., s["reference_acceleration"]]
-        torque = physics.feedforward_torques(p, v, acc, self.params)
+        t_ff, torque = physics.feedforward(p, v, acc, self.params)  # Eq. 1, Eq. 15
         if self.mode == "torque":
             extra_tensions = self.limit * a / self.radius
         else:
@@ -111,7 +111,6 @@ class Residual:
             matrix = physics.structure_matrix(p, self.params)
             extra_tensions = np.linalg.solve(matrix, (-self.limit * a)[..., None])[..., 0]  # Eq. 1
         if self.bound_tensions:
-            t_ff = physics.inverse_dynamics_tensions(p, acc, self.params)
             extra_tensions = np.clip(extra_tensions, self.params.tension_min - t_ff, self.params.tension_max - t_ff)
         return torque, self.radius * extra_tensions  # r·ΔT (Eq. 15)
 

@@ -260,7 +260,8 @@ def make_envs(
             raise ValueError("fixed references need single envs: use vec_env='dummy'")
         if monitor_dir is not None:
             os.makedirs(monitor_dir, exist_ok=True)
-        native = CSPRVecEnv.make(n_envs, reward_dtype=np.float64, **env_kwargs)  # cast after the wrappers
+        # float64 rewards, cast after the wrappers; no per-step info entries: training reads none
+        native = CSPRVecEnv.make(n_envs, info_keys=(), reward_dtype=np.float64, **env_kwargs)
         native.seed(seed)
         monitor = os.path.join(monitor_dir, "native") if monitor_dir is not None else None
         return apply_vec_wrappers(VecMonitor(native, filename=monitor), wrappers)

@@ -142,8 +142,9 @@ def advance(
         torque = acting[n]
         f = force[n]
         prm = packed[n]
+        known = -1  # later periods reuse the derivative the last one ended with (same torque and force)
         for _ in range(periods):
-            physics.step_robot(state, n, torque, f, prm, dt, substeps, tensions, slack, w, s)
+            known = physics.step_robot(state, n, torque, f, prm, dt, substeps, tensions, slack, w, s, known)
             for i in range(3):
                 t = tensions[n, i]
                 v = _maximum(t_min - t, 0.0) + _maximum(t - t_max, 0.0)
