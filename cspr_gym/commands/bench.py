@@ -10,11 +10,11 @@ Measures, on this machine and in this run:
 * the native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``) at
   N = 1, 64, 1024, 4096 robots: robot-steps/s, with its default threads and, where that is more
   than one, with one thread too;
-* training: SB3's PPO with the first shipped agent's hyperparameters (``train/hyperparams/ppo-residual.yml``:
-  every wrapper of it has a VecEnv form; ``ppo.yml``'s training paths have none)
-  on CSPR-v0 as ``cspr train --vec-env native`` builds it, and the same PPO (n_envs, n_steps,
-  batch, epochs, network, VecNormalize) on ``Pendulum-v1`` in a ``DummyVecEnv``: env-steps/s of
-  ``learn``, their ratio, and the share of the learn time spent in the envs;
+* training: SB3's PPO with the shipped ``rl`` agent's hyperparameters
+  (``train/hyperparams/ppo-residual.yml``) on CSPR-v0 as ``cspr train --vec-env native`` builds
+  it, and the same PPO (n_envs, n_steps, batch, epochs, network, VecNormalize) on
+  ``Pendulum-v1`` in a ``DummyVecEnv``: env-steps/s of ``learn``, their ratio, and the share of
+  the learn time spent in the envs;
 * the controllers' control step over one closed-loop episode on the circle: median and p99 of
   the time of ``predict`` (µs), and how many times they fit in the 2 ms control period.
 
@@ -46,6 +46,9 @@ from cspr_gym.sensors import check_count
 
 #: The control period of the paper's robot (s): the real-time budget of one control step.
 BUDGET_S = RobotParams().control_period
+#: The hyperparameter file of the training measurement: the shipped ``rl`` agent's
+#: (baselines/agents/ppo-residual), whose wrappers all have a native vector form.
+TRAIN_HYPERPARAMS = "ppo-residual.yml"
 #: The targets the report prints next to each figure: (comparison, value).
 TARGETS: dict[str, tuple[str, float]] = {
     "env_vs_pendulum": (">=", 1.5),
@@ -202,7 +205,7 @@ def train_steps_per_s(env_id: str, timesteps: int, repeats: int, seed: int) -> t
     in the envs (their ``step_wait`` and ``reset``, VecNormalize included); best of ``repeats``
     fresh models.
 
-    PPO takes the first shipped agent's hyperparameters (``train/hyperparams/ppo-residual.yml``). ``CSPR-v0``:
+    PPO takes the shipped ``rl`` agent's hyperparameters (:data:`TRAIN_HYPERPARAMS`). ``CSPR-v0``:
     the envs of ``cspr train --vec-env native`` (the native vector env, the file's wrappers,
     VecNormalize); ``Pendulum-v1``: a ``DummyVecEnv`` of as many single envs and the same
     VecNormalize. torch runs in one thread, deterministic, as ``cspr train`` sets it.
@@ -216,7 +219,7 @@ def train_steps_per_s(env_id: str, timesteps: int, repeats: int, seed: int) -> t
 
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
-    hp = load_hyperparams(HYPERPARAMS_DIR / "ppo-residual.yml")
+    hp = load_hyperparams(HYPERPARAMS_DIR / TRAIN_HYPERPARAMS)
     n_envs = int(hp.get("n_envs", 1))
     best_rate, share = 0.0, 0.0
     for _ in range(repeats):
