@@ -113,3 +113,12 @@ def test_readme_loop_runs() -> None:
     namespace: dict[str, object] = {}
     exec(compile(code, str(README), "exec"), namespace)
     assert namespace["info"]["tensions"].shape == (3,)  # type: ignore[index]
+
+
+def test_every_readme_python_block_runs() -> None:
+    """The README's examples (evaluate a controller, load the shipped agent into evaluate_policy), as printed."""
+    pytest.importorskip("stable_baselines3")
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(encoding="utf-8"), re.S)
+    assert len(blocks) >= 3
+    for code in blocks[1:]:  # the first is test_readme_loop_runs
+        exec(compile(code, str(README), "exec"), {})
