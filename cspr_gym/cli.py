@@ -41,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError as exc:  # an optional dependency (extra) is missing
         print(f"cspr {args.command}: error: {exc}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:  # Ctrl-C: one line, the shell's code for SIGINT
+        print(f"cspr {args.command}: interrupted", file=sys.stderr)
+        return 130
     return int(result or 0)
 
 

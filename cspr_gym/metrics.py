@@ -63,6 +63,8 @@ METRIC_KEYS = (
     "commanded_time_at_lower_bound_s",
     "commanded_time_at_upper_bound_s",
     "commanded_time_outside_bounds_s",
+    "tension_violation_integral_ns",
+    "tension_violation_max_n",
     "duration_s",
     "steps",
     "terminated",
@@ -333,6 +335,15 @@ def tension_stats(
     )
 
 
+def tension_violation(tensions: ArrayLike, tension_min: float, tension_max: float, dt: float) -> tuple[float, float]:
+    """How far the tensions leave [T_min, T_max]: the integral over time of the violation summed
+    over the cables, Σ_i ∫ max(0, T_min − T_i, T_i − T_max) dt (N·s), and its largest value on any
+    cable (N). Both 0 when every tension stays within the bounds."""
+    tn = np.asarray(tensions, dtype=float)
+    violation = np.maximum(0.0, np.maximum(tension_min - tn, tn - tension_max))
+    return float(violation.sum() * dt), float(violation.max(initial=0.0))
+
+
 def compute_time_stats(compute_times: ArrayLike) -> tuple[float | None, float | None]:
     """Mean and 99th percentile of the per-step compute times, in µs (input in s)."""
     c = np.asarray(compute_times, dtype=float)
@@ -398,6 +409,9 @@ def episode_metrics(episode: Episode, bound_tolerance: float = BOUND_TOLERANCE_N
             episode.commanded_tensions, no_slack, episode.tension_min, episode.tension_max, episode.dt, bound_tolerance
         )
     ct_mean, ct_p99 = compute_time_stats(episode.compute_times)
+    violation_ns, violation_max = tension_violation(
+        episode.tensions, episode.tension_min, episode.tension_max, episode.dt
+    )
     values: dict[str, float | None] = {
         "contour_error_max_m": ce_max,
         "contour_error_rms_m": ce_rms,
@@ -425,6 +439,8 @@ def episode_metrics(episode: Episode, bound_tolerance: float = BOUND_TOLERANCE_N
         "commanded_time_at_lower_bound_s": None if commanded is None else commanded.time_at_lower_bound,
         "commanded_time_at_upper_bound_s": None if commanded is None else commanded.time_at_upper_bound,
         "commanded_time_outside_bounds_s": None if commanded is None else commanded.time_outside_bounds,
+        "tension_violation_integral_ns": violation_ns,
+        "tension_violation_max_n": violation_max,
         "duration_s": float(episode.time[-1]),
     }
     out: dict[str, float | int | None] = {key: _json_float(v) for key, v in values.items()}

@@ -4,6 +4,10 @@ The paper's four tests (Section 4.2) with the gaps it leaves filled as stated in
 a fixed ``hold`` point, and a seeded generator of random smooth feasible paths. Every reference
 also carries its geometric path (a fine polyline) for the contour error, and is checked
 against the robot's workspace when it is built.
+
+Further down: what a path needs (:func:`tension_needs`, inverse dynamics), the contract every
+path is checked against (:func:`check_reference`), more geometries, paths from waypoints and
+from sampled positions, and the leaderboard's path families (:data:`FAMILIES`).
 """
 
 from __future__ import annotations
@@ -290,6 +294,8 @@ class Reference(ABC):
         times = np.linspace(0.0, self.duration, max(int(self.duration / 1e-3), 2))
         low, high = workspace.low, workspace.high
         for pts in (self.positions(times), self.path.vertices, self.initial_position[None]):
+            if not np.all(np.isfinite(pts)):
+                raise ValueError(f"reference {self.name!r} is not finite (NaN or inf) at some time or path point")
             k = _first_outside(np.ascontiguousarray(pts, dtype=np.float64), low, high)
             if k < 0:
                 continue
@@ -645,9 +651,12 @@ def make_reference(reference: str | Reference, params: RobotParams | None = None
             return random_reference(seed, params)
         if reference in REFERENCES:
             return REFERENCES[reference](ws)
+        in_family = family_reference(reference, params)  # the paths of FAMILIES, below
+        if in_family is not None:
+            return in_family
     raise ValueError(
         f"unknown reference {reference!r}; expected a Reference or one of {sorted(REFERENCES)} or 'random-<seed>' "
-        "(and, as an env's reference, 'random': a new random path every reset)"
+        "or a path of FAMILIES (and, as an env's reference, 'random': a new random path every reset)"
     )
 
 
@@ -708,3 +717,504 @@ def random_reference(seed: int, params: RobotParams | None = None, config: Rando
             continue
         return ref
     raise ValueError(f"no feasible random path found in {cfg.max_attempts} attempts (seed {seed})")
+
+
+# --- what a path needs: inverse-dynamics tensions -----------------------------------------
+
+
+@dataclass(frozen=True)
+class TensionNeeds:
+    """The tensions a robot needs to follow a reference exactly (inverse dynamics, Eq. 1).
+
+    Sampled every ``dt`` over the whole reference, rests included. A step's reference has no
+    velocity or acceleration (it is not a feasible motion), so its needs are those of its rests.
+    """
+
+    #: Smallest and largest tension of any cable (N).
+    tension_min_n: float
+    tension_max_n: float
+    #: Time with at least one cable below T_min / above T_max (s).
+    time_below_min_s: float
+    time_above_max_s: float
+
+    @property
+    def leaves_bounds(self) -> bool:
+        """True if the exact motion needs tensions outside [T_min, T_max] at some time."""
+        return self.time_below_min_s > 0.0 or self.time_above_max_s > 0.0
+
+
+def tension_needs(reference: Reference, params: RobotParams | None = None, dt: float = 2e-3) -> TensionNeeds:
+    """:class:`TensionNeeds` of ``reference`` for robot ``params`` (default: the paper's), every ``dt`` s.
+
+    Raises ValueError where the structure matrix is singular (the mass in the anchors' plane).
+    """
+    prm = params or RobotParams()
+    times = np.arange(0.0, reference.duration + 0.5 * dt, _positive_time(dt, "dt"))
+    p, _, a = reference.sample(times)
+    try:
+        t = inverse_dynamics_tensions(p, a, prm)
+    except np.linalg.LinAlgError:
+        raise ValueError(
+            f"reference {reference.name!r} crosses the anchors' plane (singular structure matrix)"
+        ) from None
+    return TensionNeeds(
+        tension_min_n=float(t.min()),
+        tension_max_n=float(t.max()),
+        time_below_min_s=float(np.count_nonzero(np.any(t < prm.tension_min, axis=1)) * dt),
+        time_above_max_s=float(np.count_nonzero(np.any(t > prm.tension_max, axis=1)) * dt),
+    )
+
+
+# --- the Reference contract, checked the same way for every path ---------------------------
+
+
+def check_reference(reference: object, params: RobotParams | None = None, source: str | None = None) -> Reference:
+    """``reference`` if it keeps the :class:`Reference` contract, else a ValueError naming it.
+
+    The contract: a :class:`Reference` with a ``name`` (str), a positive finite ``duration`` (s),
+    an ``initial_position`` (3,) (m), a ``path`` (:class:`Polyline`), ``motion_start <=
+    motion_end`` within [0, duration] (s), and ``sample(t)`` returning three finite ``(N, 3)``
+    arrays (m, m/s, m/s²) for N times; inside the robot's workspace at every sampled time.
+    ``source`` names where the path came from, for the messages.
+    """
+    label = source or getattr(reference, "name", None) or type(reference).__name__
+    if not isinstance(reference, Reference):
+        raise ValueError(f"path {label!r} must be a cspr_gym.references.Reference, got {type(reference).__name__}")
+    problems = []
+    if not isinstance(getattr(reference, "name", None), str) or not reference.name:
+        problems.append("name must be a non-empty str")
+    duration = getattr(reference, "duration", None)
+    if not isinstance(duration, (int, float)) or not (math.isfinite(duration) and duration > 0.0):
+        problems.append(f"duration must be a positive finite time (s), got {duration!r}")
+    start = np.asarray(getattr(reference, "initial_position", None), dtype=object)
+    if start.shape != (3,) or not np.all(np.isfinite(start.astype(float))):
+        problems.append("initial_position must be a finite 3-D point (m)")
+    if not isinstance(getattr(reference, "path", None), Polyline):
+        problems.append("path must be a cspr_gym.references.Polyline of the geometric path")
+    if problems:
+        raise ValueError(f"path {label!r}: " + "; ".join(problems))
+    if not (0.0 <= reference.motion_start <= reference.motion_end <= reference.duration + 1e-9):
+        raise ValueError(
+            f"path {label!r}: need 0 <= motion_start <= motion_end <= duration (s), got "
+            f"{reference.motion_start}, {reference.motion_end}, {reference.duration}"
+        )
+    times = np.linspace(0.0, reference.duration, 257)
+    try:
+        samples = reference.sample(times)
+    except Exception as exc:
+        raise ValueError(f"path {label!r}: sample(t) raised {type(exc).__name__}: {exc}") from exc
+    if not (isinstance(samples, tuple) and len(samples) == 3):
+        raise ValueError(f"path {label!r}: sample(t) must return (position, velocity, acceleration)")
+    for what, arr in zip(("position", "velocity", "acceleration"), samples, strict=True):
+        values = np.asarray(arr, dtype=float)
+        if values.shape != (times.size, 3):
+            raise ValueError(f"path {label!r}: sample(t) {what} has shape {values.shape}, expected ({times.size}, 3)")
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"path {label!r}: sample(t) {what} is not finite at some time")
+    try:
+        reference.check_inside((params or RobotParams()).workspace)
+    except ValueError as exc:
+        raise ValueError(f"path {label!r}: {exc}") from None
+    return reference
+
+
+# --- more geometries (for the `shapes` family and users) -----------------------------------
+
+
+@dataclass(frozen=True)
+class HelixCurve:
+    """Helix about a vertical axis through ``centre`` (x, y): ``turns`` turns counter-clockwise
+    from ``start_angle`` (rad), from ``z_start`` to ``z_end`` (m) at a constant pitch."""
+
+    centre: tuple[float, float]
+    radius: float
+    z_start: float
+    z_end: float
+    turns: float = 2.0
+    start_angle: float = math.pi / 2
+
+    def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
+        span, r, dz = 2.0 * math.pi * self.turns, self.radius, self.z_end - self.z_start
+        ss = np.asarray(s, dtype=float)
+        phi = self.start_angle + span * ss
+        cos, sin, one = np.cos(phi), np.sin(phi), np.ones_like(phi)
+        p = np.stack([self.centre[0] + r * cos, self.centre[1] + r * sin, self.z_start + dz * ss], axis=-1)
+        dp = np.stack([-r * span * sin, r * span * cos, dz * one], axis=-1)
+        ddp = np.stack([-r * span**2 * cos, -r * span**2 * sin, 0.0 * one], axis=-1)
+        return p, dp, ddp
+
+
+@dataclass(frozen=True)
+class RoundedPolygonCurve:
+    """Horizontal rounded polygon with ``sides`` corners: c(φ) = centre + R·(cos φ, sin φ) +
+    ρ·(cos((1 - k)φ), sin((1 - k)φ)), k = ``sides``, ρ = ``roundness``·R/(k - 1)², one turn
+    counter-clockwise from ``start_angle`` (rad). Convex for ``roundness`` < 1; smaller is rounder."""
+
+    centre: tuple[float, float, float]
+    radius: float
+    sides: int = 4
+    roundness: float = 0.75
+    start_angle: float = 0.0
+
+    def __post_init__(self) -> None:
+        _point(self.centre, "centre")
+        if not (self.sides >= 3 and 0.0 <= self.roundness < 1.0 and self.radius > 0.0):
+            raise ValueError(f"need sides >= 3, 0 <= roundness < 1 and radius > 0 (m), got {self}")
+
+    def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
+        span, k = 2.0 * math.pi, self.sides
+        rho = self.roundness * self.radius / (k - 1) ** 2
+        phi = self.start_angle + span * np.asarray(s, dtype=float)
+        psi, w = (1 - k) * phi, (1 - k) * span
+        zero = np.zeros_like(phi)
+        p = np.asarray(self.centre) + np.stack(
+            [self.radius * np.cos(phi) + rho * np.cos(psi), self.radius * np.sin(phi) + rho * np.sin(psi), zero],
+            axis=-1,
+        )
+        dp = np.stack(
+            [
+                -self.radius * span * np.sin(phi) - rho * w * np.sin(psi),
+                self.radius * span * np.cos(phi) + rho * w * np.cos(psi),
+                zero,
+            ],
+            axis=-1,
+        )
+        ddp = np.stack(
+            [
+                -self.radius * span**2 * np.cos(phi) - rho * w**2 * np.cos(psi),
+                -self.radius * span**2 * np.sin(phi) - rho * w**2 * np.sin(psi),
+                zero,
+            ],
+            axis=-1,
+        )
+        return p, dp, ddp
+
+
+@dataclass(frozen=True)
+class SpiralCurve:
+    """Horizontal Archimedean spiral: radius from ``radius_start`` to ``radius_end`` (m) linearly
+    in the angle, ``turns`` turns counter-clockwise from ``start_angle`` (rad)."""
+
+    centre: tuple[float, float, float]
+    radius_start: float
+    radius_end: float
+    turns: float = 2.0
+    start_angle: float = 0.0
+
+    def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
+        ss = np.asarray(s, dtype=float)
+        span, dr = 2.0 * math.pi * self.turns, self.radius_end - self.radius_start
+        phi = self.start_angle + span * ss
+        r = self.radius_start + dr * ss
+        cos, sin, zero = np.cos(phi), np.sin(phi), np.zeros_like(phi)
+        p = np.asarray(self.centre) + np.stack([r * cos, r * sin, zero], axis=-1)
+        # d/ds (r·cos φ) = dr·cos φ - r·span·sin φ; again: -2·dr·span·sin φ - r·span²·cos φ
+        dp = np.stack([dr * cos - r * span * sin, dr * sin + r * span * cos, zero], axis=-1)
+        ddp = np.stack(
+            [-2.0 * dr * span * sin - r * span**2 * cos, 2.0 * dr * span * cos - r * span**2 * sin, zero], axis=-1
+        )
+        return p, dp, ddp
+
+
+@dataclass(frozen=True)
+class SaddleCurve:
+    """A 3-D closed curve on a saddle: the circle of ``radius`` about ``centre`` with
+    z = z_c + ``height``·cos(2φ) (m), one turn counter-clockwise from ``start_angle`` (rad)."""
+
+    centre: tuple[float, float, float]
+    radius: float
+    height: float
+    start_angle: float = 0.0
+
+    def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
+        span, r, h = 2.0 * math.pi, self.radius, self.height
+        phi = self.start_angle + span * np.asarray(s, dtype=float)
+        cos, sin, cos2, sin2 = np.cos(phi), np.sin(phi), np.cos(2 * phi), np.sin(2 * phi)
+        p = np.asarray(self.centre) + np.stack([r * cos, r * sin, h * cos2], axis=-1)
+        dp = span * np.stack([-r * sin, r * cos, -2.0 * h * sin2], axis=-1)
+        ddp = span**2 * np.stack([-r * cos, -r * sin, -4.0 * h * cos2], axis=-1)
+        return p, dp, ddp
+
+
+# --- paths from waypoints and from sampled positions ---------------------------------------
+
+
+def _rest_to_rest(
+    tau: FloatArray, start: FloatArray, delta: FloatArray, move_time: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A straight rest-to-rest move ``start`` → ``start + delta`` with the 5th-degree law at τ ∈ [0, 1]."""
+    s, ds, dds = quintic_timing(tau)
+    mt = move_time[..., None]
+    return start + s[..., None] * delta, ds[..., None] * delta / mt, dds[..., None] * delta / mt**2
+
+
+class WaypointPath(Reference):
+    """Straight moves from waypoint to waypoint, each rest to rest with the 5th-degree timing
+    law, with a dwell (rest) at every waypoint.
+
+    ``waypoints`` (K >= 2, 3) m; ``move_times`` (K - 1,) s, one per move (or one for all);
+    ``dwell_times`` (K,) s at each waypoint, the first before the motion and the last after it
+    (or one for all). Position, velocity and acceleration are continuous (C²); the jerk jumps at
+    every start and end of a move. The geometric path is the polyline through the waypoints.
+    """
+
+    def __init__(
+        self,
+        waypoints: ArrayLike,
+        move_times: ArrayLike,
+        dwell_times: ArrayLike = 0.5,
+        workspace: Workspace | None = None,
+        name: str = "waypoints",
+    ) -> None:
+        w = np.asarray(waypoints, dtype=float)
+        if w.ndim != 2 or w.shape[1] != 3 or w.shape[0] < 2 or not np.all(np.isfinite(w)):
+            raise ValueError(f"path {name!r}: waypoints must be a finite (K >= 2, 3) array (m), got shape {w.shape}")
+        if np.any(np.linalg.norm(np.diff(w, axis=0), axis=1) == 0.0):
+            raise ValueError(f"path {name!r}: consecutive waypoints must differ")
+        moves = np.broadcast_to(np.asarray(move_times, dtype=float), (w.shape[0] - 1,)).copy()
+        dwells = np.broadcast_to(np.asarray(dwell_times, dtype=float), (w.shape[0],)).copy()
+        if not (np.all(np.isfinite(moves)) and np.all(moves > 0.0)):
+            raise ValueError(f"path {name!r}: move_times must be positive times (s), got {moves.tolist()}")
+        if not (np.all(np.isfinite(dwells)) and np.all(dwells >= 0.0)):
+            raise ValueError(f"path {name!r}: dwell_times must be non-negative times (s), got {dwells.tolist()}")
+        self.name = name
+        self.waypoints, self.move_times, self.dwell_times = w, moves, dwells
+        # Move j starts after the dwells 0..j and the moves 0..j-1.
+        self._move_starts = np.cumsum(dwells[:-1]) + np.concatenate([[0.0], np.cumsum(moves[:-1])])
+        self.duration = float(dwells.sum() + moves.sum())
+        self.motion_start = float(dwells[0])
+        self.motion_end = self.duration - float(dwells[-1])
+        self.initial_position = w[0].copy()
+        self.path = Polyline(w)
+        self.check_inside(workspace or RobotParams().workspace)
+
+    def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position, velocity, acceleration at time(s) t, each ``(..., 3)``."""
+        tt = np.asarray(t, dtype=float)
+        j = np.clip(np.searchsorted(self._move_starts, tt, side="right") - 1, 0, self.move_times.size - 1)
+        tau = (tt - self._move_starts[j]) / self.move_times[j]
+        return _rest_to_rest(tau, self.waypoints[j], self.waypoints[j + 1] - self.waypoints[j], self.move_times[j])
+
+
+class SampledPath(Reference):
+    """A path given as positions at times, for recorded or externally planned motions.
+
+    ``times`` (N >= 2,) s, strictly increasing, the first >= 0; ``positions`` (N, 3) m. Between the
+    samples the reference is the C² cubic spline through them (``scipy.interpolate.CubicSpline``)
+    with zero velocity at the first and last sample (clamped ends: the mass starts and ends at
+    rest); velocity and acceleration are that spline's derivatives. Before ``times[0]`` the
+    reference rests at the first sample, after ``times[-1]`` at the last; ``duration =
+    times[-1]``. The geometric path is the spline sampled at :data:`PATH_RESOLUTION` times.
+    """
+
+    def __init__(
+        self, times: ArrayLike, positions: ArrayLike, workspace: Workspace | None = None, name: str = "sampled"
+    ) -> None:
+        t = np.asarray(times, dtype=float)
+        p = np.asarray(positions, dtype=float)
+        if t.ndim != 1 or t.size < 2 or p.shape != (t.size, 3):
+            raise ValueError(
+                f"path {name!r}: need times (N >= 2,) s and positions (N, 3) m, got shapes {t.shape} and {p.shape}"
+            )
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+            raise ValueError(f"path {name!r}: times and positions must be finite")
+        if t[0] < 0.0 or np.any(np.diff(t) <= 0.0):
+            raise ValueError(f"path {name!r}: times must start at >= 0 s and increase strictly")
+        self.name = name
+        self.times, self.positions = t, p
+        self._spline = CubicSpline(t, p, bc_type="clamped")
+        self._d1, self._d2 = self._spline.derivative(1), self._spline.derivative(2)
+        self.duration = float(t[-1])
+        self.motion_start, self.motion_end = float(t[0]), float(t[-1])
+        self.initial_position = p[0].copy()
+        self.path = Polyline(self._spline(np.linspace(t[0], t[-1], PATH_RESOLUTION)))
+        self.check_inside(workspace or RobotParams().workspace)
+
+    def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position, velocity, acceleration at time(s) t, each ``(..., 3)``."""
+        tt = np.asarray(t, dtype=float)
+        inside = ((tt >= self.times[0]) & (tt <= self.times[-1]))[..., None]
+        tc = np.clip(tt, self.times[0], self.times[-1])
+        return self._spline(tc), np.where(inside, self._d1(tc), 0.0), np.where(inside, self._d2(tc), 0.0)
+
+
+# --- path families: named, documented, seeded sets ------------------------------------------
+
+PathFactory = Callable[[RobotParams | None], Reference]
+
+
+@dataclass(frozen=True)
+class PathFamily:
+    """A named set of paths built the same way every time (no randomness beyond fixed seeds).
+
+    ``paths`` maps each path's name to its factory ``(params) -> Reference`` (``params``: the robot
+    whose workspace and bounds the path is checked against; None for the paper's); ``quick``
+    names the paths of ``cspr leaderboard --quick``; ``leaving`` names the paths whose exact
+    motion needs tensions outside [T_min, T_max] on the paper's robot (:func:`tension_needs`):
+    every other path stays within them.
+    """
+
+    name: str
+    description: str
+    paths: dict[str, PathFactory]
+    quick: tuple[str, ...]
+    leaving: tuple[str, ...] = ()
+
+    def build(self, params: RobotParams | None = None, names: tuple[str, ...] | None = None) -> list[Reference]:
+        """The family's paths (all, or ``names``), each checked by :func:`check_reference`."""
+        chosen = tuple(self.paths) if names is None else names
+        return [check_reference(self.paths[n](params), params, n) for n in chosen]
+
+
+def _workspace(params: RobotParams | None) -> Workspace:
+    return (params or RobotParams()).workspace
+
+
+def _paper_circle(motion_time: float, start_angle: float, name: str) -> PathFactory:
+    """The paper's circle geometry (radius 0.4 m about (0, 0, -0.5)) at another speed or start."""
+
+    def build(params: RobotParams | None) -> Reference:
+        curve = CircleCurve((0.0, 0.0, -0.5), 0.4, start_angle)
+        return TimedPath(curve, motion_time, 1.0, 1.0, _workspace(params), name)
+
+    return build
+
+
+def _timed(curve: CurveFn, motion_time: float, name: str, rest: float = 1.0) -> PathFactory:
+    def build(params: RobotParams | None) -> Reference:
+        return TimedPath(curve, motion_time, rest, rest, _workspace(params), name)
+
+    return build
+
+
+def _moves(waypoints: list[tuple[float, float, float]], move_time: float, dwell: float, name: str) -> PathFactory:
+    def build(params: RobotParams | None) -> Reference:
+        return WaypointPath(waypoints, move_time, dwell, _workspace(params), name)
+
+    return build
+
+
+def _held_out(seed: int) -> PathFactory:
+    def build(params: RobotParams | None) -> Reference:
+        return random_reference(seed, params)
+
+    return build
+
+
+#: Random paths drawn without the tension margin and fast (1.2-2 s motions) for the `bounds` family.
+FAST_RANDOM_CONFIG = RandomPathConfig(motion_time_range=(1.2, 2.0), tension_margin=-math.inf)
+
+
+def fast_random_reference(seed: int, params: RobotParams | None = None, attempts: int = 50) -> Reference:
+    """A seeded random path (see :func:`random_reference`, :data:`FAST_RANDOM_CONFIG`) kept only if
+    its inverse-dynamics tensions leave [T_min, T_max]: the first such path of the draws
+    ``seed·1000 + k``, k = 0, 1, ...; named ``fast-random-<seed>``."""
+    for k in range(attempts):
+        ref = random_reference(seed * 1000 + k, params, FAST_RANDOM_CONFIG)
+        if tension_needs(ref, params).leaves_bounds:
+            ref.name = f"fast-random-{seed}"
+            return ref
+    raise ValueError(f"no random path leaving the tension bounds in {attempts} draws (seed {seed})")
+
+
+def _fast_random(seed: int) -> PathFactory:
+    def build(params: RobotParams | None) -> Reference:
+        return fast_random_reference(seed, params)
+
+    return build
+
+
+#: Seeds of the `held-out` family. Training draws its paths' seeds from [0, 2³¹) at random and the
+#: MPC preview was tuned on seeds 100-101; these are fixed here and used nowhere else.
+HELD_OUT_SEEDS = (7001, 7002, 7003)
+#: Seeds of the `bounds` family's random paths (used nowhere else).
+FAST_RANDOM_SEEDS = (8001, 8002)
+#: Motion times of the `speed` family (s); the paper's circle (5 s) is the sweep's slowest point.
+SPEED_MOTION_TIMES = (4.0, 3.0, 2.5, 2.0, 1.5)
+_TOP = -0.06  # m: within 1 cm of the workspace's top, where the static tensions exceed T_max = 200 N
+
+
+def _speed_name(motion_time: float) -> str:
+    return f"circle-{motion_time:g}s"
+
+
+#: The families, in display order. Controllers are tuned or trained only on the `paper` paths and
+#: on random paths of other seeds; `held-out`, `bounds` and `shapes` are for evaluation only.
+FAMILIES: dict[str, PathFamily] = {
+    f.name: f
+    for f in (
+        PathFamily(
+            "paper",
+            "the paper's four tests (Section 4.2): step, circle, lemniscate, straight line",
+            {
+                "step": lambda p: step(_workspace(p)),
+                "circle": lambda p: circle(_workspace(p)),
+                "lemniscate": lambda p: lemniscate(_workspace(p)),
+                "line": lambda p: line(_workspace(p)),
+            },
+            ("step", "circle"),
+        ),
+        PathFamily(
+            "held-out",
+            "seeded random smooth paths kept 2 N inside the bounds (random_reference), seeds no controller saw",
+            {f"random-{s}": _held_out(s) for s in HELD_OUT_SEEDS},
+            (f"random-{HELD_OUT_SEEDS[0]}",),
+        ),
+        PathFamily(
+            "bounds",
+            "paths whose exact motion needs tensions outside [T_min, T_max] for part of the time",
+            {
+                "circle-2s-east": _paper_circle(2.0, 0.0, "circle-2s-east"),
+                "lemniscate-2s": _timed(GeronoCurve((0.0, 0.0, -0.5), 0.35), 2.0, "lemniscate-2s"),
+                "vertical-fast": _moves(
+                    [(0.0, 0.0, -0.5), (0.0, 0.0, -1.3), (0.0, 0.0, -0.5), (0.0, 0.0, -1.3), (0.0, 0.0, -0.5)],
+                    0.4,
+                    0.4,
+                    "vertical-fast",
+                ),
+                "top-dwell": _moves([(0.0, 0.0, -0.5), (0.0, 0.0, _TOP), (0.0, 0.0, -0.5)], 1.5, 0.5, "top-dwell"),
+                **{f"fast-random-{s}": _fast_random(s) for s in FAST_RANDOM_SEEDS},
+            },
+            ("lemniscate-2s",),
+            leaving=("circle-2s-east", "lemniscate-2s", "vertical-fast", "top-dwell")
+            + tuple(f"fast-random-{s}" for s in FAST_RANDOM_SEEDS),
+        ),
+        PathFamily(
+            "shapes",
+            "geometries the paper does not test: helix, rounded square, spiral, a 3-D saddle loop",
+            {
+                "helix": _timed(HelixCurve((0.0, 0.2), 0.25, -0.5, -1.0, 2.0), 6.0, "helix", 0.5),
+                "rounded-square": _timed(RoundedPolygonCurve((0.0, 0.2, -0.7), 0.3, 4), 5.0, "rounded-square", 0.5),
+                "spiral": _timed(SpiralCurve((0.0, 0.2, -0.6), 0.05, 0.3, 2.0), 5.0, "spiral", 0.5),
+                "saddle": _timed(SaddleCurve((0.0, 0.2, -0.8), 0.3, 0.15), 5.0, "saddle", 0.5),
+            },
+            ("helix",),
+        ),
+        PathFamily(
+            "speed",
+            "the paper's circle at shorter motion times, for a speed sweep (its 5 s circle is the slowest point)",
+            {_speed_name(t): _paper_circle(t, math.pi / 2, _speed_name(t)) for t in SPEED_MOTION_TIMES},
+            (_speed_name(2.0),),
+            leaving=(_speed_name(1.5),),
+        ),
+    )
+}
+#: The family of a path that is in none of :data:`FAMILIES`: the user's own.
+USER_FAMILY = "user"
+
+
+def family_of(name: str) -> str:
+    """The family that holds the path called ``name``, or :data:`USER_FAMILY`."""
+    return next((f.name for f in FAMILIES.values() if name in f.paths), USER_FAMILY)
+
+
+def family_reference(name: str, params: RobotParams | None = None) -> Reference | None:
+    """The family path called ``name``, built and checked, or None if no family holds it."""
+    for fam in FAMILIES.values():
+        if name in fam.paths:
+            return check_reference(fam.paths[name](params), params, name)
+    return None

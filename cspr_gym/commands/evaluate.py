@@ -2,6 +2,7 @@
 
     cspr evaluate --controller feedforward --reference circle --seed 0 --json out.json --plot out.png
     cspr evaluate --controller feedforward --reference circle --scenario realistic
+    cspr evaluate --controller mpc --reference mypaths:helix       # a user's path (docs/leaderboard.md)
 
 The JSON holds ``controller``, ``reference``, ``scenario``, ``seed`` and ``metrics`` (SI units, keys in
 ``cspr_gym.metrics.METRIC_KEYS``, null where a metric does not apply). ``--plot`` writes one PNG
@@ -19,6 +20,7 @@ from cspr_gym.baselines.registry import CONTROLLERS, evaluate
 from cspr_gym.commands._output import output_file, seed_argument
 from cspr_gym.metrics import METRIC_KEYS
 from cspr_gym.scenarios import SCENARIOS, scenario_env_kwargs
+from cspr_gym.user_paths import is_user_spec, resolve_path
 
 #: How the table shows each metric: label, factor from the SI value, unit.
 DISPLAY: dict[str, tuple[str, float, str]] = {
@@ -48,6 +50,8 @@ DISPLAY: dict[str, tuple[str, float, str]] = {
     "commanded_time_at_lower_bound_s": ("time at T_min, commanded tensions", 1.0, "s"),
     "commanded_time_at_upper_bound_s": ("time at T_max, commanded tensions", 1.0, "s"),
     "commanded_time_outside_bounds_s": ("time outside bounds, commanded", 1.0, "s"),
+    "tension_violation_integral_ns": ("tension violation, integral", 1.0, "N·s"),
+    "tension_violation_max_n": ("tension violation, max", 1.0, "N"),
     "duration_s": ("simulated time", 1.0, "s"),
     "steps": ("steps", 1.0, ""),
     "terminated": ("ended early (1 = yes)", 1.0, ""),
@@ -63,7 +67,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         required=True,
         help=f"one of {', '.join(CONTROLLERS)}, or your own package.module:ClassName",
     )
-    p.add_argument("--reference", required=True, help="step, circle, lemniscate, line, hold, random-<seed>, random")
+    p.add_argument(
+        "--reference",
+        required=True,
+        help="a path: step, circle, lemniscate, line, hold, random-<seed>, random, a path of a family "
+        "(cspr_gym.references.FAMILIES), package.module:factory, or a .csv/.npz/.yaml file (docs/leaderboard.md)",
+    )
     p.add_argument("--seed", type=seed_argument, default=0, help="seed of the env reset, >= 0 (default: 0)")
     p.add_argument(
         "--scenario",
@@ -126,9 +135,10 @@ def run(args: argparse.Namespace) -> int:
         if args.controller != "rl":
             raise ValueError(f"--agent goes with --controller rl, got --controller {args.controller!r}")
         controller = _agent_factory(args.agent)
+    reference = resolve_path(args.reference) if is_user_spec(args.reference) else args.reference
     episode, metrics = evaluate(
         controller,
-        args.reference,
+        reference,
         seed=args.seed,
         timeout=args.episode_timeout,
         **scenario_env_kwargs(args.scenario),
@@ -143,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
         record = {
             "controller": args.controller,
             "reference": args.reference,
+            "reference_name": episode.reference.name,
             "scenario": args.scenario,
             "seed": args.seed,
             "metrics": metrics,

@@ -1,66 +1,94 @@
-"""``cspr leaderboard``: every controller on every path of every scenario, over fixed seeds.
+"""``cspr leaderboard``: every controller on every path family and scenario, over fixed seeds.
 
-Which controller tracks this robot best, within its tension bounds, and at what cost?
+Which controller tracks this robot best, within its tension bounds, on paths it was not tuned on?
 
-    cspr leaderboard                 # full: 3 seeds, paper paths + held-out paths, nominal and realistic
-    cspr leaderboard --quick         # 1 seed, the paper's four paths, nominal and realistic
+    cspr leaderboard                     # full: every path family, nominal and realistic, seeds 0 1
+    cspr leaderboard --quick             # one path per family, seed 0
     cspr leaderboard --controller mypkg.mymodule:MyController   # add your own controller
+    cspr leaderboard --reference mypaths:helix --reference my_path.csv   # add your own paths
 
-Writes ``DIR/leaderboard.md``, ``.csv``, ``.json`` (one row per controller × reference × scenario,
-every metric of ``cspr evaluate`` as mean and standard deviation over the seeds) and PNG plots.
-Episodes run in parallel with joblib; ``--backend`` picks joblib's backend, so the same code runs
-on a Ray or Dask cluster (see docs/leaderboard.md). A controller that raises is reported as failed in its
-rows; the rest of the table is still produced.
+The paths come in families (:data:`cspr_gym.references.FAMILIES`: ``paper``, ``held-out``,
+``bounds``, ``shapes``, ``speed``) plus the user's own (family ``user``). Writes
+``DIR/leaderboard.md``, ``.csv``, ``.json`` (one row per controller × path × scenario, every
+metric of ``cspr evaluate`` as mean and standard deviation over the seeds that ran to the end;
+the paths' tension needs and the run's provenance) and PNG plots. Episodes run in parallel with
+joblib; ``--backend`` picks joblib's backend, so the same code runs on a Ray or Dask cluster. A
+controller that raises (anything, ``SystemExit`` included) is a failed row; the run goes on.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import functools
 import json
 import math
 import os
+import pickle
 import platform
+import re
+import shutil
+import signal
 import sys
+import tempfile
+import threading
 import time
 import traceback
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import joblib
 import numpy as np
 
-from cspr_gym.baselines.registry import evaluate
-from cspr_gym.commands._output import seed_argument
+from cspr_gym.baselines.registry import CONTROLLERS, evaluate
 from cspr_gym.commands.provenance import git_commit, package_versions
 from cspr_gym.metrics import METRIC_KEYS
-from cspr_gym.references import PAPER_REFERENCES
+from cspr_gym.references import FAMILIES, USER_FAMILY, Reference, family_of, make_reference, tension_needs
 from cspr_gym.scenarios import SCENARIOS, scenario_env_kwargs
 
-#: The controllers of the table, in display order.
-DEFAULT_CONTROLLERS = ("mpc", "mpc-preview", "pid", "pid-antiwindup", "rl", "feedforward")
+#: The controllers of the table, in display order; every other registered controller but the ones
+#: of :data:`NOT_DEFAULT` joins them at the end.
+_BASE_CONTROLLERS = ("mpc", "mpc-preview", "pid", "pid-antiwindup", "rl", "feedforward")
+#: Registered controllers left out of the default table: variants of a default one.
+NOT_DEFAULT = ("mpc-np80",)
+DEFAULT_CONTROLLERS = _BASE_CONTROLLERS + tuple(
+    n for n in CONTROLLERS if n not in _BASE_CONTROLLERS and n not in NOT_DEFAULT
+)
 #: Conditions every path runs in.
 DEFAULT_SCENARIOS = ("nominal", "realistic")
-#: Held-out paths: seeded random feasible paths no controller was tuned or trained on. Training
-#: draws its paths' seeds from [0, 2³¹) at random and the MPC preview was tuned on seeds 100-101;
-#: these seeds are fixed here and used nowhere else.
-HELD_OUT_REFERENCES = tuple(f"random-{s}" for s in (7001, 7002, 7003, 7004, 7005))
 #: Seeds of the episodes (env resets: disturbances, sensor noise, randomized robots).
-DEFAULT_SEEDS = (0, 1, 2)
-#: Metrics whose value depends on the machine's load, not on the seeds.
+DEFAULT_SEEDS = (0, 1)
+#: Metrics whose value depends on the machine and its load, not on the seeds.
 TIMING_KEYS = ("compute_time_mean_us", "compute_time_p99_us")
+#: The real-time budget of one control step: the paper's T_s = 2 ms (µs).
+BUDGET_US = 2000.0
+#: Ratios to the best controller on a path are taken to at least this contour RMS (m): below it
+#: the differences are under a few encoder counts of the realistic robot (3.5 µm of cable each).
+SCORE_FLOOR_M = 1e-5
+_RANDOM_NAME = re.compile(r"random-\d+")
 
 
 @dataclass(frozen=True)
 class LeaderboardConfig:
-    """What the leaderboard runs (validated)."""
+    """What the leaderboard runs (validated).
+
+    ``references`` are paths added to the families': names of built-in paths, user specs
+    (``package.module:factory``, a ``.csv``/``.npz``/``.yaml`` file; see
+    :mod:`cspr_gym.user_paths`) or :class:`~cspr_gym.references.Reference` objects. A path in
+    none of the families belongs to the family ``user``.
+    """
 
     controllers: tuple[str, ...] = DEFAULT_CONTROLLERS
-    references: tuple[str, ...] = PAPER_REFERENCES + HELD_OUT_REFERENCES
+    families: tuple[str, ...] = tuple(FAMILIES)
+    references: tuple[str | Reference, ...] = ()
     scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
     seeds: tuple[int, ...] = DEFAULT_SEEDS
-    #: Parallel jobs for joblib (-1: all cores).
+    #: Only the families' ``quick`` paths.
+    quick: bool = False
+    #: Parallel jobs for joblib (-1: all usable cores); never more than tasks or usable cores.
     jobs: int = -1
     #: joblib backend ("loky", "threading", "sequential", or a registered one such as "ray", "dask").
     backend: str = "loky"
@@ -71,17 +99,157 @@ class LeaderboardConfig:
         for name in self.scenarios:
             if name not in SCENARIOS:
                 raise ValueError(f"unknown scenario {name!r}; expected one of {sorted(SCENARIOS)}")
-        if not self.references:
-            raise ValueError("references must name at least one reference")
+        for name in self.families:
+            if name not in FAMILIES:
+                raise ValueError(f"unknown path family {name!r}; expected some of {list(FAMILIES)}")
+        if not self.families and not self.references:
+            raise ValueError("need at least one path: a family or a reference")
+        if not self.scenarios:
+            raise ValueError("scenarios must name at least one scenario")
         if not self.seeds:
             raise ValueError("seeds must hold at least one seed")
-        if self.jobs == 0:
-            raise ValueError("jobs must be a positive number of workers or -1 for all cores, got 0")
+        if any(not isinstance(s, int) or s < 0 for s in self.seeds):
+            raise ValueError(f"seeds must be non-negative integers, got {list(self.seeds)}")
+        if self.jobs == 0 or self.jobs < -1:
+            raise ValueError(f"jobs must be a positive number of workers or -1 for all cores, got {self.jobs}")
 
     @classmethod
-    def quick(cls, **changes: Any) -> LeaderboardConfig:
-        """One seed, the paper's four paths, nominal and realistic."""
-        return cls(**{"references": PAPER_REFERENCES, "seeds": (0,), **changes})
+    def quick_config(cls, **changes: Any) -> LeaderboardConfig:
+        """One path of every family, one seed."""
+        return cls(**{"quick": True, "seeds": (0,), **changes})
+
+    def describe(self) -> dict[str, Any]:
+        """The configuration as JSON-safe values (a Reference object by its name and class)."""
+        refs = [r if isinstance(r, str) else f"{type(r).__name__}(name={r.name!r})" for r in self.references]
+        return {
+            "controllers": list(self.controllers),
+            "families": list(self.families),
+            "references": refs,
+            "scenarios": list(self.scenarios),
+            "seeds": list(self.seeds),
+            "quick": self.quick,
+            "jobs": self.jobs,
+            "backend": self.backend,
+        }
+
+
+# --- the paths: built once in the caller, rebuilt or unpickled in the workers -------------------
+
+
+@dataclass(frozen=True)
+class PathTask:
+    """How a worker gets a path: ``spec`` it rebuilds (a family path, ``random-<seed>``, a user's
+    ``module:factory`` or absolute file name) or ``payload``, the pickled Reference (cloudpickle,
+    unpickled after the caller's folder is importable)."""
+
+    name: str
+    family: str
+    spec: str | None = None
+    payload: bytes | None = field(default=None, repr=False)
+
+    def build(self) -> Reference:
+        """The path (cached per process: a worker builds each path once)."""
+        return _build_path(self.spec, self.payload)
+
+
+@functools.lru_cache(maxsize=64)
+def _build_path(spec: str | None, payload: bytes | None) -> Reference:
+    from cspr_gym.user_paths import resolve_path
+
+    if payload is not None:
+        ref = pickle.loads(payload)
+        assert isinstance(ref, Reference)
+        return ref
+    assert spec is not None
+    return resolve_path(spec)
+
+
+@dataclass(frozen=True)
+class PlannedPath:
+    """A path of the run: its task, the reference (in the caller), where it came from, its needs."""
+
+    task: PathTask
+    reference: Reference
+    source: str
+
+
+def plan_paths(config: LeaderboardConfig) -> list[PlannedPath]:
+    """Every path of the run, built and checked in the caller (a bad one fails here, naming it)."""
+    import cloudpickle
+
+    from cspr_gym.user_paths import is_user_spec, load_path
+
+    planned: list[PlannedPath] = []
+    for fam_name in config.families:
+        fam = FAMILIES[fam_name]
+        names = fam.quick if config.quick else tuple(fam.paths)
+        for name, ref in zip(names, fam.build(None, names), strict=True):
+            planned.append(PlannedPath(PathTask(name, fam_name, spec=name), ref, f"family {fam_name}"))
+    for item in config.references:
+        if isinstance(item, str) and is_user_spec(item):
+            spec = item if ":" in item and not Path(item).suffix else str(Path(item).resolve())
+            ref = load_path(item)
+            planned.append(PlannedPath(PathTask(ref.name, USER_FAMILY, spec=spec), ref, item))
+            continue
+        ref = make_reference(item) if isinstance(item, str) else item
+        if isinstance(item, str) and (family_of(item) != USER_FAMILY or _RANDOM_NAME.fullmatch(item)):
+            planned.append(PlannedPath(PathTask(item, family_of(item), spec=item), ref, item))
+            continue
+        from cspr_gym.references import check_reference
+
+        check_reference(ref, None, item if isinstance(item, str) else None)
+        try:
+            payload = cloudpickle.dumps(ref)
+        except Exception as exc:
+            raise ValueError(
+                f"path {ref.name!r} cannot be sent to the workers ({type(exc).__name__}: {exc}); "
+                "give it as 'package.module:factory' instead"
+            ) from exc
+        source = item if isinstance(item, str) else f"{type(ref).__module__}.{type(ref).__qualname__} object"
+        planned.append(PlannedPath(PathTask(ref.name, USER_FAMILY, payload=payload), ref, source))
+    seen: dict[str, str] = {}
+    for p in planned:
+        if p.task.name in seen:
+            raise ValueError(f"two paths are called {p.task.name!r} ({seen[p.task.name]} and {p.source}); rename one")
+        seen[p.task.name] = p.source
+    return planned
+
+
+def path_needs(planned: list[PlannedPath], scenarios: Iterable[str]) -> list[dict[str, Any]]:
+    """For each path: family, source, duration, and the tensions it needs (:func:`tension_needs`) on
+    the nominal robot and on each scenario's true robot where it differs from the nominal one."""
+    out = []
+    for p in planned:
+        ref = p.reference
+        entry: dict[str, Any] = {
+            "name": p.task.name,
+            "family": p.task.family,
+            "source": p.source,
+            "class": type(ref).__name__,
+            "duration_s": ref.duration,
+            "motion_time_s": ref.motion_end - ref.motion_start,
+            "step": ref.step_from is not None,
+            "needs": {"nominal robot": _needs_dict(ref, None)},
+        }
+        for s in scenarios:
+            true = SCENARIOS[s].params
+            if true != SCENARIOS[s].nominal_params:
+                entry["needs"][f"{s} robot"] = _needs_dict(ref, true)
+        out.append(entry)
+    return out
+
+
+def _needs_dict(ref: Reference, params: Any) -> dict[str, float]:
+    n = tension_needs(ref, params)
+    return {
+        "tension_min_n": n.tension_min_n,
+        "tension_max_n": n.tension_max_n,
+        "time_below_min_s": n.time_below_min_s,
+        "time_above_max_s": n.time_above_max_s,
+    }
+
+
+# --- the episodes -----------------------------------------------------------------------------
 
 
 @dataclass
@@ -90,27 +258,41 @@ class EpisodeResult:
 
     controller: str
     reference: str
+    family: str
     scenario: str
     seed: int
     metrics: dict[str, float | int | None] = field(default_factory=dict)
     error: str | None = None
+    termination_reason: str | None = None
+    #: CPU time of the worker process during the episode (s): about what it takes on an idle core.
+    cpu_s: float = 0.0
 
 
-def run_one(controller: str, reference: str, scenario: str, seed: int, import_path: str = "") -> EpisodeResult:
-    """One episode; any exception of the controller (or its construction) becomes ``error``.
+def run_one(
+    controller: str, path: PathTask, scenario: str, seed: int, import_path: str = "", main_pid: int = 0
+) -> EpisodeResult:
+    """One episode; anything the controller (or its construction) raises becomes ``error``.
 
-    ``import_path``: a folder to import a user's ``package.module:ClassName`` from (the caller's
-    current folder: a worker process may have started elsewhere).
+    ``import_path``: a folder to import a user's ``package.module:ClassName`` (and paths) from
+    (the caller's current folder: a worker process may have started elsewhere). A
+    ``KeyboardInterrupt`` is a failed row in a worker, but stops the run in the caller's process
+    (``main_pid``: its process id), where it is the user's Ctrl-C.
     """
     if import_path and import_path not in sys.path:
         sys.path.append(import_path)
-    result = EpisodeResult(controller, reference, scenario, seed)
+    result = EpisodeResult(controller, path.name, path.family, scenario, seed)
+    cpu0 = time.process_time()
     try:
-        _, metrics = evaluate(controller, reference, seed=seed, **scenario_env_kwargs(scenario))
+        episode, metrics = evaluate(controller, path.build(), seed=seed, **scenario_env_kwargs(scenario))
         result.metrics = metrics
-    except Exception as exc:
-        last = traceback.extract_tb(exc.__traceback__)[-1]
-        result.error = f"{type(exc).__name__}: {exc} ({Path(last.filename).name}:{last.lineno})"
+        result.termination_reason = episode.termination_reason
+    except BaseException as exc:  # a faulty controller is one failed row, whatever it raises
+        if isinstance(exc, KeyboardInterrupt) and os.getpid() == main_pid:
+            raise
+        frames = traceback.extract_tb(exc.__traceback__)
+        where = f" ({Path(frames[-1].filename).name}:{frames[-1].lineno})" if frames else ""
+        result.error = f"{type(exc).__name__}: {exc}{where}"
+    result.cpu_s = time.process_time() - cpu0
     return result
 
 
@@ -122,60 +304,261 @@ def _check_controllers(names: tuple[str, ...]) -> None:
         check_controller(name)  # also imports a user's class: a bad module or class name fails here
 
 
-def run_leaderboard(config: LeaderboardConfig) -> list[EpisodeResult]:
-    """Every controller × reference × scenario × seed, in parallel; results in a fixed order."""
-    from cspr_gym.references import make_reference
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity where the OS tells it)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
+
+def worker_count(jobs: int, tasks: int, backend: str) -> int:
+    """Workers to start: ``jobs`` (-1: all usable CPUs), never more than the tasks, and for a
+    backend on this machine (loky, threading, multiprocessing) never more than its usable CPUs:
+    the episodes are CPU-bound, more workers only cost memory. A cluster backend gets ``jobs``."""
+    local = backend in ("loky", "threading", "multiprocessing", "sequential")
+    cpus = usable_cpus()
+    n = cpus if jobs == -1 else (min(jobs, cpus) if local else jobs)
+    return max(1, min(n, tasks))
+
+
+@dataclass
+class Run:
+    """What a leaderboard run produced: the results that finished, and whether it was cut short."""
+
+    results: list[EpisodeResult]
+    paths: list[PlannedPath]
+    tasks: int
+    interrupted: bool = False
+
+
+def run_leaderboard(config: LeaderboardConfig, progress: bool = False) -> Run:
+    """Every controller × path × scenario × seed, in parallel; results in a fixed order.
+
+    On Ctrl-C (KeyboardInterrupt) the workers are stopped and the finished results are returned
+    with ``interrupted`` set. ``progress``: show a progress bar (tqdm) on stderr.
+    """
     _check_controllers(config.controllers)
-    for ref in config.references:
-        make_reference(ref)  # a bad name or an infeasible path fails here, before any episode
+    paths = plan_paths(config)
     # A scenario the seed cannot change (no noise, disturbance or randomization: `nominal`) runs
     # once per path, with the first seed: the other seeds would repeat it exactly.
     seeds = {s: config.seeds if SCENARIOS[s].stochastic else config.seeds[:1] for s in config.scenarios}
     tasks = [
-        (c, r, s, seed)
-        for c in config.controllers
-        for s in config.scenarios
-        for r in config.references
-        for seed in seeds[s]
+        (c, p.task, s, seed) for c in config.controllers for s in config.scenarios for p in paths for seed in seeds[s]
     ]
-    with joblib.parallel_config(backend=config.backend, n_jobs=config.jobs):
-        here = os.getcwd()
-        results = joblib.Parallel()(joblib.delayed(run_one)(*task, import_path=here) for task in tasks)
-    return list(results)
+    order = {(c, t.name, s, seed): k for k, (c, t, s, seed) in enumerate(tasks)}
+    n_jobs = worker_count(config.jobs, len(tasks), config.backend)
+    here, pid = os.getcwd(), os.getpid()
+    results: list[EpisodeResult] = []
+    interrupted = False
+    bar = _progress_bar(len(tasks), progress)
+    try:
+        with joblib.parallel_config(backend=config.backend, n_jobs=n_jobs):
+            parallel = joblib.Parallel(return_as="generator_unordered")
+            for res in parallel(joblib.delayed(run_one)(*t, import_path=here, main_pid=pid) for t in tasks):
+                results.append(res)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(failed=sum(r.error is not None for r in results), refresh=False)
+    except KeyboardInterrupt:
+        interrupted = True
+        _stop_local_workers(config.backend)
+    finally:
+        if bar is not None:
+            bar.close()
+    results.sort(key=lambda r: order[(r.controller, r.reference, r.scenario, r.seed)])
+    return Run(results, paths, len(tasks), interrupted)
+
+
+def _stop_local_workers(backend: str) -> None:
+    """Kill loky's worker processes now (else they idle on after an interrupted run)."""
+    if backend == "loky":
+        from joblib.externals.loky import get_reusable_executor
+
+        get_reusable_executor().shutdown(wait=True, kill_workers=True)
+
+
+def _progress_bar(total: int, enabled: bool) -> Any:
+    """A tqdm bar of episodes on stderr, or None (disabled, stderr not a terminal, or no tqdm)."""
+    if not enabled or not sys.stderr.isatty():
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, unit="episode", desc="leaderboard", file=sys.stderr)
 
 
 def aggregate(results: list[EpisodeResult]) -> list[dict[str, Any]]:
-    """One row per controller × reference × scenario: mean and spread (std) of every metric."""
+    """One row per controller × path × scenario: mean and spread (std) of every metric over the
+    episodes that ran to the end (None where none did), and how many failed or ended early."""
     groups: dict[tuple[str, str, str], list[EpisodeResult]] = {}
     for res in results:
         groups.setdefault((res.controller, res.reference, res.scenario), []).append(res)
     rows = []
     for (controller, reference, scenario), runs in groups.items():
-        ok = [r for r in runs if r.error is None]
+        failed = [r for r in runs if r.error is not None]
+        early = [r for r in runs if r.error is None and r.metrics.get("terminated")]
+        done = [r for r in runs if r.error is None and not r.metrics.get("terminated")]
         row: dict[str, Any] = {
             "controller": controller,
             "reference": reference,
+            "family": runs[0].family,
             "scenario": scenario,
             "seeds": [r.seed for r in runs],
             "episodes": len(runs),
-            "failed": len(runs) - len(ok),
-            "error": next((r.error for r in runs if r.error is not None), None),
+            "failed": len(failed),
+            "ended_early": len(early),
+            "finished": len(done),
+            "error": failed[0].error if failed else None,
+            "termination_reason": early[0].termination_reason if early else None,
         }
         for key in METRIC_KEYS:
-            values = [r.metrics[key] for r in ok if r.metrics.get(key) is not None]
+            values = [r.metrics[key] for r in done if r.metrics.get(key) is not None]
             arr = np.asarray(values, dtype=float)
             row[f"{key}_mean"] = float(arr.mean()) if arr.size else None
             row[f"{key}_std"] = float(arr.std()) if arr.size else None
+        lower, upper = row["commanded_time_at_lower_bound_s_mean"], row["commanded_time_at_upper_bound_s_mean"]
+        row["commanded_time_at_bounds_s_mean"] = None if lower is None or upper is None else lower + upper
         rows.append(row)
     return rows
 
 
-def provenance(config: LeaderboardConfig, elapsed_s: float) -> dict[str, Any]:
-    """Seeds, package versions, commit and machine of a run."""
+# --- ranking (computed apart from any rendering) ---------------------------------------------
+
+
+@dataclass(frozen=True)
+class Standing:
+    """A controller's place on a set of paths in one scenario.
+
+    ``finished``: every episode on every path ran to the end. The score and the means are over
+    the paths and are None unless ``finished`` (no number invented for a path that ended early).
+    """
+
+    rank: int
+    controller: str
+    finished: bool
+    paths_finished: int
+    paths: int
+    #: Geometric mean over the paths of (contour RMS) / (best contour RMS on the path); 1 = best everywhere.
+    score: float | None
+    contour_rms_m: float | None
+    tracking_rms_m: float | None
+    time_outside_bounds_s: float | None
+    violation_integral_ns: float | None
+    violation_max_n: float | None
+    commanded_at_bounds_s: float | None
+    time_slack_s: float | None
+    #: Worst p99 of a control step over the paths (µs); machine-dependent.
+    compute_p99_us: float | None
+
+
+def rank(
+    rows: list[dict[str, Any]], scenario: str, families: Iterable[str] | None = None, steps: Iterable[str] = ()
+) -> list[Standing]:
+    """The controllers ranked on the paths of ``families`` (None: all) in ``scenario``.
+
+    Paths in ``steps`` (the step responses, ranked by their own table) are left out. A controller
+    that failed or ended early on any episode ranks below every controller that finished all,
+    then by paths finished; finishers rank by score, then by mean contour RMS, then by name.
+    """
+    wanted = None if families is None else set(families)
+    skip = set(steps)
+    sub = [
+        r
+        for r in rows
+        if r["scenario"] == scenario and (wanted is None or r["family"] in wanted) and r["reference"] not in skip
+    ]
+    paths = list(dict.fromkeys(r["reference"] for r in sub))
+    controllers = list(dict.fromkeys(r["controller"] for r in sub))
+    complete = {(r["controller"], r["reference"]): r for r in sub if r["finished"] == r["episodes"]}
+    best = {}
+    for p in paths:
+        values = [r["contour_error_rms_m_mean"] for (c, q), r in complete.items() if q == p]
+        if values:
+            best[p] = max(min(values), SCORE_FLOOR_M)
+    entries = []
+    for c in controllers:
+        mine = [complete[(c, p)] for p in paths if (c, p) in complete]
+        finished = len(mine) == len(paths) and len(paths) > 0
+        ratios = [max(r["contour_error_rms_m_mean"], SCORE_FLOOR_M) / best[r["reference"]] for r in mine]
+        score = float(np.exp(np.mean(np.log(np.maximum(ratios, 1e-12))))) if ratios else None
+        entries.append((c, finished, len(mine), score, mine))
+    entries.sort(key=lambda e: (not e[1], -e[2], math.inf if e[3] is None else e[3], e[0]))
+    out = []
+    for k, (c, finished, n_done, score, mine) in enumerate(entries, 1):
+
+        def mean(key: str, these: list[dict[str, Any]] = mine, ok: bool = finished) -> float | None:
+            vals = [r[f"{key}_mean"] for r in these]
+            return float(np.mean(vals)) if ok and vals and None not in vals else None
+
+        p99 = [r["compute_time_p99_us_mean"] for r in mine if r["compute_time_p99_us_mean"] is not None]
+        vmax = [r["tension_violation_max_n_mean"] for r in mine]
+        out.append(
+            Standing(
+                rank=k,
+                controller=c,
+                finished=finished,
+                paths_finished=n_done,
+                paths=len(paths),
+                score=score if finished else None,
+                contour_rms_m=mean("contour_error_rms_m"),
+                tracking_rms_m=mean("tracking_error_rms_m"),
+                time_outside_bounds_s=mean("time_outside_bounds_s"),
+                violation_integral_ns=mean("tension_violation_integral_ns"),
+                violation_max_n=float(max(vmax)) if finished and vmax and None not in vmax else None,
+                commanded_at_bounds_s=mean("commanded_time_at_bounds_s"),
+                time_slack_s=mean("time_slack_s"),
+                compute_p99_us=max(p99) if finished and p99 else None,
+            )
+        )
+    return out
+
+
+def rank_overall(rows: list[dict[str, Any]], scenario: str, steps: Iterable[str] = ()) -> list[Standing]:
+    """The controllers over every family in ``scenario``: the score is the geometric mean of the
+    family scores (each family weighs the same, however many paths it has); the other columns are
+    :func:`rank`'s over all paths. A controller that did not finish every family ranks below."""
+    steps = tuple(steps)
+    families = list(
+        dict.fromkeys(r["family"] for r in rows if r["scenario"] == scenario and r["reference"] not in steps)
+    )
+    pooled = {s.controller: s for s in rank(rows, scenario, None, steps)}
+    per_family = [{s.controller: s for s in rank(rows, scenario, [f], steps)} for f in families]
+    scores = {}
+    for c, s in pooled.items():
+        fam_scores = [fam[c].score for fam in per_family if c in fam]
+        scores[c] = (
+            float(np.exp(np.mean(np.log(fam_scores)))) if s.finished and None not in fam_scores and fam_scores else None
+        )
+    order = sorted(
+        pooled.values(),
+        # finishers by the overall score; the others keep their order over all paths (rank())
+        key=lambda s: (not s.finished, scores[s.controller] or math.inf, s.rank),
+    )
+    return [Standing(**{**s.__dict__, "rank": k, "score": scores[s.controller]}) for k, s in enumerate(order, 1)]
+
+
+# --- provenance and output ---------------------------------------------------------------------
+
+
+def load_average() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages, or None where the OS does not tell them."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
+
+
+def provenance(
+    config: LeaderboardConfig, run: Run, elapsed_s: float, load_before: list[float] | None, command: str
+) -> dict[str, Any]:
+    """Configuration, paths, seeds, package versions, commit, machine and load of a run."""
     commit = git_commit()
     return {
-        "config": asdict(config),
+        "command": command,
+        "config": config.describe(),
+        "paths": path_needs(run.paths, config.scenarios),
         "commit": commit.removesuffix("-dirty"),
         "uncommitted_changes": commit.endswith("-dirty"),
         "packages": package_versions(),
@@ -184,13 +567,17 @@ def provenance(config: LeaderboardConfig, elapsed_s: float) -> dict[str, Any]:
             "processor": platform.processor() or platform.machine(),
             "python": platform.python_version(),
             "cpus": os.cpu_count(),
+            "usable_cpus": usable_cpus(),
         },
+        "load_average_before": load_before,
+        "load_average_after": load_average(),
         "elapsed_s": round(elapsed_s, 2),
+        "episodes": {"planned": run.tasks, "finished": len(run.results)},
+        # CPU time of the episodes, summed: on N idle cores they take about this / N of wall time
+        "episodes_cpu_s": round(sum(r.cpu_s for r in run.results), 1),
+        "partial": run.interrupted,
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
     }
-
-
-# --- output -----------------------------------------------------------------------------
 
 
 def _fmt(value: float | None, factor: float = 1.0, digits: int = 3) -> str:
@@ -199,114 +586,167 @@ def _fmt(value: float | None, factor: float = 1.0, digits: int = 3) -> str:
     return f"{value * factor:.{digits}g}"
 
 
+def _standings_table(standings: list[Standing]) -> list[str]:
+    lines = [
+        "| rank | controller | score | contour RMS (mm) | tracking RMS (mm) | paths finished "
+        "| plant outside bounds (s) | violation (N·s) | max violation (N) | commanded at a bound (s) "
+        "| slack (s) | worst p99 step (µs)¹ |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in standings:
+        lines.append(
+            f"| {s.rank} | {s.controller} | {_fmt(s.score)} | {_fmt(s.contour_rms_m, 1e3)} "
+            f"| {_fmt(s.tracking_rms_m, 1e3)} | {s.paths_finished}/{s.paths} | {_fmt(s.time_outside_bounds_s)} "
+            f"| {_fmt(s.violation_integral_ns)} | {_fmt(s.violation_max_n)} | {_fmt(s.commanded_at_bounds_s)} "
+            f"| {_fmt(s.time_slack_s)} | {_fmt(s.compute_p99_us, 1, 4)} |"
+        )
+    return [*lines, ""]
+
+
+def step_names(info: dict[str, Any]) -> list[str]:
+    """The paths of a run that are steps (ranked by their own table)."""
+    return [p["name"] for p in info["paths"] if p["step"]]
+
+
 def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
-    """The leaderboard as Markdown: one table per scenario, and a summary ranking."""
+    """The leaderboard as Markdown; the ranking comes from :func:`rank` and :func:`rank_overall`."""
     cfg = info["config"]
+    steps = step_names(info)
+    families = list(dict.fromkeys(p["family"] for p in info["paths"]))
+    load = f"load average {info['load_average_before']} before, {info['load_average_after']} after"
     lines = [
         "# cspr-gym leaderboard",
         "",
-        f"Seeds {cfg['seeds']}; commit `{(info['commit'] or 'unknown')[:10]}`"
+        *(
+            [
+                "**Partial run**: interrupted after "
+                f"{info['episodes']['finished']} of {info['episodes']['planned']} episodes.",
+                "",
+            ]
+            if info["partial"]
+            else []
+        ),
+        f"`{info['command']}`: seeds {cfg['seeds']}; commit `{(info['commit'] or 'unknown')[:10]}`"
         f"{' (with uncommitted changes)' if info['uncommitted_changes'] else ''}; "
-        f"{info['machine']['cpus']} CPUs, {info['machine']['processor']}, Python {info['machine']['python']}; "
-        f"{info['elapsed_s']} s. Mean over seeds (± std where it is not 0); a scenario the seed cannot "
-        "change (`nominal`) runs once per path.",
+        f"{info['machine']['usable_cpus']} usable CPUs, {info['machine']['processor']}, Python "
+        f"{info['machine']['python']}; {info['elapsed_s']} s; {load}. Mean over the seeds that ran to the "
+        "end; a scenario the seed cannot change (`nominal`) runs once per path.",
+        "",
+        "**Score**: geometric mean over the paths of the controller's contour RMS divided by the best "
+        f"controller's on that path (both taken to at least {SCORE_FLOOR_M * 1e6:g} µm); 1 = best on every path, "
+        "and no single path dominates. Overall: geometric mean of the family scores. A controller that "
+        "failed or ended early on any episode of a table ranks below every one that finished, and its "
+        "means show `–`. Bound columns are means per path of the plant's tensions (violation: Σ over the "
+        "cables of ∫ max(0, T_min − T, T − T_max) dt); *commanded at a bound*: time with a commanded "
+        "tension at T_min or T_max (`–` for controllers that do not report them). ¹ Compute times depend "
+        "on the machine and its load.",
         "",
     ]
-    controllers = list(dict.fromkeys(r["controller"] for r in rows))
-    paths = [ref for ref in cfg["references"] if ref != "step"]
     for scenario in cfg["scenarios"]:
-        lines += [
-            f"## Ranking, {scenario}: mean contour-error RMS over the {len(paths)} paths (mm)",
-            "",
-            "Paths only (the step is ranked by its own response below). A controller with a failed or "
-            "early-ended path episode ranks last.",
-            "",
-        ]
-        ranking = []
-        for c in controllers:
-            sub = [r for r in rows if r["controller"] == c and r["scenario"] == scenario and r["reference"] in paths]
-            vals = [r["contour_error_rms_m_mean"] for r in sub if r["contour_error_rms_m_mean"] is not None]
-            tracking = [r["tracking_error_rms_m_mean"] for r in sub if r["tracking_error_rms_m_mean"] is not None]
-            failed = sum(r["failed"] for r in sub)
-            early = sum(r["terminated_mean"] or 0.0 for r in sub)
-            outside = sum(r["time_outside_bounds_s_mean"] or 0.0 for r in sub)
-            slack = sum(r["time_slack_s_mean"] or 0.0 for r in sub)
-            p99 = max((r["compute_time_p99_us_mean"] or 0.0 for r in sub), default=0.0)
-            score = float(np.mean(vals)) if vals else math.inf
-            track = float(np.mean(tracking)) if tracking else math.inf
-            groups = []
-            for names in (set(PAPER_REFERENCES), set(HELD_OUT_REFERENCES)):
-                part = [r["contour_error_rms_m_mean"] for r in sub if r["reference"] in names]
-                groups.append(float(np.mean(part)) if part and None not in part else None)
-            ranking.append((failed + early > 0, score, c, *groups, track, outside, slack, p99, failed, early))
-        ranking.sort(key=lambda item: (item[0], item[1], item[2]))
-        lines += [
-            "| rank | controller | contour RMS (mm) | paper's paths | held-out paths | tracking RMS (mm) "
-            "| time outside bounds (s) | time slack (s) | worst p99 step (µs) | failed | ended early |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for i, (_, score, c, paper, held, track, outside, slack, p99, failed, early) in enumerate(ranking, 1):
-            lines.append(
-                f"| {i} | {c} | {_fmt(score, 1e3)} | {_fmt(paper, 1e3)} | {_fmt(held, 1e3)} | {_fmt(track, 1e3)} "
-                f"| {_fmt(outside)} | {_fmt(slack)} | {_fmt(p99, 1, 4)} | {failed} | {_fmt(early)} |"
-            )
-        lines += [""]
-    if "step" in cfg["references"]:
-        lines += [
-            "## Step response (paper's Test 1: rise 0.35 s, settling 0.81 s, overshoot 1.95 %)",
-            "",
-            "| scenario | controller | rise 10–90 % (s) | settling 2 % (s) | overshoot (% of step) "
-            "| commanded at T_min (s) | plant outside bounds (s) | ended early |",
-            "|---|---|---|---|---|---|---|---|",
-        ]
-        for scenario in cfg["scenarios"]:
-            for r in rows:
-                if r["reference"] == "step" and r["scenario"] == scenario:
-                    lines.append(
-                        f"| {scenario} | {r['controller']} | {_fmt(r['rise_time_s_mean'])} "
-                        f"| {_fmt(r['settling_time_s_mean'])} | {_fmt(r['overshoot_pct_mean'])} "
-                        f"| {_fmt(r['commanded_time_at_lower_bound_s_mean'])} "
-                        f"| {_fmt(r['time_outside_bounds_s_mean'])} | {_fmt(r['terminated_mean'])} |"
-                    )
-        lines += [""]
+        lines += [f"## Overall, {scenario}", "", *_standings_table(rank_overall(rows, scenario, steps))]
+        for fam in families:
+            standings = rank(rows, scenario, [fam], steps)
+            if not standings or standings[0].paths == 0:
+                continue
+            names = [p["name"] for p in info["paths"] if p["family"] == fam and not p["step"]]
+            lines += [f"### {fam}, {scenario}: {', '.join(names)}", "", *_standings_table(standings)]
+    lines += _needs_table(info)
+    if steps:
+        lines += _step_table(rows, cfg["scenarios"], steps)
     for scenario in cfg["scenarios"]:
-        lines += [
-            f"## {scenario}",
-            "",
-            "| reference | controller | contour max (mm) | contour RMS (mm) | tracking RMS (mm) "
-            "| T min / max (N) | at T_min (s) | outside bounds (s) | slack (s) | max torque (N·m) "
-            "| step mean / p99 (µs) | failed |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for ref in cfg["references"]:
-            for r in rows:
-                if r["reference"] != ref or r["scenario"] != scenario:
-                    continue
-                rms = _fmt(r["contour_error_rms_m_mean"], 1e3)
-                if r["contour_error_rms_m_std"]:
-                    rms += f" ± {_fmt(r['contour_error_rms_m_std'], 1e3, 2)}"
-                failed = str(r["failed"]) if not r["failed"] else f"{r['failed']}: {r['error']}"
-                lines.append(
-                    f"| {ref} | {r['controller']} | {_fmt(r['contour_error_max_m_mean'], 1e3)} | {rms} "
-                    f"| {_fmt(r['tracking_error_rms_m_mean'], 1e3)} "
-                    f"| {_fmt(r['tension_min_n_mean'])} / {_fmt(r['tension_max_n_mean'])} "
-                    f"| {_fmt(r['time_at_lower_bound_s_mean'])} | {_fmt(r['time_outside_bounds_s_mean'])} "
-                    f"| {_fmt(r['time_slack_s_mean'])} | {_fmt(r['torque_max_nm_mean'])} "
-                    f"| {_fmt(r['compute_time_mean_us_mean'], 1, 4)} / {_fmt(r['compute_time_p99_us_mean'], 1, 4)} "
-                    f"| {failed} |"
-                )
-        lines += [""]
+        lines += _detail_table(rows, scenario, [p["name"] for p in info["paths"]])
     lines += [
-        "The step's contour error is the distance to the segment from start to target; see the step's "
-        "rise/settling/overshoot in leaderboard.csv. Compute times depend on the machine's load.",
+        "The step's contour error is the distance to the segment from start to target. `–`: the "
+        "episode failed or ended early (see the `failed` column and leaderboard.json). ¹ Machine-dependent.",
         "",
     ]
     return "\n".join(lines)
 
 
+def _needs_table(info: dict[str, Any]) -> list[str]:
+    robots = list(dict.fromkeys(k for p in info["paths"] for k in p["needs"]))
+    head = "".join(f"| {r}: T min / max (N) | below T_min / above T_max (s) " for r in robots)
+    lines = [
+        "## The paths and the tensions they need",
+        "",
+        "Inverse dynamics of each reference (Eq. 1), every 2 ms, rests included: the tensions an exact "
+        "tracking would need. A path with time outside [T_min, T_max] cannot be tracked exactly.",
+        "",
+        f"| family | path | duration (s) {head}|",
+        "|---|---|---" + "|---|---" * len(robots) + "|",
+    ]
+    for p in info["paths"]:
+        cells = ""
+        for r in robots:
+            n = p["needs"].get(r)
+            cells += (
+                "| – | – "
+                if n is None
+                else f"| {n['tension_min_n']:.3g} / {n['tension_max_n']:.4g} "
+                f"| {n['time_below_min_s']:.3g} / {n['time_above_max_s']:.3g} "
+            )
+        lines.append(f"| {p['family']} | {p['name']} | {p['duration_s']:.3g} {cells}|")
+    return [*lines, ""]
+
+
+def _step_table(rows: list[dict[str, Any]], scenarios: list[str], steps: list[str]) -> list[str]:
+    lines = [
+        "## Step response (paper's Test 1: rise 0.35 s, settling 0.81 s, overshoot 1.95 %)",
+        "",
+        "| scenario | controller | rise 10–90 % (s) | settling 2 % (s) | overshoot (% of step) "
+        "| commanded at T_min (s) | plant outside bounds (s) | violation (N·s) | failed / ended early |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for scenario in scenarios:
+        for r in rows:
+            if r["reference"] in steps and r["scenario"] == scenario:
+                lines.append(
+                    f"| {scenario} | {r['controller']} | {_fmt(r['rise_time_s_mean'])} "
+                    f"| {_fmt(r['settling_time_s_mean'])} | {_fmt(r['overshoot_pct_mean'])} "
+                    f"| {_fmt(r['commanded_time_at_lower_bound_s_mean'])} "
+                    f"| {_fmt(r['time_outside_bounds_s_mean'])} | {_fmt(r['tension_violation_integral_ns_mean'])} "
+                    f"| {r['failed']} / {r['ended_early']} |"
+                )
+    return [*lines, ""]
+
+
+def _detail_table(rows: list[dict[str, Any]], scenario: str, paths: list[str]) -> list[str]:
+    lines = [
+        f"## Every path, {scenario}",
+        "",
+        "| family | path | controller | contour max (mm) | contour RMS (mm) | tracking RMS (mm) "
+        "| T min / max (N) | outside bounds (s) | violation (N·s) / max (N) | commanded at a bound (s) "
+        "| slack (s) | step mean / p99 (µs)¹ | failed / ended early |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for ref in paths:
+        for r in rows:
+            if r["reference"] != ref or r["scenario"] != scenario:
+                continue
+            rms = _fmt(r["contour_error_rms_m_mean"], 1e3)
+            if r["contour_error_rms_m_std"]:
+                rms += f" ± {_fmt(r['contour_error_rms_m_std'], 1e3, 2)}"
+            bad = f"{r['failed']} / {r['ended_early']}"
+            if r["error"]:
+                bad += f": {r['error']}"
+            elif r["termination_reason"]:
+                bad += f": {r['termination_reason']}"
+            lines.append(
+                f"| {r['family']} | {ref} | {r['controller']} | {_fmt(r['contour_error_max_m_mean'], 1e3)} | {rms} "
+                f"| {_fmt(r['tracking_error_rms_m_mean'], 1e3)} "
+                f"| {_fmt(r['tension_min_n_mean'])} / {_fmt(r['tension_max_n_mean'])} "
+                f"| {_fmt(r['time_outside_bounds_s_mean'])} "
+                f"| {_fmt(r['tension_violation_integral_ns_mean'])} / {_fmt(r['tension_violation_max_n_mean'])} "
+                f"| {_fmt(r['commanded_time_at_bounds_s_mean'])} | {_fmt(r['time_slack_s_mean'])} "
+                f"| {_fmt(r['compute_time_mean_us_mean'], 1, 4)} / {_fmt(r['compute_time_p99_us_mean'], 1, 4)} "
+                f"| {bad} |"
+            )
+    return [*lines, ""]
+
+
 def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
     """All rows, all metrics (mean and std), one line each."""
-    fields = [k for k in rows[0] if k != "seeds"] + ["seeds"]
+    fields = [k for k in rows[0] if k != "seeds"] + ["seeds"] if rows else ["controller"]
     with path.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=fields)
         writer.writeheader()
@@ -314,76 +754,52 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
             writer.writerow({**row, "seeds": " ".join(map(str, row["seeds"]))})
 
 
-def plot(rows: list[dict[str, Any]], scenarios: list[str], out: Path) -> list[Path]:
-    """PNG plots: contour error per path and controller, time at the tension bounds, compute time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    controllers = list(dict.fromkeys(r["controller"] for r in rows))
-    references = list(dict.fromkeys(r["reference"] for r in rows))
-    written = []
-
-    def grouped(metric: str, factor: float, ylabel: str, name: str, log: bool) -> None:
-        fig, axes = plt.subplots(len(scenarios), 1, figsize=(11, 3.2 * len(scenarios)), squeeze=False)
-        width = 0.8 / len(controllers)
-        for ax, scenario in zip(axes[:, 0], scenarios, strict=True):
-            ax_vals: list[float] = []
-            for j, c in enumerate(controllers):
-                vals = []
-                for ref in references:
-                    row = next(
-                        (
-                            r
-                            for r in rows
-                            if r["controller"] == c and r["reference"] == ref and r["scenario"] == scenario
-                        ),
-                        None,
-                    )
-                    v = None if row is None else row[f"{metric}_mean"]
-                    vals.append(np.nan if v is None else v * factor)
-                x = np.arange(len(references)) + (j - (len(controllers) - 1) / 2) * width
-                ax.bar(x, vals, width, label=c)
-                ax_vals += vals
-            ax.set_xticks(np.arange(len(references)), references, rotation=20, fontsize=8)
-            ax.set_ylabel(ylabel)
-            ax.set_title(scenario, fontsize=9)
-            if log and np.any(np.isfinite(all_vals := np.asarray(ax_vals)) & (all_vals > 0)):
-                ax.set_yscale("log")
-            ax.grid(axis="y", alpha=0.3)
-        axes[0, 0].legend(fontsize=7, ncol=len(controllers))
-        fig.tight_layout()
-        path = out / name
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
-        written.append(path)
-
-    grouped("contour_error_rms_m", 1e3, "contour error RMS (mm)", "contour_error.png", log=True)
-    grouped("time_at_lower_bound_s", 1.0, "time at T_min (s)", "time_at_bounds.png", log=False)
-    grouped("compute_time_p99_us", 1.0, "control step p99 (µs)", "compute_time.png", log=True)
-    return written
+OUTPUT_FILES = ("leaderboard.md", "leaderboard.csv", "leaderboard.json")
 
 
-def write_outputs(rows: list[dict[str, Any]], info: dict[str, Any], out: Path) -> list[Path]:
-    """leaderboard.md, .csv, .json and the plots in ``out``."""
+def write_outputs(rows: list[dict[str, Any]], info: dict[str, Any], run: Run, out: Path) -> list[Path]:
+    """leaderboard.md, .csv, .json and the plots in ``out``, as one set: everything is written into a
+    temporary folder beside ``out`` first and then moved in, each file by an atomic rename."""
+    from cspr_gym.leaderboard_plots import plot_all
+
     out.mkdir(parents=True, exist_ok=True)
-    (out / "leaderboard.md").write_text(markdown(rows, info))
-    write_csv(rows, out / "leaderboard.csv")
-    (out / "leaderboard.json").write_text(json.dumps({"provenance": info, "rows": rows}, indent=1) + "\n")
-    files = [out / "leaderboard.md", out / "leaderboard.csv", out / "leaderboard.json"]
-    return files + plot(rows, list(info["config"]["scenarios"]), out)
+    staging = Path(tempfile.mkdtemp(prefix=".leaderboard-", dir=out))
+    try:
+        (staging / "leaderboard.md").write_text(markdown(rows, info))
+        write_csv(rows, staging / "leaderboard.csv")
+        (staging / "leaderboard.json").write_text(json.dumps({"provenance": info, "rows": rows}, indent=1) + "\n")
+        plots = plot_all(rows, info, [(p.task.name, p.task.family, p.reference) for p in run.paths], staging)
+        names = [*OUTPUT_FILES, *(p.name for p in plots)]
+        for name in names:
+            os.replace(staging / name, out / name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return [out / n for n in names]
 
 
-# --- the subcommand -----------------------------------------------------------------------
+def check_output_folder(out: Path) -> None:
+    """ValueError unless ``out`` is (or can be made) a writable folder; checked before any episode."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise ValueError(f"--out {str(out)!r} is not a writable folder ({exc.strerror or exc})") from None
+
+
+# --- the subcommand ---------------------------------------------------------------------------
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add the ``leaderboard`` subcommand."""
-    p = sub.add_parser("leaderboard", help="every controller on every path and scenario; writes tables and plots")
-    p.add_argument("--quick", action="store_true", help="one seed, the paper's four paths, nominal and realistic")
+    p = sub.add_parser(
+        "leaderboard", help="every controller on every path family and scenario; writes tables and plots"
+    )
+    p.add_argument("--quick", action="store_true", help="one path of every family, seed 0 (about a minute)")
     p.add_argument("--out", type=Path, default=Path("results/leaderboard"), help="output folder")
-    p.add_argument("--jobs", type=int, default=-1, help="parallel episodes (-1: all cores)")
+    p.add_argument("--jobs", type=int, default=-1, help="parallel episodes (-1: all usable cores)")
     p.add_argument(
         "--backend", default="loky", help="joblib backend: loky (default), threading, sequential, or ray/dask"
     )
@@ -398,34 +814,88 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "--only", nargs="+", default=None, metavar="NAME", help="run only these controllers instead of the defaults"
     )
     p.add_argument(
-        "--seeds", nargs="+", type=seed_argument, default=None, help="episode seeds, >= 0 (default 0 1 2; --quick: 0)"
+        "--reference",
+        action="append",
+        default=[],
+        metavar="PATH",
+        help="add a path (family 'user'): package.module:factory, a .csv/.npz/.yaml file or a built-in name; "
+        "repeatable",
     )
+    p.add_argument(
+        "--families",
+        nargs="*",
+        default=None,
+        metavar="NAME",
+        help=f"path families to run (default: all of {', '.join(FAMILIES)}; none: only --reference paths)",
+    )
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="episode seeds (default 0 1; --quick: 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the leaderboard and write its files."""
+    """Run the leaderboard and write its files; on Ctrl-C write what finished, marked partial."""
     controllers = tuple(args.only) if args.only else DEFAULT_CONTROLLERS
     controllers = controllers + tuple(c for c in args.controller if c not in controllers)
-    changes: dict[str, Any] = {"controllers": controllers, "jobs": args.jobs, "backend": args.backend}
+    changes: dict[str, Any] = {
+        "controllers": controllers,
+        "jobs": args.jobs,
+        "backend": args.backend,
+        "references": tuple(args.reference),
+    }
+    if args.families is not None:
+        changes["families"] = tuple(args.families)
     if args.seeds:
         changes["seeds"] = tuple(args.seeds)
-    config = LeaderboardConfig.quick(**changes) if args.quick else LeaderboardConfig(**changes)
+    config = LeaderboardConfig.quick_config(**changes) if args.quick else LeaderboardConfig(**changes)
+    check_output_folder(args.out)
     if args.backend in ("ray", "dask"):
         _register_cluster_backend(args.backend)
-    print(f"leaderboard: {len(config.controllers)} controllers, backend {config.backend}")
+    command = "cspr leaderboard " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["leaderboard"] else "cspr leaderboard"
+    print(f"leaderboard: {len(config.controllers)} controllers, backend {config.backend}", flush=True)
+    load_before = load_average()
     t0 = time.perf_counter()
-    results = run_leaderboard(config)
+    with _sigterm_as_interrupt():
+        result = run_leaderboard(config, progress=not args.quiet)
     elapsed = time.perf_counter() - t0
-    rows = aggregate(results)
-    info = provenance(config, elapsed)
-    files = write_outputs(rows, info, args.out)
-    print((args.out / "leaderboard.md").read_text().split("\n## nominal")[0])
-    failed = [r for r in rows if r["failed"]]
-    for r in failed:
-        print(f"FAILED {r['controller']} on {r['reference']} ({r['scenario']}): {r['error']}")
-    print(f"{len(results)} episodes in {elapsed:.1f} s; wrote " + ", ".join(str(f) for f in files))
+    rows = aggregate(result.results)
+    info = provenance(config, result, elapsed, load_before, command)
+    if result.interrupted and not rows:
+        print("interrupted before any episode finished; nothing written", file=sys.stderr)
+        return 130
+    files = write_outputs(rows, info, result, args.out)
+    if result.interrupted:
+        print(
+            f"interrupted: wrote the {len(result.results)} of {result.tasks} episodes that finished, marked partial, "
+            f"to {args.out}",
+            file=sys.stderr,
+        )
+        return 130
+    for scenario in config.scenarios:
+        print(f"\nOverall, {scenario}:")
+        print("\n".join(_standings_table(rank_overall(rows, scenario, step_names(info)))))
+    for r in rows:
+        if r["failed"]:
+            print(f"FAILED {r['controller']} on {r['reference']} ({r['scenario']}): {r['error']}")
+    print(f"{len(result.results)} episodes in {elapsed:.1f} s; wrote " + ", ".join(str(f) for f in files))
     return 0
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM ends the run as Ctrl-C does (finished episodes written, workers stopped)."""
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _register_cluster_backend(name: str) -> None:
