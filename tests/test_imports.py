@@ -21,6 +21,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("cspr_gym.physics",),
     (
         "cspr_gym.references",
+        "cspr_gym.user_paths",
         "cspr_gym.sensors",
         "cspr_gym.disturbances",
         "cspr_gym.config",
@@ -36,6 +37,7 @@ LAYERS: list[tuple[str, ...]] = [
         "cspr_gym.metrics",
         "cspr_gym.evaluation",
         "cspr_gym.plots",
+        "cspr_gym.leaderboard_plots",
     ),
     ("cspr_gym.baselines",),
     ("cspr_gym.commands", "cspr_gym.train"),

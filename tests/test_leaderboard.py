@@ -124,7 +124,9 @@ def test_cli_writes_files(tmp_path) -> None:
         assert (tmp_path / name).stat().st_size > 0
     data = json.loads((tmp_path / "leaderboard.json").read_text())
     prov = data["provenance"]
-    assert {"commit", "packages", "machine", "config", "paths", "load_average_before", "load_average_after"} <= set(prov)
+    assert {"commit", "packages", "machine", "config", "paths", "load_average_before", "load_average_after"} <= set(
+        prov
+    )
     assert [p["name"] for p in prov["paths"]] == ["step", "circle", "random-7001"]
     assert set(prov["paths"][1]["needs"]) == {"nominal robot", "realistic robot"}
     assert len(data["rows"]) == 2 * 3 * 2
@@ -138,7 +140,6 @@ def test_cli_writes_files(tmp_path) -> None:
         (["--only", "nope"], "unknown controller 'nope'"),
         (["--only", "nomod.x:Y"], "cannot load controller"),
         (["--jobs", "0"], "jobs must be"),
-        (["--seeds", "-1"], "seeds must be non-negative integers"),
         (["--families", "moon"], "unknown path family 'moon'"),
         (["--reference", "nomod:helix"], "cannot load path 'nomod:helix'"),
         (["--reference", "absent.csv"], "path 'absent.csv': no such file"),
@@ -148,6 +149,14 @@ def test_cli_writes_files(tmp_path) -> None:
 def test_bad_arguments(argv, message, capsys, tmp_path) -> None:
     assert main(["leaderboard", "--quick", "--out", str(tmp_path), *argv]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_negative_seeds_are_refused(capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(["leaderboard", "--quick", "--seeds", "-1"])
+    assert "expected a non-negative integer seed, got -1" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="seeds must be non-negative integers"):
+        LeaderboardConfig(seeds=(-1,))
 
 
 def test_a_bad_output_folder_fails_before_any_episode(tmp_path, capsys) -> None:

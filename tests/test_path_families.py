@@ -84,7 +84,7 @@ def test_waypoint_path_rests_at_every_waypoint() -> None:
     ref = R.WaypointPath(w, [0.5, 1.0], [0.2, 0.3, 0.4], name="w")
     assert ref.duration == pytest.approx(0.2 + 0.5 + 0.3 + 1.0 + 0.4)
     assert (ref.motion_start, ref.motion_end) == pytest.approx((0.2, ref.duration - 0.4))
-    p, v, a = ref.sample(np.array([0.0, 0.2, 0.7, 0.85, 1.0, 2.0, ref.duration, ref.duration + 1]))
+    p, v, _ = ref.sample(np.array([0.0, 0.2, 0.7, 0.85, 1.0, 2.0, ref.duration, ref.duration + 1]))
     np.testing.assert_allclose(p[[0, 1]], [w[0], w[0]])
     np.testing.assert_allclose(p[[2, 3, 4]], [w[1]] * 3, atol=1e-12)
     np.testing.assert_allclose(p[[5, 6, 7]], [w[2]] * 3, atol=1e-12)
@@ -163,9 +163,9 @@ class _NaNs(R.Hold):
 def test_check_reference_names_what_breaks_the_contract() -> None:
     with pytest.raises(ValueError, match=r"path 'x' must be a cspr_gym.references.Reference, got int"):
         R.check_reference(3, source="x")
-    with pytest.raises(ValueError, match="path 'nopath': path must be a cspr_gym.references.Polyline"):
+    with pytest.raises(ValueError, match=r"path 'nopath': path must be a cspr_gym\.references\.Polyline"):
         R.check_reference(_NoPath())
-    with pytest.raises(ValueError, match="path 'hold': sample.t. velocity is not finite"):
+    with pytest.raises(ValueError, match=r"path 'hold': sample\(t\) velocity is not finite"):
         R.check_reference(_NaNs())
     deep = R.Hold((0.0, 0.0, -2.0))
     with pytest.raises(ValueError, match="path 'hold': reference 'hold' leaves the workspace"):

@@ -68,7 +68,8 @@ def user_folder(tmp_path, monkeypatch):
     (tmp_path / "plain.csv").write_text(rows + "\n")
     np.savez(tmp_path / "rec.npz", t=t, position=pts)
     (tmp_path / "square.yaml").write_text(
-        "name: my-square\nwaypoints: [[0, 0, -0.6], [0.2, 0, -0.6], [0.2, 0.2, -0.6]]\nmove_time: [0.6, 0.8]\ndwell: 0.3\n"
+        "name: my-square\nwaypoints: [[0, 0, -0.6], [0.2, 0, -0.6], [0.2, 0.2, -0.6]]\n"
+        "move_time: [0.6, 0.8]\ndwell: 0.3\n"
     )
     (tmp_path / "smooth.yml").write_text(
         "kind: spline\nwaypoints: [[0, 0, -0.6], [0.2, 0.1, -0.7], [0.0, 0.3, -0.6]]\nmotion_time: 2.0\nrest: 0.5\n"
@@ -103,7 +104,10 @@ def test_every_user_form_loads_a_checked_path(user_folder) -> None:
 @pytest.mark.parametrize(
     ("spec", "message"),
     [
-        ("mypaths_mod:deep", r"path 'mypaths_mod:deep': deep\(\) raised ValueError: reference 'deep' leaves the workspace"),
+        (
+            "mypaths_mod:deep",
+            r"path 'mypaths_mod:deep': deep\(\) raised ValueError: reference 'deep' leaves the workspace",
+        ),
         ("mypaths_mod:nothing", r"path 'mypaths_mod:nothing' must be a cspr_gym.references.Reference, got NoneType"),
         ("mypaths_mod:raises", r"path 'mypaths_mod:raises': raises\(\) raised RuntimeError: no path today"),
         ("mypaths_mod:NaNs", r"path 'mypaths_mod:NaNs': sample\(t\) velocity is not finite"),
@@ -118,7 +122,10 @@ def test_every_user_form_loads_a_checked_path(user_folder) -> None:
         ("nan.csv", r"path 'nan': times and positions must be finite"),
         ("outside.csv", r"reference 'outside' leaves the workspace"),
         ("backwards.csv", r"path 'backwards': times must start at >= 0 s and increase strictly"),
-        ("shape.npz", r"path 'shape': need times \(N >= 2,\) s and positions \(N, 3\) m, got shapes \(3,\) and \(3, 2\)"),
+        (
+            "shape.npz",
+            r"path 'shape': need times \(N >= 2,\) s and positions \(N, 3\) m, got shapes \(3,\) and \(3, 2\)",
+        ),
         ("keys.npz", r"path 'keys.npz': needs arrays 't' \(N,\) s and 'position'"),
         ("broken.npz", r"path 'broken.npz': not a readable .npz file"),
         ("broken.yaml", r"path 'broken.yaml': not valid YAML"),
@@ -147,7 +154,9 @@ def test_a_bad_user_path_is_a_clear_error_naming_it(user_folder, spec: str, mess
 
 def test_cspr_evaluate_runs_a_user_path(user_folder, capsys) -> None:
     out = user_folder / "m.json"
-    assert main(["evaluate", "--controller", "feedforward", "--reference", "mypaths_mod:helix", "--json", str(out)]) == 0
+    assert (
+        main(["evaluate", "--controller", "feedforward", "--reference", "mypaths_mod:helix", "--json", str(out)]) == 0
+    )
     record = json.loads(out.read_text())
     assert record["reference"] == "mypaths_mod:helix" and record["reference_name"] == "my-helix"
     assert record["metrics"]["contour_error_max_m"] < 1e-5  # nominal feedforward follows any feasible path

@@ -2,7 +2,7 @@
 
 Which controller tracks this robot best, within its tension bounds, on paths it was not tuned on?
 
-    cspr leaderboard                     # full: every path family, nominal and realistic, seeds 0 1
+    cspr leaderboard                     # full: every path family, nominal and realistic, seeds 0 1 2
     cspr leaderboard --quick             # one path per family, seed 0
     cspr leaderboard --controller mypkg.mymodule:MyController   # add your own controller
     cspr leaderboard --reference mypaths:helix --reference my_path.csv   # add your own paths
@@ -44,6 +44,7 @@ import joblib
 import numpy as np
 
 from cspr_gym.baselines.registry import CONTROLLERS, evaluate
+from cspr_gym.commands._output import output_folder, seed_argument
 from cspr_gym.commands.provenance import git_commit, package_versions
 from cspr_gym.metrics import METRIC_KEYS
 from cspr_gym.references import FAMILIES, USER_FAMILY, Reference, family_of, make_reference, tension_needs
@@ -60,7 +61,7 @@ DEFAULT_CONTROLLERS = _BASE_CONTROLLERS + tuple(
 #: Conditions every path runs in.
 DEFAULT_SCENARIOS = ("nominal", "realistic")
 #: Seeds of the episodes (env resets: disturbances, sensor noise, randomized robots).
-DEFAULT_SEEDS = (0, 1)
+DEFAULT_SEEDS = (0, 1, 2)
 #: Metrics whose value depends on the machine and its load, not on the seeds.
 TIMING_KEYS = ("compute_time_mean_us", "compute_time_p99_us")
 #: The real-time budget of one control step: the paper's T_s = 2 ms (µs).
@@ -92,6 +93,8 @@ class LeaderboardConfig:
     jobs: int = -1
     #: joblib backend ("loky", "threading", "sequential", or a registered one such as "ray", "dask").
     backend: str = "loky"
+    #: Wall-clock limit of one episode (s): one that runs longer is a failed row. None: no limit.
+    episode_timeout: float | None = None
 
     def __post_init__(self) -> None:
         if not self.controllers:
@@ -110,6 +113,10 @@ class LeaderboardConfig:
             raise ValueError("seeds must hold at least one seed")
         if any(not isinstance(s, int) or s < 0 for s in self.seeds):
             raise ValueError(f"seeds must be non-negative integers, got {list(self.seeds)}")
+        if self.episode_timeout is not None and not (
+            isinstance(self.episode_timeout, (int, float)) and 0.0 < self.episode_timeout < math.inf
+        ):
+            raise ValueError(f"episode_timeout must be a positive number of seconds, got {self.episode_timeout!r}")
         if self.jobs == 0 or self.jobs < -1:
             raise ValueError(f"jobs must be a positive number of workers or -1 for all cores, got {self.jobs}")
 
@@ -130,6 +137,7 @@ class LeaderboardConfig:
             "quick": self.quick,
             "jobs": self.jobs,
             "backend": self.backend,
+            "episode_timeout": self.episode_timeout,
         }
 
 
@@ -269,7 +277,13 @@ class EpisodeResult:
 
 
 def run_one(
-    controller: str, path: PathTask, scenario: str, seed: int, import_path: str = "", main_pid: int = 0
+    controller: str,
+    path: PathTask,
+    scenario: str,
+    seed: int,
+    import_path: str = "",
+    main_pid: int = 0,
+    timeout: float | None = None,
 ) -> EpisodeResult:
     """One episode; anything the controller (or its construction) raises becomes ``error``.
 
@@ -283,7 +297,9 @@ def run_one(
     result = EpisodeResult(controller, path.name, path.family, scenario, seed)
     cpu0 = time.process_time()
     try:
-        episode, metrics = evaluate(controller, path.build(), seed=seed, **scenario_env_kwargs(scenario))
+        episode, metrics = evaluate(
+            controller, path.build(), seed=seed, timeout=timeout, **scenario_env_kwargs(scenario)
+        )
         result.metrics = metrics
         result.termination_reason = episode.termination_reason
     except BaseException as exc:  # a faulty controller is one failed row, whatever it raises
@@ -355,7 +371,10 @@ def run_leaderboard(config: LeaderboardConfig, progress: bool = False) -> Run:
     try:
         with joblib.parallel_config(backend=config.backend, n_jobs=n_jobs):
             parallel = joblib.Parallel(return_as="generator_unordered")
-            for res in parallel(joblib.delayed(run_one)(*t, import_path=here, main_pid=pid) for t in tasks):
+            for res in parallel(
+                joblib.delayed(run_one)(*t, import_path=here, main_pid=pid, timeout=config.episode_timeout)
+                for t in tasks
+            ):
                 results.append(res)
                 if bar is not None:
                     bar.update(1)
@@ -451,6 +470,8 @@ class Standing:
     time_slack_s: float | None
     #: Worst p99 of a control step over the paths (µs); machine-dependent.
     compute_p99_us: float | None
+    #: Overall standings only: the score in each family (None where it did not finish the family).
+    family_scores: dict[str, float | None] | None = None
 
 
 def rank(
@@ -524,19 +545,25 @@ def rank_overall(rows: list[dict[str, Any]], scenario: str, steps: Iterable[str]
         dict.fromkeys(r["family"] for r in rows if r["scenario"] == scenario and r["reference"] not in steps)
     )
     pooled = {s.controller: s for s in rank(rows, scenario, None, steps)}
-    per_family = [{s.controller: s for s in rank(rows, scenario, [f], steps)} for f in families]
-    scores = {}
+    per_family = {f: {s.controller: s for s in rank(rows, scenario, [f], steps)} for f in families}
+    scores: dict[str, float | None] = {}
+    family_scores: dict[str, dict[str, float | None]] = {}
     for c, s in pooled.items():
-        fam_scores = [fam[c].score for fam in per_family if c in fam]
-        scores[c] = (
-            float(np.exp(np.mean(np.log(fam_scores)))) if s.finished and None not in fam_scores and fam_scores else None
-        )
+        family_scores[c] = {f: fam[c].score if c in fam else None for f, fam in per_family.items()}
+        known = [v for v in family_scores[c].values() if v is not None]
+        complete = s.finished and len(known) == len(families) and known
+        scores[c] = float(np.exp(np.mean(np.log(known)))) if complete else None
     order = sorted(
         pooled.values(),
         # finishers by the overall score; the others keep their order over all paths (rank())
         key=lambda s: (not s.finished, scores[s.controller] or math.inf, s.rank),
     )
-    return [Standing(**{**s.__dict__, "rank": k, "score": scores[s.controller]}) for k, s in enumerate(order, 1)]
+    return [
+        Standing(
+            **{**s.__dict__, "rank": k, "score": scores[s.controller], "family_scores": family_scores[s.controller]}
+        )
+        for k, s in enumerate(order, 1)
+    ]
 
 
 # --- provenance and output ---------------------------------------------------------------------
@@ -587,15 +614,19 @@ def _fmt(value: float | None, factor: float = 1.0, digits: int = 3) -> str:
 
 
 def _standings_table(standings: list[Standing]) -> list[str]:
+    families = list(standings[0].family_scores or {}) if standings else []
     lines = [
-        "| rank | controller | score | contour RMS (mm) | tracking RMS (mm) | paths finished "
+        "| rank | controller | score "
+        + "".join(f"| {f} " for f in families)
+        + "| contour RMS (mm) | tracking RMS (mm) | paths finished "
         "| plant outside bounds (s) | violation (N·s) | max violation (N) | commanded at a bound (s) "
         "| slack (s) | worst p99 step (µs)¹ |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---" + "|---" * len(families) + "|---|---|---|---|---|---|---|---|---|",
     ]
     for s in standings:
+        by_family = "".join(f"| {_fmt((s.family_scores or {}).get(f))} " for f in families)
         lines.append(
-            f"| {s.rank} | {s.controller} | {_fmt(s.score)} | {_fmt(s.contour_rms_m, 1e3)} "
+            f"| {s.rank} | {s.controller} | {_fmt(s.score)} {by_family}| {_fmt(s.contour_rms_m, 1e3)} "
             f"| {_fmt(s.tracking_rms_m, 1e3)} | {s.paths_finished}/{s.paths} | {_fmt(s.time_outside_bounds_s)} "
             f"| {_fmt(s.violation_integral_ns)} | {_fmt(s.violation_max_n)} | {_fmt(s.commanded_at_bounds_s)} "
             f"| {_fmt(s.time_slack_s)} | {_fmt(s.compute_p99_us, 1, 4)} |"
@@ -777,18 +808,6 @@ def write_outputs(rows: list[dict[str, Any]], info: dict[str, Any], run: Run, ou
     return [out / n for n in names]
 
 
-def check_output_folder(out: Path) -> None:
-    """ValueError unless ``out`` is (or can be made) a writable folder; checked before any episode."""
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {str(out)!r} exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out):
-            pass
-    except OSError as exc:
-        raise ValueError(f"--out {str(out)!r} is not a writable folder ({exc.strerror or exc})") from None
-
-
 # --- the subcommand ---------------------------------------------------------------------------
 
 
@@ -828,7 +847,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         metavar="NAME",
         help=f"path families to run (default: all of {', '.join(FAMILIES)}; none: only --reference paths)",
     )
-    p.add_argument("--seeds", nargs="+", type=int, default=None, help="episode seeds (default 0 1; --quick: 0)")
+    p.add_argument(
+        "--seeds", nargs="+", type=seed_argument, default=None, help="episode seeds, >= 0 (default 0 1 2; --quick: 0)"
+    )
+    p.add_argument(
+        "--episode-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="an episode running longer than S seconds (wall clock) is a failed row (default: no limit)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -842,13 +870,14 @@ def run(args: argparse.Namespace) -> int:
         "jobs": args.jobs,
         "backend": args.backend,
         "references": tuple(args.reference),
+        "episode_timeout": args.episode_timeout,
     }
     if args.families is not None:
         changes["families"] = tuple(args.families)
     if args.seeds:
         changes["seeds"] = tuple(args.seeds)
     config = LeaderboardConfig.quick_config(**changes) if args.quick else LeaderboardConfig(**changes)
-    check_output_folder(args.out)
+    output_folder(args.out, "--out")
     if args.backend in ("ray", "dask"):
         _register_cluster_backend(args.backend)
     command = "cspr leaderboard " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["leaderboard"] else "cspr leaderboard"
