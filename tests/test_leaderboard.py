@@ -328,3 +328,14 @@ def test_quick_leaderboard_every_family_every_controller_and_a_user_path(tmp_pat
             assert r["time_outside_bounds_s_mean"] == 0.0 and r["time_slack_s_mean"] == 0.0
     for name in ("bound_handling.png", "speed_sweep.png", "compute_time.png", "workspace.png"):
         assert (out / name).stat().st_size > 10_000
+
+
+def test_progress_bar_only_on_a_terminal_and_not_when_quiet(monkeypatch) -> None:
+    pytest.importorskip("tqdm")
+    assert L._progress_bar(10, enabled=False) is None
+    monkeypatch.setattr("sys.stderr.isatty", lambda: False, raising=False)
+    assert L._progress_bar(10, enabled=True) is None
+    monkeypatch.setattr("sys.stderr.isatty", lambda: True, raising=False)
+    bar = L._progress_bar(10, enabled=True)
+    assert bar is not None and bar.total == 10
+    bar.close()

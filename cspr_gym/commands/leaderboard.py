@@ -370,7 +370,10 @@ def run_leaderboard(config: LeaderboardConfig, progress: bool = False) -> Run:
     bar = _progress_bar(len(tasks), progress)
     try:
         with joblib.parallel_config(backend=config.backend, n_jobs=n_jobs):
-            parallel = joblib.Parallel(return_as="generator_unordered")
+            try:  # results as they finish (progress, and what finished when interrupted) ...
+                parallel = joblib.Parallel(return_as="generator_unordered")
+            except ValueError:  # ... where the backend can (e.g. not Ray's multiprocessing pool)
+                parallel = joblib.Parallel(return_as="list")
             for res in parallel(
                 joblib.delayed(run_one)(*t, import_path=here, main_pid=pid, timeout=config.episode_timeout)
                 for t in tasks
