@@ -120,6 +120,8 @@ def plot_bound_handling(rows: list[dict[str, Any]], info: dict[str, Any], out: P
                         ax.text(xx, 0.0, "×", ha="center", va="bottom", color="k", fontsize=9)
             ax.set_xticks(np.arange(len(controllers)), controllers, rotation=45, ha="right", fontsize=7)
             ax.grid(axis="y", alpha=0.3)
+            if not ax.patches or max(p.get_height() for p in ax.patches) == 0.0:
+                ax.text(0.5, 0.5, "0 for every finisher", transform=ax.transAxes, ha="center", fontsize=8)
             if i == 0:
                 ax.set_title(fam, fontsize=9)
             if j == 0:
@@ -221,7 +223,10 @@ def plot_workspace(paths: Sequence[tuple[str, str, Reference]], out: Path, param
     for name, family, ref in paths:
         times = np.linspace(0.0, ref.duration, 1500)
         tracks.append((name, family, ref.sample(times)[0], _leaves(ref, prm, times)))
-    heights = sorted({round(float(np.mean(p[:, 2])) * 5) / 5 for _, _, p, _ in tracks}, reverse=True)[:4]
+    # up to four heights (m, to 0.1 m): the most common mean heights of the paths, top first
+    levels = [float(np.floor(np.mean(p[:, 2]) * 10.0 + 0.5) / 10.0) for _, _, p, _ in tracks]
+    common = sorted(set(levels), key=lambda z: (-levels.count(z), -z))[:4]
+    heights = sorted(common, reverse=True)
     fig, axes = plt.subplots(1, len(heights) + 1, figsize=(4.3 * (len(heights) + 1), 4.6), squeeze=False)
     anchors = prm.anchor_array
     for ax, z in zip(axes[0], heights, strict=False):
