@@ -165,23 +165,27 @@ def plot_speed_sweep(rows: list[dict[str, Any]], info: dict[str, Any], out: Path
 
 
 def plot_compute_time(rows: list[dict[str, Any]], info: dict[str, Any], out: Path, budget_us: float) -> Path:
-    """Per controller: the worst p99 and the median mean of a control step over the paths (µs, log),
-    per scenario, with the real-time budget as a line. Machine-dependent: the title says the load."""
+    """Per controller and scenario: the median over the paths of a control step's p99 (bar), of its
+    mean (tick) and the worst p99 (dot), µs, log scale, with the real-time budget as a line.
+    Machine-dependent: the title says the machine's load."""
     plt = _plt()
     scenarios = info["config"]["scenarios"]
     controllers = _controllers(rows)
     fig, ax = plt.subplots(figsize=(8, 0.5 + 0.45 * len(controllers) * len(scenarios)))
     y0 = np.arange(len(controllers)) * (len(scenarios) + 0.6)
     for k, scenario in enumerate(scenarios):
-        p99, mean = [], []
+        p99, worst, mean = [], [], []
         for c in controllers:
             mine = [r for r in rows if r["controller"] == c and r["scenario"] == scenario]
-            p99.append(max((r["compute_time_p99_us_mean"] or np.nan for r in mine), default=np.nan))
+            tails = [r["compute_time_p99_us_mean"] for r in mine if r["compute_time_p99_us_mean"] is not None]
             means = [r["compute_time_mean_us_mean"] for r in mine if r["compute_time_mean_us_mean"] is not None]
+            p99.append(float(np.median(tails)) if tails else np.nan)
+            worst.append(max(tails) if tails else np.nan)
             mean.append(float(np.median(means)) if means else np.nan)
         y = y0 + k
-        ax.barh(y, p99, 0.8, color=f"C{k}", alpha=0.45, label=f"{scenario}: worst p99")
-        ax.plot(mean, y, "|", color=f"C{k}", ms=14, mew=2.5, label=f"{scenario}: median of the means")
+        ax.barh(y, p99, 0.8, color=f"C{k}", alpha=0.45, label=f"{scenario}: p99 (median over paths)")
+        ax.plot(mean, y, "|", color=f"C{k}", ms=14, mew=2.5, label=f"{scenario}: mean (median over paths)")
+        ax.plot(worst, y, ".", color=f"C{k}", ms=7, label=f"{scenario}: worst p99 of a path")
     ax.axvline(budget_us, color="r", ls="--", label=f"budget: T_s = {budget_us / 1e3:g} ms")
     ax.set_yticks(y0 + (len(scenarios) - 1) / 2, controllers)
     ax.set_xscale("log")

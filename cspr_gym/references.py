@@ -1025,7 +1025,7 @@ class SampledPath(Reference):
         if t[0] < 0.0 or np.any(np.diff(t) <= 0.0):
             raise ValueError(f"path {name!r}: times must start at >= 0 s and increase strictly")
         self.name = name
-        self.times, self.positions = t, p
+        self.times, self.sampled_positions = t, p
         self._spline = CubicSpline(t, p, bc_type="clamped")
         self._d1, self._d2 = self._spline.derivative(1), self._spline.derivative(2)
         self.duration = float(t[-1])

@@ -471,7 +471,7 @@ class Standing:
     violation_max_n: float | None
     commanded_at_bounds_s: float | None
     time_slack_s: float | None
-    #: Worst p99 of a control step over the paths (µs); machine-dependent.
+    #: Median over the paths of a control step's 99th percentile (µs); machine-dependent.
     compute_p99_us: float | None
     #: Overall standings only: the score in each family (None where it did not finish the family).
     family_scores: dict[str, float | None] | None = None
@@ -533,7 +533,7 @@ def rank(
                 violation_max_n=float(max(vmax)) if finished and vmax and None not in vmax else None,
                 commanded_at_bounds_s=mean("commanded_time_at_bounds_s"),
                 time_slack_s=mean("time_slack_s"),
-                compute_p99_us=max(p99) if finished and p99 else None,
+                compute_p99_us=float(np.median(p99)) if finished and p99 else None,
             )
         )
     return out
@@ -623,7 +623,7 @@ def _standings_table(standings: list[Standing]) -> list[str]:
         + "".join(f"| {f} " for f in families)
         + "| contour RMS (mm) | tracking RMS (mm) | paths finished "
         "| plant outside bounds (s) | violation (N·s) | max violation (N) | commanded at a bound (s) "
-        "| slack (s) | worst p99 step (µs)¹ |",
+        "| slack (s) | p99 step (µs)¹ |",
         "|---|---|---" + "|---" * len(families) + "|---|---|---|---|---|---|---|---|---|",
     ]
     for s in standings:
@@ -672,8 +672,8 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
         "failed or ended early on any episode of a table ranks below every one that finished, and its "
         "means show `–`. Bound columns are means per path of the plant's tensions (violation: Σ over the "
         "cables of ∫ max(0, T_min − T, T − T_max) dt); *commanded at a bound*: time with a commanded "
-        "tension at T_min or T_max (`–` for controllers that do not report them). ¹ Compute times depend "
-        "on the machine and its load.",
+        "tension at T_min or T_max (`–` for controllers that do not report them). ¹ Compute: the median over "
+        "the paths of a control step's 99th percentile; it depends on the machine and its load.",
         "",
     ]
     for scenario in cfg["scenarios"]:
