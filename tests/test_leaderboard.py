@@ -132,6 +132,11 @@ def test_cli_writes_files(tmp_path) -> None:
     assert len(data["rows"]) == 2 * 3 * 2
     assert {r["family"] for r in data["rows"]} == {"paper", "held-out"}
     assert (tmp_path / "contour_error.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # --render writes the same tables again from the JSON, running nothing
+    again = tmp_path / "again"
+    assert main(["leaderboard", "--render", str(tmp_path / "leaderboard.json"), "--out", str(again)]) == 0
+    assert (again / "leaderboard.md").read_text() == (tmp_path / "leaderboard.md").read_text()
+    assert (again / "workspace.png").stat().st_size > 0
 
 
 @pytest.mark.parametrize(
@@ -179,6 +184,7 @@ def test_workers_are_capped_at_tasks_and_usable_cpus() -> None:
     assert L.worker_count(10000, 10**6, "loky") == cpus
     assert L.worker_count(64, 10**6, "dask") == 64  # a cluster's workers are its own
     assert L.worker_count(5, 2, "dask") == 2
+    assert L.worker_count(-1, 8, "ray") == -1
 
 
 # --- user paths in worker processes ------------------------------------------------------------
@@ -293,7 +299,7 @@ def test_markdown_shows_a_dash_for_failed_and_early_ended_rows() -> None:
             "uncommitted_changes": False, "machine": {"usable_cpus": 2, "processor": "p", "python": "3"},
             "elapsed_s": 1.0, "load_average_before": None, "load_average_after": None, "partial": False}  # fmt: skip
     md = L.markdown(rows, info)
-    assert "| 4 | c | – | – | – | 1/2 | – | – | – | – | – | – |" in md
+    assert "| 4 | c | – (1.5 on 1) | – | – | 1/2 | – | – | – | – | – | – |" in md
     assert "| f | p2 | c | – | – | – |" in md  # the early-ended row: no number for it
     assert "| f | p1 | d | – | – | – |" in md and "1 / 0: RuntimeError: boom" in md
 
@@ -339,3 +345,24 @@ def test_progress_bar_only_on_a_terminal_and_not_when_quiet(monkeypatch) -> None
     bar = L._progress_bar(10, enabled=True)
     assert bar is not None and bar.total == 10
     bar.close()
+
+
+class CrashingController(ExplodingController):
+    """Kills its worker process, as a segfault or the out-of-memory killer would."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        os._exit(17)
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_is_a_failed_row_not_a_lost_run() -> None:
+    config = _tiny(
+        controllers=("feedforward", "tests.test_leaderboard:CrashingController"),
+        references=("hold",),
+        scenarios=("nominal",),
+        backend="loky",
+    )
+    rows = {r["controller"]: r for r in _rows(config)}
+    assert rows["feedforward"]["failed"] == 0 and rows["feedforward"]["finished"] == 1
+    crashed = rows["tests.test_leaderboard:CrashingController"]
+    assert crashed["failed"] == 1 and "the worker process running this episode died" in crashed["error"]

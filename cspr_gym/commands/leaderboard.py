@@ -35,7 +35,7 @@ import tempfile
 import threading
 import time
 import traceback
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -331,11 +331,12 @@ def usable_cpus() -> int:
 def worker_count(jobs: int, tasks: int, backend: str) -> int:
     """Workers to start: ``jobs`` (-1: all usable CPUs), never more than the tasks, and for a
     backend on this machine (loky, threading, multiprocessing) never more than its usable CPUs:
-    the episodes are CPU-bound, more workers only cost memory. A cluster backend gets ``jobs``."""
-    local = backend in ("loky", "threading", "multiprocessing", "sequential")
+    the episodes are CPU-bound, more workers only cost memory. A cluster backend gets ``jobs``
+    (-1: all its workers)."""
+    if backend not in ("loky", "threading", "multiprocessing", "sequential"):
+        return -1 if jobs == -1 else max(1, min(jobs, tasks))  # -1: every worker of the cluster
     cpus = usable_cpus()
-    n = cpus if jobs == -1 else (min(jobs, cpus) if local else jobs)
-    return max(1, min(n, tasks))
+    return max(1, min(cpus if jobs == -1 else jobs, cpus, tasks))
 
 
 @dataclass
@@ -356,6 +357,8 @@ def run_leaderboard(config: LeaderboardConfig, progress: bool = False) -> Run:
     """
     _check_controllers(config.controllers)
     paths = plan_paths(config)
+    if config.backend in CLUSTER_BACKENDS:
+        register_cluster_backend(config.backend)
     # A scenario the seed cannot change (no noise, disturbance or randomization: `nominal`) runs
     # once per path, with the first seed: the other seeds would repeat it exactly.
     seeds = {s: config.seeds if SCENARIOS[s].stochastic else config.seeds[:1] for s in config.scenarios}
@@ -363,25 +366,18 @@ def run_leaderboard(config: LeaderboardConfig, progress: bool = False) -> Run:
         (c, p.task, s, seed) for c in config.controllers for s in config.scenarios for p in paths for seed in seeds[s]
     ]
     order = {(c, t.name, s, seed): k for k, (c, t, s, seed) in enumerate(tasks)}
-    n_jobs = worker_count(config.jobs, len(tasks), config.backend)
-    here, pid = os.getcwd(), os.getpid()
     results: list[EpisodeResult] = []
     interrupted = False
     bar = _progress_bar(len(tasks), progress)
+
+    def record(res: EpisodeResult) -> None:
+        results.append(res)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(failed=sum(r.error is not None for r in results), refresh=False)
+
     try:
-        with joblib.parallel_config(backend=config.backend, n_jobs=n_jobs):
-            try:  # results as they finish (progress, and what finished when interrupted) ...
-                parallel = joblib.Parallel(return_as="generator_unordered")
-            except ValueError:  # ... where the backend can (e.g. not Ray's multiprocessing pool)
-                parallel = joblib.Parallel(return_as="list")
-            for res in parallel(
-                joblib.delayed(run_one)(*t, import_path=here, main_pid=pid, timeout=config.episode_timeout)
-                for t in tasks
-            ):
-                results.append(res)
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(failed=sum(r.error is not None for r in results), refresh=False)
+        _run_tasks(tasks, config, record)
     except KeyboardInterrupt:
         interrupted = True
         _stop_local_workers(config.backend)
@@ -390,6 +386,60 @@ def run_leaderboard(config: LeaderboardConfig, progress: bool = False) -> Run:
             bar.close()
     results.sort(key=lambda r: order[(r.controller, r.reference, r.scenario, r.seed)])
     return Run(results, paths, len(tasks), interrupted)
+
+
+Task = tuple[str, PathTask, str, int]
+#: Rounds of the unfinished episodes after a worker died, before they run one by one.
+RETRY_ROUNDS = 2
+
+
+def _run_tasks(tasks: list[Task], config: LeaderboardConfig, record: Callable[[EpisodeResult], None]) -> None:
+    """Run the episodes, ``record`` each result as it arrives.
+
+    ``run_one`` turns anything a controller raises into a result, so an exception here is the
+    backend's: a worker process that died (a crash, the OS's out-of-memory killer) or could not
+    be reached. Then the unfinished episodes run again, up to :data:`RETRY_ROUNDS` times, and after
+    that one by one, so that an episode that kills its worker every time is a failed row and the
+    others finish.
+    """
+    pending = {_key(t): t for t in tasks}
+
+    def run(batch: list[Task], n_jobs: int) -> None:
+        for res in _parallel(batch, config, n_jobs):
+            pending.pop((res.controller, res.reference, res.scenario, res.seed), None)
+            record(res)
+
+    for _ in range(RETRY_ROUNDS + 1):
+        try:
+            run(list(pending.values()), worker_count(config.jobs, len(pending), config.backend))
+            return
+        except Exception:  # a worker died: run what is left again
+            continue
+    for task in list(pending.values()):
+        try:
+            run([task], 2)  # 2: joblib runs a single job in this process, where a crash would end the run
+        except Exception as exc:
+            pending.pop(_key(task))
+            c, path, scenario, seed = task
+            reason = f"the worker process running this episode died ({type(exc).__name__}: {exc})"
+            record(EpisodeResult(c, path.name, path.family, scenario, seed, error=reason))
+
+
+def _key(task: Task) -> tuple[str, str, str, int]:
+    return task[0], task[1].name, task[2], task[3]
+
+
+def _parallel(batch: list[Task], config: LeaderboardConfig, n_jobs: int) -> Iterable[EpisodeResult]:
+    """The results of ``batch`` from joblib, as they finish where the backend can, else at the end."""
+    here, pid = os.getcwd(), os.getpid()
+    with joblib.parallel_config(backend=config.backend, n_jobs=n_jobs):
+        try:
+            parallel = joblib.Parallel(return_as="generator_unordered")
+        except ValueError:  # a backend without generators (e.g. Ray's multiprocessing pool)
+            parallel = joblib.Parallel(return_as="list")
+        yield from parallel(
+            joblib.delayed(run_one)(*t, import_path=here, main_pid=pid, timeout=config.episode_timeout) for t in batch
+        )
 
 
 def _stop_local_workers(backend: str) -> None:
@@ -475,6 +525,8 @@ class Standing:
     compute_p99_us: float | None
     #: Overall standings only: the score in each family (None where it did not finish the family).
     family_scores: dict[str, float | None] | None = None
+    #: For a controller that did not finish: the score over the paths it finished (None if none).
+    partial_score: float | None = None
 
 
 def rank(
@@ -526,6 +578,7 @@ def rank(
                 paths_finished=n_done,
                 paths=len(paths),
                 score=score if finished else None,
+                partial_score=None if finished else score,
                 contour_rms_m=mean("contour_error_rms_m"),
                 tracking_rms_m=mean("tracking_error_rms_m"),
                 time_outside_bounds_s=mean("time_outside_bounds_s"),
@@ -628,8 +681,11 @@ def _standings_table(standings: list[Standing]) -> list[str]:
     ]
     for s in standings:
         by_family = "".join(f"| {_fmt((s.family_scores or {}).get(f))} " for f in families)
+        score = _fmt(s.score)
+        if s.partial_score is not None and s.family_scores is None:
+            score += f" ({_fmt(s.partial_score)} on {s.paths_finished})"
         lines.append(
-            f"| {s.rank} | {s.controller} | {_fmt(s.score)} {by_family}| {_fmt(s.contour_rms_m, 1e3)} "
+            f"| {s.rank} | {s.controller} | {score} {by_family}| {_fmt(s.contour_rms_m, 1e3)} "
             f"| {_fmt(s.tracking_rms_m, 1e3)} | {s.paths_finished}/{s.paths} | {_fmt(s.time_outside_bounds_s)} "
             f"| {_fmt(s.violation_integral_ns)} | {_fmt(s.violation_max_n)} | {_fmt(s.commanded_at_bounds_s)} "
             f"| {_fmt(s.time_slack_s)} | {_fmt(s.compute_p99_us, 1, 4)} |"
@@ -670,8 +726,9 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
         f"controller's on that path (both taken to at least {SCORE_FLOOR_M * 1e6:g} µm); 1 = best on every path, "
         "and no single path dominates. Overall: geometric mean of the family scores. A controller that "
         "failed or ended early on any episode of a table ranks below every one that finished, and its "
-        "means show `–`. Bound columns are means per path of the plant's tensions (violation: Σ over the "
-        "cables of ∫ max(0, T_min − T, T − T_max) dt); *commanded at a bound*: time with a commanded "
+        "means show `–` (in a family, its score on the paths it finished follows in brackets). Bound "
+        "columns are means per path of the plant's tensions (violation: Σ over the cables of "
+        "∫ max(0, T_min − T, T − T_max) dt); *commanded at a bound*: time with a commanded "
         "tension at T_min or T_max (`–` for controllers that do not report them). ¹ Compute: the median over "
         "the paths of a control step's 99th percentile; it depends on the machine and its load.",
         "",
@@ -791,9 +848,12 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
 OUTPUT_FILES = ("leaderboard.md", "leaderboard.csv", "leaderboard.json")
 
 
-def write_outputs(rows: list[dict[str, Any]], info: dict[str, Any], run: Run, out: Path) -> list[Path]:
+def write_outputs(
+    rows: list[dict[str, Any]], info: dict[str, Any], paths: list[tuple[str, str, Reference]], out: Path
+) -> list[Path]:
     """leaderboard.md, .csv, .json and the plots in ``out``, as one set: everything is written into a
-    temporary folder beside ``out`` first and then moved in, each file by an atomic rename."""
+    temporary folder inside ``out`` first and then moved in, each file by an atomic rename.
+    ``paths``: (name, family, reference) of the paths, for the workspace figure."""
     from cspr_gym.leaderboard_plots import plot_all
 
     out.mkdir(parents=True, exist_ok=True)
@@ -802,13 +862,34 @@ def write_outputs(rows: list[dict[str, Any]], info: dict[str, Any], run: Run, ou
         (staging / "leaderboard.md").write_text(markdown(rows, info))
         write_csv(rows, staging / "leaderboard.csv")
         (staging / "leaderboard.json").write_text(json.dumps({"provenance": info, "rows": rows}, indent=1) + "\n")
-        plots = plot_all(rows, info, [(p.task.name, p.task.family, p.reference) for p in run.paths], staging)
+        plots = plot_all(rows, info, paths, staging)
         names = [*OUTPUT_FILES, *(p.name for p in plots)]
         for name in names:
             os.replace(staging / name, out / name)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return [out / n for n in names]
+
+
+def render_saved(saved: Path, out: Path) -> list[Path]:
+    """The tables and figures again from a ``leaderboard.json`` (no episode runs): the same rows and
+    provenance, today's rendering. The paths are rebuilt from their names and sources; a user path
+    whose module or file is gone is left out of the workspace figure only."""
+    from cspr_gym.user_paths import resolve_path
+
+    try:
+        data = json.loads(saved.read_text())
+        rows, info = data["rows"], data["provenance"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"--render {str(saved)!r}: not a leaderboard.json ({exc})") from None
+    paths = []
+    for p in info["paths"]:
+        try:
+            spec = p["name"] if p["family"] != USER_FAMILY else p["source"]
+            paths.append((p["name"], p["family"], resolve_path(spec)))
+        except ValueError:
+            continue
+    return write_outputs(rows, info, paths, out)
 
 
 # --- the subcommand ---------------------------------------------------------------------------
@@ -861,11 +942,23 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="an episode running longer than S seconds (wall clock) is a failed row (default: no limit)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--render",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="write the tables and figures again from a leaderboard.json into --out; runs no episode",
+    )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the leaderboard and write its files; on Ctrl-C write what finished, marked partial."""
+    if args.render is not None:
+        output_folder(args.out, "--out")
+        files = render_saved(args.render, args.out)
+        print("wrote " + ", ".join(str(f) for f in files))
+        return 0
     controllers = tuple(args.only) if args.only else DEFAULT_CONTROLLERS
     controllers = controllers + tuple(c for c in args.controller if c not in controllers)
     changes: dict[str, Any] = {
@@ -881,8 +974,6 @@ def run(args: argparse.Namespace) -> int:
         changes["seeds"] = tuple(args.seeds)
     config = LeaderboardConfig.quick_config(**changes) if args.quick else LeaderboardConfig(**changes)
     output_folder(args.out, "--out")
-    if args.backend in ("ray", "dask"):
-        _register_cluster_backend(args.backend)
     command = "cspr leaderboard " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["leaderboard"] else "cspr leaderboard"
     print(f"leaderboard: {len(config.controllers)} controllers, backend {config.backend}", flush=True)
     load_before = load_average()
@@ -895,7 +986,7 @@ def run(args: argparse.Namespace) -> int:
     if result.interrupted and not rows:
         print("interrupted before any episode finished; nothing written", file=sys.stderr)
         return 130
-    files = write_outputs(rows, info, result, args.out)
+    files = write_outputs(rows, info, [(p.task.name, p.task.family, p.reference) for p in result.paths], args.out)
     if result.interrupted:
         print(
             f"interrupted: wrote the {len(result.results)} of {result.tasks} episodes that finished, marked partial, "
@@ -930,16 +1021,27 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _register_cluster_backend(name: str) -> None:
-    """Make joblib's ``ray`` or ``dask`` backend available (needs ray or dask.distributed installed)."""
+CLUSTER_BACKENDS = ("ray", "dask")
+
+
+def register_cluster_backend(name: str) -> None:
+    """Make joblib's ``ray`` or ``dask`` backend available (needs ray or dask.distributed installed).
+
+    Ray: ``ray.util.joblib.register_ray()``; Ray itself connects to the cluster at ``RAY_ADDRESS``
+    (or starts a local instance). Dask: joblib's backend uses the current ``distributed.Client``;
+    without one, a client is made for the scheduler at ``DASK_SCHEDULER_ADDRESS`` (or a local cluster).
+    """
     try:
         if name == "ray":
             from ray.util.joblib import register_ray  # type: ignore[import-not-found]
 
             register_ray()
-        else:  # joblib's "dask" backend needs a client: the scheduler at DASK_SCHEDULER_ADDRESS or a local one
-            from dask.distributed import Client  # type: ignore[import-not-found]
+        else:
+            from dask.distributed import Client, get_client  # type: ignore[import-not-found]
 
-            Client(os.environ.get("DASK_SCHEDULER_ADDRESS"))
+            try:
+                get_client()
+            except ValueError:  # no client yet
+                Client(os.environ.get("DASK_SCHEDULER_ADDRESS"))
     except ImportError as exc:
         raise ImportError(f"backend {name!r} needs its package installed ({exc})") from exc
