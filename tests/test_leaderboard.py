@@ -366,3 +366,14 @@ def test_a_worker_that_dies_is_a_failed_row_not_a_lost_run() -> None:
     assert rows["feedforward"]["failed"] == 0 and rows["feedforward"]["finished"] == 1
     crashed = rows["tests.test_leaderboard:CrashingController"]
     assert crashed["failed"] == 1 and "the worker process running this episode died" in crashed["error"]
+
+
+def test_the_docs_page_shows_the_generated_tables() -> None:
+    """Every table row docs/leaderboard.md quotes from the leaderboard is in the generated file."""
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    generated = set((docs / "leaderboard" / "leaderboard.md").read_text().splitlines())
+    quoted = [ln for ln in (docs / "leaderboard.md").read_text().splitlines() if ln.startswith("| 1 | ")]
+    assert len(quoted) >= 4
+    assert [ln for ln in quoted if ln not in generated] == []
