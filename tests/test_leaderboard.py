@@ -1,6 +1,7 @@
 import json
 import math
 import os
+import re
 import signal
 
 import numpy as np
@@ -374,6 +375,6 @@ def test_the_docs_page_shows_the_generated_tables() -> None:
 
     docs = Path(__file__).resolve().parents[1] / "docs"
     generated = set((docs / "leaderboard" / "leaderboard.md").read_text().splitlines())
-    quoted = [ln for ln in (docs / "leaderboard.md").read_text().splitlines() if ln.startswith("| 1 | ")]
-    assert len(quoted) >= 4
+    quoted = [ln for ln in (docs / "leaderboard.md").read_text().splitlines() if re.match(r"^\| \d+ \| ", ln)]
+    assert len(quoted) >= 4 * len(L.DEFAULT_CONTROLLERS)
     assert [ln for ln in quoted if ln not in generated] == []
