@@ -2,7 +2,8 @@
 
 - ``contour_error.png``: contour RMS of every path, one panel per family and scenario;
 - ``bound_handling.png``: the plant's time outside [T_min, T_max] and the violation integral,
-  mean per path of each family, per controller and scenario;
+  mean per path of each family, per controller and scenario; ``bounds_paths.png``: the same and
+  the commanded time at a bound for each path of the `bounds` family;
 - ``speed_sweep.png``: contour RMS against the circle's motion time, one line per controller;
 - ``compute_time.png``: the control step's compute time per controller with the 2 ms budget;
 - ``workspace.png``: the static tension-feasible region at the paths' heights, the paths on it.
@@ -92,23 +93,27 @@ def plot_contour_error(rows: list[dict[str, Any]], info: dict[str, Any], out: Pa
     return _save(fig, out / "contour_error.png")
 
 
-def plot_bound_handling(rows: list[dict[str, Any]], info: dict[str, Any], out: Path) -> Path:
-    """Plant time outside the bounds (s) and the violation integral (N·s), mean per path of each
-    family; one bar per controller and scenario (realistic hatched)."""
+_BOUND_METRICS = (
+    ("time_outside_bounds_s", "plant outside bounds (s)"),
+    ("tension_violation_integral_ns", "violation (N·s)"),
+    ("commanded_time_at_bounds_s", "commanded at a bound (s)"),
+)
+
+
+def _bound_bars(
+    rows: list[dict[str, Any]], info: dict[str, Any], groups: list[tuple[str, list[str]]], n_metrics: int, title: str
+) -> Any:
+    """Rows of panels: the first ``n_metrics`` of :data:`_BOUND_METRICS`; columns: ``groups`` (a title
+    and its paths, averaged); one bar per controller and scenario (the second hatched)."""
     plt = _plt()
-    paths = [p for p in info["paths"] if not p["step"]]
-    families = list(dict.fromkeys(p["family"] for p in paths))
     scenarios = info["config"]["scenarios"]
     controllers, table = _controllers(rows), _lookup(rows)
-    metrics = (
-        ("time_outside_bounds_s", "plant outside bounds (s)"),
-        ("tension_violation_integral_ns", "violation (N·s)"),
+    fig, axes = plt.subplots(
+        n_metrics, len(groups), figsize=(2.0 + 2.6 * len(groups), 0.4 + 2.6 * n_metrics), squeeze=False
     )
-    fig, axes = plt.subplots(2, len(families), figsize=(2.0 + 2.6 * len(families), 5.6), squeeze=False)
     width = 0.8 / max(len(scenarios), 1)
-    for j, fam in enumerate(families):
-        names = [p["name"] for p in paths if p["family"] == fam]
-        for i, (key, label) in enumerate(metrics):
+    for j, (group, names) in enumerate(groups):
+        for i, (key, label) in enumerate(_BOUND_METRICS[:n_metrics]):
             ax = axes[i, j]
             for k, scenario in enumerate(scenarios):
                 vals = [np.mean([_value(table.get((c, n, scenario)), key) for n in names]) for c in controllers]
@@ -123,13 +128,32 @@ def plot_bound_handling(rows: list[dict[str, Any]], info: dict[str, Any], out: P
             if not ax.patches or max(p.get_height() for p in ax.patches) == 0.0:
                 ax.text(0.5, 0.5, "0 for every finisher", transform=ax.transAxes, ha="center", fontsize=8)
             if i == 0:
-                ax.set_title(fam, fontsize=9)
+                ax.set_title(group, fontsize=9)
             if j == 0:
                 ax.set_ylabel(label)
     axes[0, 0].legend(fontsize=7, title="hatched: 2nd scenario", title_fontsize=6)
-    fig.suptitle("Bound handling: plant tensions outside [T_min, T_max] (× : failed or ended early)", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    return _save(fig, out / "bound_handling.png")
+    return fig
+
+
+def plot_bound_handling(rows: list[dict[str, Any]], info: dict[str, Any], out: Path) -> Path:
+    """Plant time outside the bounds (s) and the violation integral (N·s), mean per path of each
+    family; one bar per controller and scenario (realistic hatched)."""
+    paths = [p for p in info["paths"] if not p["step"]]
+    groups = [(f, [p["name"] for p in paths if p["family"] == f]) for f in dict.fromkeys(p["family"] for p in paths)]
+    title = "Bound handling per family: plant tensions outside [T_min, T_max] (× : failed or ended early)"
+    return _save(_bound_bars(rows, info, groups, 2, title), out / "bound_handling.png")
+
+
+def plot_bounds_paths(rows: list[dict[str, Any]], info: dict[str, Any], out: Path) -> Path | None:
+    """The `bounds` family path by path: plant time outside the bounds, violation integral and
+    commanded time at a bound. None without `bounds` paths."""
+    names = [p["name"] for p in info["paths"] if p["family"] == "bounds"]
+    if not names:
+        return None
+    title = "The bounds family, path by path (× : failed, ended early, or not reported)"
+    return _save(_bound_bars(rows, info, [(n, [n]) for n in names], 3, title), out / "bounds_paths.png")
 
 
 def plot_speed_sweep(rows: list[dict[str, Any]], info: dict[str, Any], out: Path) -> Path | None:
@@ -279,6 +303,7 @@ def plot_all(
     figures = [
         plot_contour_error(rows, info, out),
         plot_bound_handling(rows, info, out),
+        plot_bounds_paths(rows, info, out),
         plot_speed_sweep(rows, info, out),
         plot_compute_time(rows, info, out, budget_us),
         plot_workspace(paths, out),

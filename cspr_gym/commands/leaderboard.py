@@ -410,14 +410,17 @@ def _run_tasks(tasks: list[Task], config: LeaderboardConfig, record: Callable[[E
             record(res)
 
     for _ in range(RETRY_ROUNDS + 1):
+        n_jobs = worker_count(config.jobs, len(pending), config.backend)
+        if config.backend == "loky" and n_jobs == 1 and config.jobs != 1:
+            n_jobs = 2  # joblib runs a single job in this process, where a crash would end the run
         try:
-            run(list(pending.values()), worker_count(config.jobs, len(pending), config.backend))
+            run(list(pending.values()), n_jobs)
             return
         except Exception:  # a worker died: run what is left again
             continue
     for task in list(pending.values()):
         try:
-            run([task], 2)  # 2: joblib runs a single job in this process, where a crash would end the run
+            run([task], 2)  # (as above)
         except Exception as exc:
             pending.pop(_key(task))
             c, path, scenario, seed = task
