@@ -375,6 +375,7 @@ def test_the_docs_page_shows_the_generated_tables() -> None:
 
     docs = Path(__file__).resolve().parents[1] / "docs"
     generated = set((docs / "leaderboard" / "leaderboard.md").read_text().splitlines())
+    run = json.loads((docs / "leaderboard" / "leaderboard.json").read_text())["provenance"]["config"]
     quoted = [ln for ln in (docs / "leaderboard.md").read_text().splitlines() if re.match(r"^\| \d+ \| ", ln)]
-    assert len(quoted) >= 4 * len(L.DEFAULT_CONTROLLERS)
+    assert len(quoted) >= 4 * len(run["controllers"])
     assert [ln for ln in quoted if ln not in generated] == []

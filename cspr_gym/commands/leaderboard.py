@@ -278,14 +278,15 @@ class EpisodeResult:
 
 def run_one(
     controller: str,
-    path: PathTask,
+    path: PathTask | str,
     scenario: str,
     seed: int,
     import_path: str = "",
     main_pid: int = 0,
     timeout: float | None = None,
 ) -> EpisodeResult:
-    """One episode; anything the controller (or its construction) raises becomes ``error``.
+    """One episode of ``controller`` on ``path`` (a :class:`PathTask`, or a path's name); anything
+    the controller (or its construction) raises becomes ``error``.
 
     ``import_path``: a folder to import a user's ``package.module:ClassName`` (and paths) from
     (the caller's current folder: a worker process may have started elsewhere). A
@@ -294,6 +295,8 @@ def run_one(
     """
     if import_path and import_path not in sys.path:
         sys.path.append(import_path)
+    if isinstance(path, str):  # a path's name (or a user's spec), rebuilt here
+        path = PathTask(path, family_of(path), spec=path)
     result = EpisodeResult(controller, path.name, path.family, scenario, seed)
     cpu0 = time.process_time()
     try:
