@@ -1,4 +1,4 @@
-"""A CleanRL-style loop: Gymnasium's SyncVectorEnv and standard wrappers around CSPR-v0."""
+"""A CleanRL-style loop: Gymnasium's SyncVectorEnv / AsyncVectorEnv and standard wrappers around CSPR-v0."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 import cspr_gym  # noqa: F401  (registers CSPR-v0)
 
@@ -31,8 +32,10 @@ def make_env(seed: int) -> Callable[[], gym.Env[Any, Any]]:
     return thunk
 
 
-def test_sync_vector_env_with_standard_wrappers() -> None:
-    envs = gym.vector.SyncVectorEnv([make_env(i) for i in range(2)])
+@pytest.mark.parametrize("vector", ["sync", "async"])
+def test_vector_env_with_standard_wrappers(vector: str) -> None:
+    thunks = [make_env(i) for i in range(2)]
+    envs = gym.vector.SyncVectorEnv(thunks) if vector == "sync" else gym.vector.AsyncVectorEnv(thunks)
     assert isinstance(envs.single_action_space, gym.spaces.Box)
     obs, _ = envs.reset(seed=0)
     rng = np.random.default_rng(0)
