@@ -105,6 +105,7 @@ class Simulation:
             [self._substeps, config.frame_skip, config.preview_steps, config.preview_stride], dtype=np.int64
         )
         self._step_args: tuple[Any, ...] = ()
+        self._step_data: tuple[FloatArray | None, FloatArray | None] = (None, None)  # tables, paths packed
         #: The observation the last one-call step computed, until ``observe`` returns it.
         self._pending: tuple[NDArray[np.float32], NDArray[np.bool_]] | None = None
 
@@ -336,18 +337,23 @@ class Simulation:
         n = self.num_envs
         obs = np.empty((n, self._obs_high.shape[0]), dtype=np.float32)
         clipped = np.empty(n, dtype=np.bool_)
-        args = self._step_args
-        if not args or args[-2] is not self._tables.data or args[-1] is not self._paths.data:
-            args = self._step_args = self._pack_step_args()
-        if not self._for_robots(step_robots, actions, *args[:-2], out, flags, obs, clipped):
+        if self._step_data[0] is not self._tables.data or self._step_data[1] is not self._paths.data:
+            self._step_args = self._pack_step_args()
+            self._step_data = (self._tables.data, self._paths.data)
+        threads = self.threads
+        if threads.parallel or threads.adaptive or ParallelState.forbidden:
+            done = self._for_robots(step_robots, actions, *self._step_args, out, flags, obs, clipped)
+        else:  # one thread, nothing to measure: the call itself
+            kernel: Callable[..., bool] = step_robots
+            done = kernel(0, n, 0, actions, *self._step_args, out, flags, obs, clipped)
+        if not done:
             raise ValueError(f"action must be finite motor torques (N·m), got {actions.tolist()}")
         self._pending = (obs, clipped)
         return StepResult(out, flags)
 
     def _pack_step_args(self) -> tuple[Any, ...]:
         """The arguments of :func:`~cspr_gym.envs.kernels.step_robots` that stay the same from step
-        to step (packed once, again when the shared tables move), then the tables and paths arrays
-        they hold, to tell when they moved."""
+        to step (packed once, again when the shared tables move)."""
         tables, paths = self._tables.data, self._paths.data
         return (
             self._constants,
@@ -374,6 +380,4 @@ class Simulation:
             self._pose,
             self._work,
             self._stages,
-            tables,
-            paths,
         )
