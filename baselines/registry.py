@@ -93,6 +93,12 @@ def _rl(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     return RLController(params, structure)  # the shipped agent, baselines/agents/ppo-residual
 
 
+def _rl_bounded(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from .rl import BOUNDED_AGENT, RLController
+
+    return RLController(params, structure, BOUNDED_AGENT)  # baselines/agents/ppo-bounded (docs/rl.md)
+
+
 def _pid_antiwindup(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .pid import PID
 
@@ -111,6 +117,7 @@ CONTROLLERS: dict[str, Factory] = {
     "pid-antiwindup": _pid_antiwindup,
     "pid-bounded": _pid_bounded,
     "rl": _rl,
+    "rl-bounded": _rl_bounded,
 }
 
 

@@ -473,3 +473,38 @@ def test_native_vec_env_trains_the_same_agent(tmp_path: Path) -> None:
     with pytest.raises(SystemExit) as exc:  # argparse: unknown choice
         main(["train", "--vec-env", "subproc", "--out", str(tmp_path / "z")])
     assert exc.value.code == 2
+
+
+# --- the rl-bounded agent (baselines/agents/ppo-bounded) ------------------------------------
+
+
+@pytest.mark.slow
+def test_rl_bounded_meets_the_step_and_nominal_targets() -> None:
+    """docs/rl.md's targets on the paper's paths: step overshoot <= 10 % and settling within 1.5x
+    the paper's MPC (0.81 s); nominal circle within 2 mm contour RMS; no slack."""
+    from cspr_gym.baselines.registry import evaluate
+
+    _, step = evaluate("rl-bounded", "step", seed=0, scenario="realistic")
+    assert step["overshoot_pct"] is not None and step["overshoot_pct"] <= 10.0
+    assert step["settling_time_s"] is not None and step["settling_time_s"] <= 1.5 * 0.81
+    assert step["time_slack_s"] == 0.0
+    _, circle = evaluate("rl-bounded", "circle", seed=0)
+    assert circle["contour_error_rms_m"] <= 2e-3 and circle["time_slack_s"] == 0.0
+
+
+def test_rl_bounded_agent_has_its_provenance_and_its_metrics_are_reproduced() -> None:
+    from cspr_gym.baselines.rl import BOUNDED_AGENT
+    from cspr_gym.evaluation import evaluate
+
+    for name in ("model.zip", "vecnormalize.pkl", "config.yml", "command.txt", "versions.json", "metrics.json"):
+        assert (BOUNDED_AGENT / name).is_file(), name
+    config = yaml.safe_load((BOUNDED_AGENT / "config.yml").read_text())
+    assert config["args"]["seed"] == 13 and config["scenario"] == "randomized"
+    assert wrapper_specs(config["env_wrapper"])[0][0] == "cspr_gym.training_paths.TrainingPaths"
+    shipped = json.loads((BOUNDED_AGENT / "metrics.json").read_text())
+    row = next(r for r in shipped["results"] if r["controller"] == "rl" and r["reference"] == "line")
+    env = _env()
+    u = env.unwrapped
+    ctrl = RLController(u.nominal_params, u.observation_structure, BOUNDED_AGENT)
+    _, metrics = evaluate(ctrl, "line", seed=row["seed"])
+    assert metrics["contour_error_rms_m"] == pytest.approx(row["metrics"]["contour_error_rms_m"], rel=1e-6)
