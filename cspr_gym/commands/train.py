@@ -320,7 +320,11 @@ def plot_learning_curve(out: Path, title: str) -> Path:
         data = np.load(evals)
         per_step = data["results"] / np.maximum(data["ep_lengths"], 1)
         ax.errorbar(
-            data["timesteps"], per_step.mean(axis=1), yerr=per_step.std(axis=1), fmt="o-", label="selection paths (the evaluation callback)"
+            data["timesteps"],
+            per_step.mean(axis=1),
+            yerr=per_step.std(axis=1),
+            fmt="o-",
+            label="selection paths (the evaluation callback)",
         )
     ax.set_xlabel("agent steps")
     ax.set_ylabel("env reward per step (without bonus)")
