@@ -66,6 +66,7 @@ def _comparable(rows):
     return [{k: v for k, v in r.items() if not k.startswith(skip)} for r in rows]
 
 
+@pytest.mark.slow
 def test_every_row_present_finite_and_reproducible() -> None:
     rows = _rows(_tiny())
     assert len(rows) == 2 * 2 * 2
@@ -113,6 +114,7 @@ def test_ctrl_c_writes_what_finished_marked_partial(tmp_path, capsys) -> None:
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no staging folder left
 
 
+@pytest.mark.slow
 def test_cli_writes_files(tmp_path) -> None:
     code = main(
         [
