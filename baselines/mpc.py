@@ -179,11 +179,13 @@ def _qp_terms(
     lower: FloatArray,
     upper: FloatArray,
     w: FloatArray,
+    schedule: FloatArray,
 ) -> None:
     """The normalized QP of Eq. 13 at the pose ``position`` (m), into ``hessian``, ``linear``,
     ``lower``/``upper`` (the tension bounds minus T(k-1), tiled over N_c).
 
-    With ``D = blockdiag(V(p))`` (Φ(p) = Φ̄·D): ``H = sym(Dᵀ·quadratic·D) + change_weight``,
+    With ``D = blockdiag(V(p))`` (Φ(p) = Φ̄·D): ``H = sym(Dᵀ·quadratic·D) + ρ(p)·change_weight``,
+    ``ρ(p) = (s_0/s_z)^n`` where ``s_z² = Σ_i u_iz² < s_0²`` (``schedule`` = (s_0, n)), else 1,
     ``q = -Dᵀ·(target_map·reference - free_response·state)``. ``w``: (5 + N_c, 3) scratch.
     """
     for r in range(3):
@@ -202,6 +204,11 @@ def _qp_terms(
     for a in range(n_c):
         for i in range(3):
             linear[3 * a + i] = -(w[2 + i, 0] * w[5 + a, 0] + w[2 + i, 1] * w[5 + a, 1] + w[2 + i, 2] * w[5 + a, 2])
+    factor = 1.0
+    if schedule[1] > 0.0:
+        lift = w[2, 2] * w[2, 2] + w[3, 2] * w[3, 2] + w[4, 2] * w[4, 2]  # s_z² = Σ u_iz²
+        if lift < schedule[0] * schedule[0]:
+            factor = (schedule[0] * schedule[0] / max(lift, 1e-12)) ** (0.5 * schedule[1])
     for a in range(n_c):
         for b in range(n_c):
             for i in range(3):
@@ -212,7 +219,7 @@ def _qp_terms(
                         for c in range(3):
                             row += quadratic[3 * a + r, 3 * b + c] * w[2 + j, c]
                         total += w[2 + i, r] * row
-                    hessian[3 * a + i, 3 * b + j] = total + change_weight[3 * a + i, 3 * b + j]
+                    hessian[3 * a + i, 3 * b + j] = total + factor * change_weight[3 * a + i, 3 * b + j]
     for k in range(m):  # exact symmetry for the backends that assume it
         for j in range(k + 1, m):
             mean = 0.5 * (hessian[k, j] + hessian[j, k])
@@ -255,9 +262,10 @@ M_STATE, M_HAS_STATE, M_TENSIONS, M_HAS_TENSIONS, M_OFFSET = 0, 6, 7, 10, 11
 MEMORY = 14
 #: Layout of ``mode``: feed-forward (1/0), plant-tension guarantee (1/0), look-ahead time (s),
 #: anticipation of the future bounds (1/0), control period (s), T_min, T_max, the margin (N),
-#: the friction allowance (N) and its speed scale (rad/s).
+#: the friction allowance (N) and its speed scale (rad/s), the lift schedule (s_0, n).
 O_FEEDFORWARD, O_GUARANTEE, O_LOOKAHEAD, O_ANTICIPATE, O_PERIOD = 0, 1, 2, 3, 4
 O_T_MIN, O_T_MAX, O_MARGIN, O_FRICTION_MARGIN, O_FRICTION_SCALE = 5, 6, 7, 8, 9
+O_SCHEDULE = 10  # and 11: the lift schedule's s_0 and exponent n (n = 0: off)
 
 
 @njit_noalloc_using(physics)
@@ -350,6 +358,7 @@ def _prepare(
         lower,
         upper,
         w,
+        mode[O_SCHEDULE : O_SCHEDULE + 2],
     )
     return True
 
@@ -590,6 +599,15 @@ class MPC(Controller):
             i's bounds are ``T_min + margin + μ_f·max(0, tanh(θ̇_i/ω_s))`` and
             ``T_max - margin - μ_f·max(0, -tanh(θ̇_i/ω_s))`` (N; θ̇ the measured motor speed,
             ω_s the nominal ``coulomb_velocity_scale``).
+        lift_schedule: beyond the paper: ``(s_0, n)`` makes R_ΔT grow where the cables flatten,
+            ``R_ΔT(p) = R_ΔT·(s_0/s_z(p))^n`` where ``s_z(p)² = Σ_i u_iz² < s_0²`` (u_i the
+            columns of V(p); s_z is how much the cables lift; it falls towards 0 at the anchors'
+            plane). The measured pose comes from the drums, so on elastic cables a tension
+            change δT moves the *measured* mass by about δT/(k·s_z) vertically while the MPC
+            needs a tension change of about m·a/s_z for a vertical correction: the loop through
+            the cables' stretch grows like 1/s_z², and above a height the MPC's vertical loop is
+            unstable (docs/controllers.md, the hold experiment). A larger R_ΔT there lowers the
+            MPC's vertical bandwidth. None (default): R_ΔT constant, as in the paper.
 
     The QP's scale is irrelevant to its minimizer, so it is normalized to unit-size Hessian
     entries (solver tolerances then mean the same for every backend). A failed solve keeps the
@@ -615,6 +633,7 @@ class MPC(Controller):
         guarantee_lookahead: float = 0.5,
         tension_margin: float = 0.0,
         friction_margin: float = 0.0,
+        lift_schedule: tuple[float, float] | None = None,
     ) -> None:
         super().__init__(params, observation_structure)
         n_p = _horizon(prediction_horizon, "prediction_horizon")
@@ -651,6 +670,15 @@ class MPC(Controller):
         if friction_margin > 0.0 and "motor_speeds" not in observation_structure:
             raise ValueError("friction_margin needs the observation's 'motor_speeds'")
         self.friction_margin = float(friction_margin)
+        if lift_schedule is not None:
+            lift, exponent = (float(v) for v in lift_schedule)
+            if not (0.0 < lift <= math.sqrt(3.0) and math.isfinite(exponent) and exponent > 0.0):
+                raise ValueError(
+                    f"lift_schedule must be (s_0, n) with 0 < s_0 <= sqrt(3) and n > 0 finite, got {lift_schedule!r}"
+                )
+            lift_schedule = (lift, exponent)
+        #: (s_0, n) of the tension-change weight's schedule, or None (the weight is constant).
+        self.lift_schedule = lift_schedule
         n_c = _horizon(control_horizon, "control_horizon")
         if n_c > n_p:
             raise ValueError(f"control_horizon ({n_c}) must be <= prediction_horizon ({n_p})")
@@ -734,6 +762,7 @@ class MPC(Controller):
                 self.tension_margin,
                 self.friction_margin,
                 params.coulomb_velocity_scale,
+                *(self.lift_schedule or (0.0, 0.0)),
             ]
         )
         self._saturation_map = np.zeros((3, 3))
@@ -844,6 +873,7 @@ class MPC(Controller):
             self._static_bounds,
             *arrays,
             self._scratch,
+            self._mode[O_SCHEDULE : O_SCHEDULE + 2],
         )
         if self.solver == BOX_QP_SOLVER:  # qpsolvers' form of the same problem
             hessian, linear, lower, upper = arrays

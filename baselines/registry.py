@@ -47,10 +47,16 @@ def _mpc_preview(params: RobotParams, structure: dict[str, slice]) -> PolicyPred
     return MPC(params, structure, preview=True, control_horizon=5, solver="daqp")
 
 
+#: The MPCs with the guarantee raise R_ΔT as (s_0/s_z)^n where the cables flatten (s_z < s_0, the
+#: mass above z ≈ -0.46 m on the centre line): the hold experiment of docs/controllers.md.
+MPC_LIFT_SCHEDULE = (0.68, 4.0)
+
+
 def _mpc_guarantee(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .mpc import MPC
 
-    return MPC(params, structure, tension_guarantee=True)  # the paper's MPC, Eq. 15 with the plant's motion
+    # the paper's MPC, Eq. 15 with the plant's motion
+    return MPC(params, structure, tension_guarantee=True, lift_schedule=MPC_LIFT_SCHEDULE)
 
 
 #: ``mpc-ff``'s QP bounds lie this far inside [T_min, T_max] (N): the plant-tension guarantee's
@@ -72,6 +78,7 @@ def _mpc_ff(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor
         tension_guarantee=True,
         tension_margin=MPC_FF_TENSION_MARGIN,
         friction_margin=MPC_FF_FRICTION_MARGIN,
+        lift_schedule=MPC_LIFT_SCHEDULE,
     )
 
 

@@ -17,11 +17,17 @@ from cspr_gym.baselines import CONTROLLERS
 from cspr_gym.baselines.boxqp import solve_box_qp3
 from cspr_gym.baselines.mpc import MPC
 from cspr_gym.baselines.pid import BoundedPID
-from cspr_gym.baselines.registry import controller_env_kwargs, evaluate, make_controller
+from cspr_gym.baselines.registry import (
+    MPC_FF_FRICTION_MARGIN,
+    MPC_FF_TENSION_MARGIN,
+    controller_env_kwargs,
+    evaluate,
+    make_controller,
+)
 from cspr_gym.config import SimulationConfig
 from cspr_gym.metrics import Episode, contour_error
 from cspr_gym.params import RobotParams
-from cspr_gym.references import CircleCurve, Polyline, Reference, TimedPath, quintic_timing
+from cspr_gym.references import CircleCurve, Hold, Polyline, Reference, TimedPath, quintic_timing
 from cspr_gym.scenarios import make_env
 
 PARAMS = RobotParams()
@@ -218,6 +224,30 @@ def test_mpc_ff_is_at_the_feedforward_floor(reference: str, margin: float | None
     assert _rms(ff) < 0.01 * _rms(run("mpc", reference))
 
 
+def test_lift_schedule_keeps_the_mpc_stable_where_the_cables_flatten() -> None:
+    """Realistic robot (elastic cables, pose from the drums), the mass held at z = -0.40 m: with
+    a constant R_ΔT the vertical loop through the cables' stretch is unstable and ``mpc-ff`` leaves
+    the workspace within 0.7 s; with the lift schedule (registered) it holds."""
+    hold = Hold((0.0, 0.0, -0.40), 1.0)
+
+    def constant_weight(params: RobotParams, structure: dict[str, slice]) -> MPC:
+        return MPC(
+            params,
+            structure,
+            feedforward=True,
+            preview=True,
+            tension_guarantee=True,
+            tension_margin=MPC_FF_TENSION_MARGIN,
+            friction_margin=MPC_FF_FRICTION_MARGIN,
+        )
+
+    unstable, _ = evaluate(constant_weight, hold, seed=0, scenario="realistic", **MPC.env_requirements(90))
+    assert unstable.termination_reason == "left_workspace"
+    scheduled, _ = evaluate("mpc-ff", hold, seed=0, scenario="realistic")
+    assert scheduled.termination_reason is None
+    assert np.abs(scheduled.position - scheduled.reference_position).max() < 2e-3
+
+
 def test_mpc_ff_first_step_holds_and_integrates_a_payload() -> None:
     """At rest on the reference the feed-forward is the static tensions and the torques hold; an
     unknown 20 % payload is integrated out (the embedded integrator on the correction δ)."""
@@ -250,6 +280,9 @@ def test_mpc_options_are_checked() -> None:
     without_speeds = {k: v for k, v in structure.items() if k != "motor_speeds"}
     with pytest.raises(ValueError, match="friction_margin needs the observation's 'motor_speeds'"):
         MPC(PARAMS, without_speeds, friction_margin=1.0)
+    for schedule in ((0.0, 4.0), (0.7, 0.0), (0.7, float("inf")), (2.0, 4.0)):
+        with pytest.raises(ValueError, match="lift_schedule must be"):
+            MPC(PARAMS, structure, lift_schedule=schedule)
     with pytest.raises(ValueError, match="top_margin must be"):
         BoundedPID(PARAMS, structure, top_margin=0.0)
 
