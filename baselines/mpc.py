@@ -251,6 +251,38 @@ def _first_move(moves: FloatArray, previous: FloatArray, bounds: FloatArray, ten
     return violation
 
 
+@njit_noalloc_using(physics)
+def _ceiling_map(z: float, ceiling: FloatArray) -> tuple[float, float, float]:
+    """The reference governor's height map z ↦ z_g and its first two derivatives: identity up to
+    z_c - w, the constant z_c from z_c + w, C² between (``ceiling`` = (z_c, w), m)."""
+    start, span = ceiling[0] - ceiling[1], 2.0 * ceiling[1]
+    x = (z - start) / span
+    if x <= 0.0:
+        return z, 1.0, 0.0
+    if x >= 1.0:
+        return ceiling[0], 0.0, 0.0
+    # h(x) = x - x³ + x⁴/2: h(0) = 0, h'(0) = 1, h'(1) = h''(0) = h''(1) = 0, h(1) = 1/2
+    h = x - x * x * x + 0.5 * x * x * x * x
+    return start + span * h, 1.0 - 3.0 * x * x + 2.0 * x * x * x, (6.0 * x * x - 6.0 * x) / span
+
+
+@njit_noalloc_using(physics)
+def _govern(obs: FloatArray, layout: NDArray[np.int64], ceiling: FloatArray, preview: bool, out: FloatArray) -> None:
+    """``obs`` into ``out`` with the reference's height passed through :func:`_ceiling_map`:
+    z_g, ż_g = z_g'·ż, z̈_g = z_g'·z̈ + z_g''·ż² for the reference, z_g for every previewed position."""
+    for j in range(obs.shape[0]):
+        out[j] = obs[j]
+    z, velocity, acceleration = obs[layout[2] + 2], obs[layout[3] + 2], obs[layout[4] + 2]
+    height, slope, curvature = _ceiling_map(z, ceiling)
+    out[layout[2] + 2] = height
+    out[layout[3] + 2] = slope * velocity
+    out[layout[4] + 2] = slope * acceleration + curvature * velocity * velocity
+    if preview:
+        for j in range(layout[6] // 3):
+            k = layout[5] + 3 * j + 2
+            out[k] = _ceiling_map(obs[k], ceiling)[0]
+
+
 # --- one control step: before and after the solver --------------------------------------------
 
 #: Rows of a step's vector scratch (``rows``, (ROWS, 3)).
@@ -608,6 +640,13 @@ class MPC(Controller):
             the cables' stretch grows like 1/s_z², and above a height the MPC's vertical loop is
             unstable (docs/controllers.md, the hold experiment). A larger R_ΔT there lowers the
             MPC's vertical bandwidth. None (default): R_ΔT constant, as in the paper.
+        reference_ceiling: beyond the paper: ``(z_c, w)`` (m), a reference governor: the MPC
+            tracks the reference with its height mapped by a C² saturation (identity below
+            z_c - w, z_c above z_c + w, see :func:`_ceiling_map`), its velocity and acceleration
+            by the chain rule, and every previewed position alike. Near the anchors' plane holding
+            the mass needs tensions beyond T_max and the loop through the elastic cables loses
+            its margin; the governed reference stays where both are feasible. None (default):
+            the reference as it comes.
 
     The QP's scale is irrelevant to its minimizer, so it is normalized to unit-size Hessian
     entries (solver tolerances then mean the same for every backend). A failed solve keeps the
@@ -634,6 +673,7 @@ class MPC(Controller):
         tension_margin: float = 0.0,
         friction_margin: float = 0.0,
         lift_schedule: tuple[float, float] | None = None,
+        reference_ceiling: tuple[float, float] | None = None,
     ) -> None:
         super().__init__(params, observation_structure)
         n_p = _horizon(prediction_horizon, "prediction_horizon")
@@ -679,6 +719,16 @@ class MPC(Controller):
             lift_schedule = (lift, exponent)
         #: (s_0, n) of the tension-change weight's schedule, or None (the weight is constant).
         self.lift_schedule = lift_schedule
+        if reference_ceiling is not None:
+            height, width = (float(v) for v in reference_ceiling)
+            if not (math.isfinite(height) and math.isfinite(width) and width > 0.0):
+                raise ValueError(
+                    f"reference_ceiling must be (z_c, w) (m) with w > 0, both finite, got {reference_ceiling!r}"
+                )
+            reference_ceiling = (height, width)
+        #: (z_c, w) of the reference governor (m), or None (the reference as it comes).
+        self.reference_ceiling = reference_ceiling
+        self._ceiling = np.array(reference_ceiling or (0.0, 1.0))
         n_c = _horizon(control_horizon, "control_horizon")
         if n_c > n_p:
             raise ValueError(f"control_horizon ({n_c}) must be <= prediction_horizon ({n_p})")
@@ -789,6 +839,7 @@ class MPC(Controller):
         )
         self._target_map = self._phi_r_horizon if preview else self._kernel_terms[3]
         self._state = np.empty(9)
+        self._governed = np.zeros(self.observation_size)
         self._rows = np.zeros((ROWS, 3))
         self._moves = np.zeros((2, 3))
         self._torques = np.empty((1, 3))
@@ -925,6 +976,9 @@ class MPC(Controller):
     def control_observation(self, observation: FloatArray) -> FloatArray:
         """Motor torques (N·m) for one flat float64 observation: optimal tensions (Sec. 3.3), then
         Eq. 15 (with the reference's motor motion, or the plant's with ``tension_guarantee``)."""
+        if self.reference_ceiling is not None:
+            _govern(observation, self._layout, self._ceiling, self.preview, self._governed)
+            observation = self._governed
         args = self._kernel_arguments(observation)
         if self.solver == BOX_QP_SOLVER:
             violation = _box_step(*(args + (self._moves, self._torques, self._saturation_map, self._points)))

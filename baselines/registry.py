@@ -67,6 +67,12 @@ MPC_FF_TENSION_MARGIN = 0.01
 MPC_FF_FRICTION_MARGIN = 1.0
 
 
+#: ``mpc-ff``'s reference governor: the tracked height saturates at this depth below the workspace's
+#: top (m), blended over ± the width (m): the highest dwell the realistic robot holds steadily.
+MPC_FF_CEILING_DEPTH = 0.25
+MPC_FF_CEILING_WIDTH = 0.05
+
+
 def _mpc_ff(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .mpc import MPC
 
@@ -79,6 +85,7 @@ def _mpc_ff(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor
         tension_margin=MPC_FF_TENSION_MARGIN,
         friction_margin=MPC_FF_FRICTION_MARGIN,
         lift_schedule=MPC_LIFT_SCHEDULE,
+        reference_ceiling=(params.workspace_z_max - MPC_FF_CEILING_DEPTH, MPC_FF_CEILING_WIDTH),
     )
 
 

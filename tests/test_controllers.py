@@ -15,11 +15,13 @@ from numpy.typing import ArrayLike, NDArray
 from cspr_gym import physics
 from cspr_gym.baselines import CONTROLLERS
 from cspr_gym.baselines.boxqp import solve_box_qp3
-from cspr_gym.baselines.mpc import MPC
+from cspr_gym.baselines.mpc import MPC, _ceiling_map
 from cspr_gym.baselines.pid import BoundedPID
 from cspr_gym.baselines.registry import (
+    MPC_FF_CEILING_DEPTH,
     MPC_FF_FRICTION_MARGIN,
     MPC_FF_TENSION_MARGIN,
+    MPC_LIFT_SCHEDULE,
     controller_env_kwargs,
     evaluate,
     make_controller,
@@ -248,6 +250,47 @@ def test_lift_schedule_keeps_the_mpc_stable_where_the_cables_flatten() -> None:
     assert np.abs(scheduled.position - scheduled.reference_position).max() < 2e-3
 
 
+def test_ceiling_map_is_a_c2_saturation() -> None:
+    """The governor's height map: identity below z_c - w, z_c above z_c + w, and its first and
+    second derivatives match finite differences of the map (so ż_g and z̈_g are consistent)."""
+    ceiling = np.array([-0.3, 0.05])
+    assert _ceiling_map(-0.5, ceiling) == (-0.5, 1.0, 0.0)
+    assert _ceiling_map(-0.1, ceiling) == (-0.3, 0.0, 0.0)
+    zs = np.linspace(-0.37, -0.23, 141)
+    values = np.array([_ceiling_map(z, ceiling) for z in zs])
+    assert np.all(np.diff(values[:, 0]) >= 0.0) and values[:, 0].max() <= -0.3 + 1e-15
+    h = 1e-6
+    for z, (_, slope, curvature) in zip(zs, values, strict=True):
+        ahead, behind = _ceiling_map(z + h, ceiling), _ceiling_map(z - h, ceiling)
+        assert abs((ahead[0] - behind[0]) / (2 * h) - slope) < 1e-6
+        assert abs((ahead[1] - behind[1]) / (2 * h) - curvature) < 1e-3  # |z_g''| <= 15 /m here
+
+
+def test_mpc_ff_governs_a_reference_above_what_it_can_hold() -> None:
+    """``top-dwell`` dwells 1 cm below the workspace's top, where the realistic robot needs
+    ~246 N > T_max: without the reference governor ``mpc-ff`` leaves the workspace; with it
+    (registered) it finishes, stays below the ceiling and keeps its plant inside the bounds."""
+
+    def ungoverned(params: RobotParams, structure: dict[str, slice]) -> MPC:
+        return MPC(
+            params,
+            structure,
+            feedforward=True,
+            preview=True,
+            tension_guarantee=True,
+            tension_margin=MPC_FF_TENSION_MARGIN,
+            friction_margin=MPC_FF_FRICTION_MARGIN,
+            lift_schedule=MPC_LIFT_SCHEDULE,
+        )
+
+    left, _ = evaluate(ungoverned, "top-dwell", seed=0, scenario="realistic", **MPC.env_requirements(90))
+    assert left.termination_reason == "left_workspace"
+    episode, metrics = evaluate("mpc-ff", "top-dwell", seed=0, scenario="realistic")
+    assert episode.termination_reason is None
+    assert episode.position[:, 2].max() < PARAMS.workspace.z_max - MPC_FF_CEILING_DEPTH + 0.01
+    assert metrics["time_outside_bounds_s"] == 0.0
+
+
 def test_mpc_ff_first_step_holds_and_integrates_a_payload() -> None:
     """At rest on the reference the feed-forward is the static tensions and the torques hold; an
     unknown 20 % payload is integrated out (the embedded integrator on the correction δ)."""
@@ -280,6 +323,8 @@ def test_mpc_options_are_checked() -> None:
     without_speeds = {k: v for k, v in structure.items() if k != "motor_speeds"}
     with pytest.raises(ValueError, match="friction_margin needs the observation's 'motor_speeds'"):
         MPC(PARAMS, without_speeds, friction_margin=1.0)
+    with pytest.raises(ValueError, match="reference_ceiling must be"):
+        MPC(PARAMS, structure, reference_ceiling=(-0.3, 0.0))
     for schedule in ((0.0, 4.0), (0.7, 0.0), (0.7, float("inf")), (2.0, 4.0)):
         with pytest.raises(ValueError, match="lift_schedule must be"):
             MPC(PARAMS, structure, lift_schedule=schedule)
