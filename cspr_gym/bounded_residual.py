@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cspr_gym import physics
+from cspr_gym._numba import njit_noalloc, njit_noalloc_using
 from cspr_gym.params import RobotParams, check_non_negative, check_positive
 from cspr_gym.wrappers import FloatArray, Residual, ResidualFeedForward, _nominal_of, _structure_of
 
@@ -88,54 +89,151 @@ class BoundedFeedback(Residual):
             raise ValueError(f"motor_motion must be one of {MOTOR_MOTIONS}, got {motor_motion!r}")
         self.projection = projection
         self.motor_motion = motor_motion
-
-    def _project(self, feedforward: FloatArray, extra: FloatArray) -> FloatArray:
-        """Feasible tensions (N) from the feed-forward ones and the feedback's extra ones."""
-        lo, hi = self.tension_low, self.tension_high
-        if self.projection == "clip":
-            return np.clip(feedforward + extra, lo, hi)
-        start = np.clip(feedforward, lo, hi)  # a reference that needs infeasible tensions: clipped
-        with np.errstate(divide="ignore", invalid="ignore"):
-            room = np.where(extra > 0.0, (hi - start) / extra, np.where(extra < 0.0, (lo - start) / extra, np.inf))
-        scale = np.clip(np.min(room, axis=-1, keepdims=True), 0.0, 1.0)
-        return np.clip(start + scale * extra, lo, hi)
-
-    def _torques(self, obs: FloatArray, force: FloatArray) -> FloatArray:
-        """Motor torques (N·m) that exert the feedback ``force`` (N) on top of the reference's
-        acceleration, with feasible tensions."""
-        s, prm = self.structure, self.params
-        p_ref, v_ref = obs[..., s["reference_position"]], obs[..., s["reference_velocity"]]
-        a_ref = obs[..., s["reference_acceleration"]]
-        p, v = obs[..., s["position"]], obs[..., s["velocity"]]
-        # a reading forward kinematics could not resolve (a slack cable): act at the reference
-        bad = ~np.all(np.isfinite(np.concatenate([p, v], axis=-1)), axis=-1, keepdims=True)
-        p, v = np.where(bad, p_ref, p), np.where(bad, v_ref, v)
-        matrix = physics.structure_matrix(p, prm)
-        feedforward = physics.inverse_dynamics_tensions(p, a_ref, prm)  # Eq. 1 at the measured pose
-        extra = np.asarray(np.linalg.solve(matrix, -force[..., None])[..., 0], dtype=np.float64)  # V·ΔT = -F (Eq. 1)
-        tensions = self._project(feedforward, extra)
-        if self.motor_motion == "reference":
-            return physics.motion_torques(tensions, p_ref, v_ref, a_ref, prm)  # Eq. 15
-        # the acceleration these tensions give at p: m·p̈ = m·g - V·T (Eq. 1)
-        achieved = a_ref - (matrix @ (tensions - feedforward)[..., None])[..., 0] / prm.mass
-        return physics.motion_torques(tensions, p, v, achieved, prm)  # Eq. 15
+        s = observation_structure
+        names = ("position", "velocity", "reference_position", "reference_velocity", "reference_acceleration")
+        self._columns = np.array([s[name].start for name in names], dtype=np.int64)
+        self._gains = np.array([self.kp, self.kd, self.error_limit, self.limit])
+        self._packed = physics.pack_params(params)
 
     def torques(self, observation: NDArray[Any], action: NDArray[Any]) -> tuple[FloatArray, FloatArray]:
         """(bounded PD law, agent's correction) motor torques (N·m) for one raw observation and one
-        action in [-1, 1]³, or for (N, ·) rows of both; the command is their sum."""
+        action in [-1, 1]³, or for (N, ·) rows of both; the command is their sum.
+
+        Compiled (:func:`_feedback_rows`, :func:`_projected_rows`, Eq. 15's kernel) around one
+        LAPACK solve of Eq. 1 for the PD law's force and the agent's, with numpy's arithmetic,
+        operation for operation (tests/test_vec_wrappers.py compares it with the numpy expressions)."""
         obs = np.asarray(observation, dtype=np.float64)
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(obs.shape[:-1] + (3,)), -1.0, 1.0)
-        s = self.structure
-        p, v = obs[..., s["position"]], obs[..., s["velocity"]]
-        p_ref, v_ref = obs[..., s["reference_position"]], obs[..., s["reference_velocity"]]
-        error = np.nan_to_num(p_ref - p)
-        # a far target (a step) is approached at about K_p·e_max/K_d = ω·e_max, not with the force
-        # of the whole distance: the error is limited to error_limit in length, keeping its direction
-        length = np.linalg.norm(error, axis=-1, keepdims=True)
-        error = error * np.minimum(1.0, self.error_limit / np.maximum(length, 1e-12))
-        feedback = self.kp * error + self.kd * np.nan_to_num(v_ref - v)
-        base = self._torques(obs, feedback)
-        return base, self._torques(obs, feedback + self.limit * a) - base
+        rows = np.ascontiguousarray(obs.reshape(-1, obs.shape[-1]))
+        k = rows.shape[0]
+        actions = np.ascontiguousarray(np.asarray(action, dtype=np.float64).reshape(k, 3))
+        units, feedforward, forces = np.empty((k, 3, 3)), np.empty((k, 3)), np.empty((2, k, 3))
+        pose, speed, accel = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3))
+        outputs = (units, feedforward, forces, pose, speed, accel, np.empty((8, 3)))
+        _feedback_rows(rows, actions, self._columns, self._gains, self._packed, *outputs)
+        if not np.all(np.isfinite(feedforward)):
+            raise np.linalg.LinAlgError("Singular matrix: the structure matrix V(p) is singular")
+        # V's columns are the unit vectors, as physics.structure_matrix lays them out (numpy's
+        # matmul below rounds differently for another memory layout)
+        matrix = np.swapaxes(units, -1, -2)
+        extra = np.asarray(np.linalg.solve(matrix, forces[..., None])[..., 0], dtype=np.float64)  # V·ΔT = -F (Eq. 1)
+        tensions = np.empty((2, k, 3))
+        _projected_rows(feedforward, extra, self.tension_low, self.tension_high, self.projection == "clip", tensions)
+        if not np.all(np.isfinite(tensions)):  # e.g. an infinite speed reading: as physics.motion_torques says
+            raise ValueError(f"tensions must be finite, got {tensions!r}")
+        if self.motor_motion == "reference":  # Eq. 15 with the reference's motor motion
+            pose, speed = (rows[:, c : c + 3] for c in self._columns[2:4])
+            accel = np.concatenate([accel, accel])
+        else:  # Eq. 15 with the acceleration these tensions give at p: m·p̈ = m·g - V·T (Eq. 1)
+            accel = np.concatenate(
+                [accel - (matrix @ (t - feedforward)[..., None])[..., 0] / self.params.mass for t in tensions]
+            )
+        pose, speed = np.concatenate([pose, pose]), np.concatenate([speed, speed])
+        out = np.empty((2 * k, 3))
+        physics.motion_torques_rows(tensions.reshape(2 * k, 3), pose, speed, accel, self._packed, out, np.empty((4, 3)))
+        shape = obs.shape[:-1] + (3,)
+        base, commanded = out[:k].reshape(shape), out[k:].reshape(shape)
+        return base, commanded - base
+
+
+#: numpy.nan_to_num's value for an infinite float64.
+_BIG = float(np.finfo(np.float64).max)
+
+
+@njit_noalloc
+def _finite(x: float) -> float:
+    """numpy.nan_to_num of one float64: NaN → 0, ±inf → ±the largest float."""
+    if x != x:
+        return 0.0
+    if x == math.inf:
+        return _BIG
+    if x == -math.inf:
+        return -_BIG
+    return x
+
+
+@njit_noalloc
+def _clip(x: float, low: float, high: float) -> float:
+    """numpy.clip of one float (NaN stays NaN)."""
+    if x != x:
+        return x
+    return min(max(x, low), high)
+
+
+@njit_noalloc_using(physics)
+def _feedback_rows(
+    obs: FloatArray,
+    actions: FloatArray,
+    columns: NDArray[np.int64],
+    gains: FloatArray,
+    prm: FloatArray,
+    units: FloatArray,
+    feedforward: FloatArray,
+    forces: FloatArray,
+    pose: FloatArray,
+    velocity: FloatArray,
+    accel: FloatArray,
+    scratch: FloatArray,
+) -> None:
+    """Per row n of raw observations: the negated forces (N) of the PD law alone (``forces[0,
+    n]``) and with the agent's action (``forces[1, n]``), the unit vectors ``units[n, i]`` from
+    anchor i to the mass (the columns of the structure matrix V) and
+    the feed-forward tensions (Eq. 1, N) at the measured pose (the reference's for a reading
+    that is not finite), that pose and velocity in ``pose[n]``, ``velocity[n]``, and the
+    reference acceleration in ``accel[n]``; ``scratch``: 8 rows.
+
+    ``columns``: where position, velocity, reference position, velocity and acceleration start
+    in a row; ``gains``: K_p, K_d, the error limit (m), the force of a full action (N).
+    """
+    cp, cv, crp, crv, cra = columns[0], columns[1], columns[2], columns[3], columns[4]
+    kp, kd, error_limit, limit = gains[0], gains[1], gains[2], gains[3]
+    for n in range(obs.shape[0]):
+        for i in range(3):
+            forces[0, n, i] = _finite(obs[n, crp + i] - obs[n, cp + i])  # the error, for now
+        e0, e1, e2 = forces[0, n, 0], forces[0, n, 1], forces[0, n, 2]
+        # a far target is approached at about ω·e_max: the error limited in length, keeping its direction
+        factor = min(1.0, error_limit / max(math.sqrt((e0 * e0 + e1 * e1) + e2 * e2), 1e-12))
+        finite = True
+        for i in range(3):
+            finite = finite and math.isfinite(obs[n, cp + i]) and math.isfinite(obs[n, cv + i])
+        for i in range(3):
+            feedback = kp * (forces[0, n, i] * factor) + kd * _finite(obs[n, crv + i] - obs[n, cv + i])
+            forces[0, n, i] = -feedback
+            forces[1, n, i] = -(feedback + limit * _clip(actions[n, i], -1.0, 1.0))
+            # a reading forward kinematics could not resolve (a slack cable): act at the reference
+            pose[n, i] = obs[n, cp + i] if finite else obs[n, crp + i]
+            velocity[n, i] = obs[n, cv + i] if finite else obs[n, crv + i]
+            accel[n, i] = obs[n, cra + i]
+        for i in range(3):  # u_i, as physics.cable_geometry computes it
+            dx = pose[n, 0] - prm[physics.P_ANCHOR_1 + 3 * i]
+            dy = pose[n, 1] - prm[physics.P_ANCHOR_1 + 3 * i + 1]
+            dz = pose[n, 2] - prm[physics.P_ANCHOR_1 + 3 * i + 2]
+            length = math.sqrt((dx * dx + dy * dy) + dz * dz)
+            units[n, i, 0], units[n, i, 1], units[n, i, 2] = dx / length, dy / length, dz / length
+    physics._inverse_dynamics_rows(pose, accel, prm, feedforward, scratch)  # Eq. 1
+
+
+@njit_noalloc
+def _projected_rows(
+    feedforward: FloatArray, extra: FloatArray, low: float, high: float, clip: bool, tensions: FloatArray
+) -> None:
+    """``tensions[j, n]``: feed-forward plus extra tensions (N) of row n, projected onto [low, high]:
+    clipped cable by cable (``clip``), or the extra scaled down by the largest factor in [0, 1]
+    that keeps every cable inside, the feed-forward clipped first."""
+    for j in range(extra.shape[0]):
+        for n in range(extra.shape[1]):
+            if clip:
+                for i in range(3):
+                    tensions[j, n, i] = _clip(feedforward[n, i] + extra[j, n, i], low, high)
+                continue
+            room = math.inf
+            for i in range(3):
+                start, x = _clip(feedforward[n, i], low, high), extra[j, n, i]
+                r = (high - start) / x if x > 0.0 else ((low - start) / x if x < 0.0 else math.inf)
+                room = r if (r != r or r < room) else room  # numpy's min: NaN wins
+            scale = _clip(room, 0.0, 1.0)
+            for i in range(3):
+                start = _clip(feedforward[n, i], low, high)
+                tensions[j, n, i] = _clip(start + scale * extra[j, n, i], low, high)
 
 
 class BoundedResidualFeedback(ResidualFeedForward):

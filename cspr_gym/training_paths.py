@@ -30,7 +30,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from cspr_gym.params import RobotParams
 from cspr_gym.references import (
@@ -268,6 +268,15 @@ def evaluation_wrappers(spec: object) -> list[dict[str, dict[str, Any]]]:
     return [{name: kwargs} for name, kwargs in wrapper_specs(spec) if name not in PATH_WRAPPERS]
 
 
+def _path_config(weights: dict[str, float]) -> TrainingPathConfig:
+    """The :class:`TrainingPathConfig` of a wrapper's arguments; ValueError for an unknown one."""
+    known = {f.name for f in fields(TrainingPathConfig)}
+    unknown = sorted(set(weights) - known)
+    if unknown:
+        raise ValueError(f"unknown TrainingPaths arguments {unknown}; expected family weights {list(FAMILIES)}")
+    return TrainingPathConfig(**weights)  # type: ignore[arg-type]
+
+
 class TrainingPaths(gym.Wrapper[Any, Any, Any, Any]):
     """A new path of the training distribution at every reset (``options["reference"]``).
 
@@ -276,16 +285,13 @@ class TrainingPaths(gym.Wrapper[Any, Any, Any, Any]):
     that gets a seed (SB3 seeds env i of a run with ``seed + i``), so the paths repeat with the
     run's seed; ``info["training_family"]`` names the family of the episode's path. A reset
     given its own ``options["reference"]`` keeps it. Place it directly around the env (or its
-    Monitor): it changes no observation, action or reward.
+    Monitor): it changes no observation, action or reward. :class:`VectorTrainingPaths` is the
+    same for every robot of a vector env.
     """
 
     def __init__(self, env: gym.Env[Any, Any], **weights: float) -> None:
         super().__init__(env)
-        known = {f.name for f in fields(TrainingPathConfig)}
-        unknown = sorted(set(weights) - known)
-        if unknown:
-            raise ValueError(f"unknown TrainingPaths arguments {unknown}; expected family weights {list(FAMILIES)}")
-        self.config = TrainingPathConfig(**weights)  # type: ignore[arg-type]
+        self.config = _path_config(weights)
         self._rng: np.random.Generator | None = None
         self.family: str | None = None
 
@@ -302,3 +308,80 @@ class TrainingPaths(gym.Wrapper[Any, Any, Any, Any]):
         obs, info = self.env.reset(seed=seed, options=opts)
         info["training_family"] = self.family
         return obs, info
+
+
+class VectorTrainingPaths(gym.vector.VectorWrapper):
+    """:class:`TrainingPaths` for every robot of a Gymnasium vector env whose ``reset`` takes
+    ``options={"reference": ..., "reset_mask": ...}`` (:class:`cspr_gym.envs.CSPRVectorEnv`).
+
+    Robot i has its own generator, seeded at the first reset that gives it a seed (``reset(seed=s)``
+    gives robot i ``s + i``, as the vector env seeds it), so robot i draws the paths that a
+    :class:`TrainingPaths` around a single env reset with that seed draws, autoresets included.
+    ``infos["training_family"]`` (with its mask) names the families of the robots that reset.
+    Each robot that resets is reset on its own, with its own path (autoresets are rare: one per
+    episode). Arguments: those of :class:`TrainingPaths`.
+    """
+
+    def __init__(self, env: gym.vector.VectorEnv[Any, Any, Any], **weights: float) -> None:
+        super().__init__(env)
+        self.config = _path_config(weights)
+        self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
+        self.families: list[str | None] = [None] * self.num_envs
+
+    def _seeds(self, seed: int | list[int | None] | None) -> list[int | None]:
+        n = self.num_envs
+        if seed is None:
+            return [None] * n
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            return [int(seed) + i for i in range(n)]
+        if isinstance(seed, (list, tuple)) and len(seed) == n:
+            return list(seed)
+        raise ValueError(f"seed must be None, an int or a list of {n} seeds, got {seed!r}")
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Reset every robot, or those of ``options["reset_mask"]``, each on a new training path
+        (or all on ``options["reference"]`` if given)."""
+        opts = dict(options or {})
+        if "reference" in opts:
+            self.families = [None if m else f for m, f in zip(self._mask(opts), self.families, strict=True)]
+            return self.env.reset(seed=seed, options=opts)  # type: ignore[arg-type]
+        seeds = self._seeds(seed)
+        nominal = getattr(self.env.unwrapped, "nominal_params", None)
+        obs: Any = None
+        infos: dict[str, Any] = {}
+        for i in np.flatnonzero(self._mask(opts)):
+            rng = self._rngs[i]
+            if seeds[i] is not None or rng is None:
+                rng = self._rngs[i] = np.random.default_rng(seeds[i])
+            self.families[i], reference = sample_training_path(rng, nominal, self.config)
+            one = np.zeros(self.num_envs, dtype=bool)
+            one[i] = True
+            only = [s if k == i else None for k, s in enumerate(seeds)]
+            # a seed per robot, as the vector env takes them
+            obs, robot_infos = self.env.reset(seed=only, options={"reference": reference, "reset_mask": one})  # type: ignore[arg-type]
+            _merge_row(infos, robot_infos, int(i))
+        families = np.full(self.num_envs, None, dtype=object)
+        families[:] = self.families
+        infos["training_family"] = families
+        infos["_training_family"] = self._mask(opts).copy()
+        return obs, infos
+
+    def _mask(self, options: dict[str, Any]) -> NDArray[np.bool_]:
+        mask = options.get("reset_mask")
+        return np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+
+
+def _merge_row(infos: dict[str, Any], row_infos: dict[str, Any], i: int) -> None:
+    """Copy robot i's entries of a vector info dict (``_key`` masks) into ``infos``."""
+    for key, value in row_infos.items():
+        if key.startswith("_"):
+            continue
+        if not row_infos[f"_{key}"][i]:
+            continue
+        if key not in infos:
+            infos[key] = np.array(value, copy=True)
+            infos[f"_{key}"] = np.zeros(len(value), dtype=bool)
+        infos[key][i] = value[i]
+        infos[f"_{key}"][i] = True

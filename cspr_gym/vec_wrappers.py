@@ -3,9 +3,13 @@
 ``cspr train --vec-env native`` trains on one batched simulation
 (:class:`cspr_gym.envs.sb3.CSPRVecEnv`) instead of a ``DummyVecEnv`` of single envs. The
 training wrappers then act on all robots at once, with the same transforms
-(:class:`~cspr_gym.wrappers.Residual`, :class:`~cspr_gym.wrappers.TrackingFeatures`) and the
-same numbers, row by row, as the single-env wrappers give each robot: a test steps both
-pipelines side by side and compares them bit for bit. (Bit for bit in the rewards too when
+(:class:`~cspr_gym.wrappers.Residual`, :class:`~cspr_gym.bounded_residual.BoundedFeedback`,
+:class:`~cspr_gym.wrappers.TrackingFeatures`, the reward terms) and the same numbers, row by
+row, as the single-env wrappers give each robot: tests step both pipelines side by side and
+compare them bit for bit. ``TrainingPaths`` acts beneath the SB3 adapter, on the Gymnasium
+vector env (:class:`~cspr_gym.training_paths.VectorTrainingPaths`, :func:`wrap_vector_env`),
+because it decides what each robot's reset does; the reward wrappers read the per-step info
+entries they need (:func:`info_keys`). (Bit for bit in the rewards too when
 the base env gives float64 rewards, ``CSPRVecEnv(..., reward_dtype=numpy.float64)``, as
 ``cspr train`` makes it: the chain casts them to float32 once at its end, as ``DummyVecEnv``
 stores a single env's reward; over float32 rewards the alive bonus is added after a rounding.)
@@ -18,9 +22,11 @@ observation in ``infos[i]["terminal_observation"]``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
@@ -28,7 +34,9 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from cspr_gym.params import RobotParams
+from cspr_gym.bounded_residual import BoundedFeedback
+from cspr_gym.params import RobotParams, check_non_negative, check_positive
+from cspr_gym.training_paths import VectorTrainingPaths
 from cspr_gym.wrappers import Residual, TrackingFeatures, check_alive_bonus, wrapper_specs
 
 
@@ -82,6 +90,37 @@ class VecResidualFeedForward(VecEnvWrapper):
         for info, correction in zip(infos, self._correction, strict=True):
             info["residual_torque"] = correction
         return obs, rewards, dones, infos
+
+
+class VecBoundedResidualFeedback(VecResidualFeedForward):
+    """:class:`cspr_gym.bounded_residual.BoundedResidualFeedback` for every robot of a ``VecEnv``:
+    each row of the action corrects that robot's bounded PD law (:class:`~cspr_gym.bounded_residual.BoundedFeedback`,
+    the same arguments). Wrap it directly around the CSPR VecEnv (it needs the raw observations)."""
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        limit: float = 20.0,
+        bandwidth: float = 10.0,
+        margin_low: float = 1.0,
+        margin_high: float = 5.0,
+        projection: str = "clip",
+        motor_motion: str = "reference",
+        error_limit: float = 0.2,
+    ) -> None:
+        super().__init__(venv, mode="force", limit=limit)
+        structure = _attr(venv, "observation_structure", dict)
+        self.residual = BoundedFeedback(
+            _attr(venv, "nominal_params", RobotParams),
+            structure,
+            limit,
+            bandwidth,
+            margin_low,
+            margin_high,
+            projection,
+            motor_motion,
+            error_limit,
+        )
 
 
 class VecTrackingErrorObservation(VecEnvWrapper):
@@ -153,6 +192,68 @@ class VecAliveBonus(VecEnvWrapper):
         )
         extra = np.where(terminated, -self.termination_penalty, self.bonus)
         return obs, np.asarray(rewards) + extra, dones, infos
+
+
+def _info_column(infos: list[dict[str, Any]], key: str) -> NDArray[Any]:
+    """Each robot's ``info[key]`` as one array; ValueError if the base env left it out."""
+    try:
+        return np.array([info[key] for info in infos])
+    except KeyError:
+        raise ValueError(
+            f"the wrapped VecEnv gives no info[{key!r}]: build CSPRVecEnv with info_keys including it "
+            "(cspr train's make_envs does)"
+        ) from None
+
+
+class VecLogTrackingReward(VecEnvWrapper):
+    """:class:`cspr_gym.bounded_residual.LogTrackingReward` for every robot of a ``VecEnv``
+    (needs ``info["tracking_error"]`` and ``info["reward_tracking"]``, :data:`INFO_KEYS`)."""
+
+    INFO_KEYS = ("tracking_error", "reward_tracking")
+
+    def __init__(self, venv: VecEnv, weight: float = 0.2, scale: float = 1e-3) -> None:
+        super().__init__(venv)
+        self.weight = check_non_negative("weight", weight, "reward")
+        self.scale = check_positive("scale", scale, "m")
+
+    def reset(self) -> VecEnvObs:
+        """Reset every robot."""
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step; swap each robot's tracking term (math.log1p, as the single wrapper: the same bits)."""
+        obs, rewards, dones, infos = self.venv.step_wait()
+        errors = _info_column(infos, "tracking_error").tolist()
+        tracking = _info_column(infos, "reward_tracking").tolist()
+        shaped = [
+            r - t - self.weight * math.log1p(e / self.scale) if math.isfinite(e) else r
+            for r, t, e in zip(np.asarray(rewards, dtype=np.float64).tolist(), tracking, errors, strict=True)
+        ]
+        return obs, np.array(shaped), dones, infos
+
+
+class VecPlantBoundsCost(VecEnvWrapper):
+    """:class:`cspr_gym.bounded_residual.PlantBoundsCost` for every robot of a ``VecEnv``
+    (needs ``info["cost"]`` and ``info["slack"]``, :data:`INFO_KEYS`)."""
+
+    INFO_KEYS = ("cost", "slack")
+
+    def __init__(self, venv: VecEnv, weight: float = 0.5, slack_penalty: float = 1.0) -> None:
+        super().__init__(venv)
+        self.weight = check_non_negative("weight", weight, "reward per N")
+        self.slack_penalty = check_non_negative("slack_penalty", slack_penalty, "reward")
+
+    def reset(self) -> VecEnvObs:
+        """Reset every robot."""
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step and charge each robot's plant bound violation and slack."""
+        obs, rewards, dones, infos = self.venv.step_wait()
+        cost = _info_column(infos, "cost").astype(np.float64)
+        slack = np.any(_info_column(infos, "slack").reshape(len(infos), -1), axis=-1).astype(np.float64)
+        charge = self.weight * cost + self.slack_penalty * slack
+        return obs, np.asarray(rewards, dtype=np.float64) - charge, dones, infos
 
 
 class VecFloat32Rewards(VecEnvWrapper):
@@ -245,14 +346,52 @@ VEC_FORMS: dict[str, type[VecEnvWrapper]] = {
     "cspr_gym.wrappers.ResidualFeedForward": VecResidualFeedForward,
     "cspr_gym.wrappers.TrackingErrorObservation": VecTrackingErrorObservation,
     "cspr_gym.wrappers.AliveBonus": VecAliveBonus,
+    "cspr_gym.bounded_residual.BoundedResidualFeedback": VecBoundedResidualFeedback,
+    "cspr_gym.bounded_residual.LogTrackingReward": VecLogTrackingReward,
+    "cspr_gym.bounded_residual.PlantBoundsCost": VecPlantBoundsCost,
 }
+#: Single-env wrappers whose vector form acts on the Gymnasium vector env itself, beneath the SB3
+#: adapter (they choose what a reset does); they must come first in the specification.
+VECTOR_ENV_FORMS: dict[str, type[gym.vector.VectorWrapper]] = {
+    "cspr_gym.training_paths.TrainingPaths": VectorTrainingPaths,
+}
+
+
+def split_specs(spec: object) -> tuple[list[tuple[str, dict[str, Any]]], list[tuple[str, dict[str, Any]]]]:
+    """rl-zoo's ``env_wrapper`` specification as (the leading wrappers of :data:`VECTOR_ENV_FORMS`,
+    the rest); ValueError for one of :data:`VECTOR_ENV_FORMS` after another wrapper."""
+    specs = wrapper_specs(spec)
+    k = 0
+    while k < len(specs) and specs[k][0] in VECTOR_ENV_FORMS:
+        k += 1
+    late = [name for name, _ in specs[k:] if name in VECTOR_ENV_FORMS]
+    if late:
+        raise ValueError(f"env_wrapper {late[0]!r} must come first (directly around the env) for the native vector env")
+    return specs[:k], specs[k:]
+
+
+def info_keys(spec: object) -> tuple[str, ...]:
+    """The per-step info entries the ``VecEnv`` forms of ``spec`` read (``CSPRVecEnv``'s ``info_keys``)."""
+    keys: dict[str, None] = {}
+    for name, _ in split_specs(spec)[1]:
+        keys.update(dict.fromkeys(getattr(VEC_FORMS.get(name), "INFO_KEYS", ())))
+    return tuple(keys)
+
+
+def wrap_vector_env(env: gym.vector.VectorEnv[Any, Any, Any], spec: object) -> gym.vector.VectorEnv[Any, Any, Any]:
+    """``env`` with the vector forms of the leading wrappers of ``spec`` that act beneath the SB3
+    adapter (:data:`VECTOR_ENV_FORMS`); :func:`apply_vec_wrappers` applies the rest."""
+    for name, kwargs in split_specs(spec)[0]:
+        env = VECTOR_ENV_FORMS[name](env, **kwargs)
+    return env
 
 
 def apply_vec_wrappers(venv: VecEnv, spec: object) -> VecEnv:
     """Wrap ``venv`` with the ``VecEnv`` forms of rl-zoo's ``env_wrapper`` specification
     (innermost first), then :class:`VecFloat32Rewards`, and seal the chain (:class:`Sealed`);
-    ValueError for a wrapper that has none."""
-    for name, kwargs in wrapper_specs(spec):
+    ValueError for a wrapper that has none. The leading wrappers of :data:`VECTOR_ENV_FORMS` are
+    left out: :func:`wrap_vector_env` applies them to the Gymnasium vector env beneath ``venv``."""
+    for name, kwargs in split_specs(spec)[1]:
         if name not in VEC_FORMS:
             raise ValueError(
                 f"env_wrapper {name!r} has no VecEnv form for the native vector env (those with one: "

@@ -101,3 +101,162 @@ def test_sealed_chain_passes_seeds_and_shows_its_monitor() -> None:
     structure = sealed.get_attr("observation_structure")[0]
     assert set(structure) == {"error", "velocity_error", "integral_error"}  # the features', not the raw env's
     assert len(sealed.reset_infos) == 2 and "reference_name" in sealed.reset_infos[0]
+
+
+BOUNDED = load_hyperparams(HYPERPARAMS_DIR / "ppo.yml")  # the rl-bounded agent's wrappers, TrainingPaths first
+
+
+def test_native_pipeline_of_the_bounded_agent_gives_the_dummy_pipelines_numbers() -> None:
+    # TrainingPaths, BoundedResidualFeedback, LogTrackingReward and PlantBoundsCost in their vector forms
+    env_kwargs = {**BOUNDED["env_kwargs"], **scenario_env_kwargs("randomized")}
+    wrappers = BOUNDED["env_wrapper"]
+    dummy = make_envs(env_kwargs, wrappers, 3, 11, None, None, "dummy")
+    native = make_envs(env_kwargs, wrappers, 3, 11, None, None, "native")
+    np.testing.assert_array_equal(native.reset(), dummy.reset())
+    rng = np.random.default_rng(0)
+    ended = 0
+    for _ in range(900):
+        actions = rng.uniform(-1.0, 1.0, (3, 3)).astype(np.float32)
+        obs_n, rew_n, done_n, info_n = native.step(actions)
+        obs_d, rew_d, done_d, info_d = dummy.step(actions)
+        np.testing.assert_array_equal(obs_n, obs_d)
+        np.testing.assert_array_equal(rew_n, rew_d)
+        np.testing.assert_array_equal(done_n, done_d)
+        for a, b in zip(info_n, info_d, strict=True):
+            np.testing.assert_array_equal(a["residual_torque"], b["residual_torque"])
+            if "terminal_observation" in b:
+                np.testing.assert_array_equal(a["terminal_observation"], b["terminal_observation"])
+        ended += int(done_d.sum())
+    assert ended >= 2  # new training paths after episode ends were compared too
+    assert native.reset_infos[0]["reference_name"].startswith("training-")
+
+
+def test_vector_training_paths_draw_each_robots_own_paths() -> None:
+    from cspr_gym.envs import CSPRVectorEnv
+    from cspr_gym.training_paths import VectorTrainingPaths
+
+    only_steps = {"smooth": 0.0, "fast": 0.0, "curves": 0.0, "steps": 1.0, "moves": 0.0}
+    env = VectorTrainingPaths(CSPRVectorEnv(3, reference="random"), **only_steps)
+    _, infos = env.reset(seed=4)
+    assert list(infos["training_family"]) == ["steps"] * 3 and infos["_training_family"].all()
+    starts = [ref.initial_position.tolist() for ref in env.unwrapped.references]  # type: ignore[attr-defined]
+    assert len({tuple(s) for s in starts}) == 3  # seeds 4, 5, 6: three different steps
+    _, infos = env.reset(options={"reset_mask": np.array([False, True, False])})
+    assert infos["_training_family"].tolist() == [False, True, False]
+    after = [ref.initial_position.tolist() for ref in env.unwrapped.references]  # type: ignore[attr-defined]
+    assert after[0] == starts[0] and after[2] == starts[2] and after[1] != starts[1]
+    hold = {"reference": "hold"}
+    _, infos = env.reset(options=hold)  # a given reference is kept
+    assert list(infos["reference_name"]) == ["hold"] * 3
+
+
+def test_training_paths_must_come_first_in_the_native_chain() -> None:
+    late = [{"cspr_gym.wrappers.AliveBonus": {}}, {"cspr_gym.training_paths.TrainingPaths": {}}]
+    with pytest.raises(ValueError, match="must come first"):
+        make_envs({"reference": "random"}, late, 2, 0, None, None, "native")
+    with pytest.raises(ValueError, match="unknown TrainingPaths arguments"):
+        make_envs(
+            {"reference": "random"},
+            [{"cspr_gym.training_paths.TrainingPaths": {"spline": 1.0}}],
+            2,
+            0,
+            None,
+            None,
+            "native",
+        )
+    bare = make_envs({"reference": "random"}, ["cspr_gym.bounded_residual.PlantBoundsCost"], 2, 0, None, None, "native")
+    assert bare.reset().shape == (2, bare.observation_space.shape[0])
+    from cspr_gym.envs.sb3 import CSPRVecEnv
+    from cspr_gym.vec_wrappers import VecPlantBoundsCost
+
+    no_info = VecPlantBoundsCost(CSPRVecEnv.make(2, info_keys=()))
+    no_info.reset()
+    with pytest.raises(ValueError, match=r"gives no info\['cost'\]"):
+        no_info.step(np.zeros((2, 3), dtype=np.float32))
+
+
+def _bounded_feedback_in_numpy(law: Any, obs: Any, action: Any) -> tuple[Any, Any]:
+    """BoundedFeedback.torques as numpy expressions of the module docstring (the first version's code)."""
+    with np.errstate(over="ignore", invalid="ignore"):  # an infinite reading overflows, as it did there
+        return _bounded_feedback_expressions(law, obs, action)
+
+
+def _bounded_feedback_expressions(law: Any, obs: Any, action: Any) -> tuple[Any, Any]:
+    from cspr_gym import physics
+
+    s, prm = law.structure, law.params
+    obs = np.asarray(obs, dtype=np.float64)
+    a = np.clip(np.asarray(action, dtype=np.float64).reshape(obs.shape[:-1] + (3,)), -1.0, 1.0)
+
+    def project(feedforward: Any, extra: Any) -> Any:
+        lo, hi = law.tension_low, law.tension_high
+        if law.projection == "clip":
+            return np.clip(feedforward + extra, lo, hi)
+        start = np.clip(feedforward, lo, hi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            room = np.where(extra > 0.0, (hi - start) / extra, np.where(extra < 0.0, (lo - start) / extra, np.inf))
+        return np.clip(start + np.clip(np.min(room, axis=-1, keepdims=True), 0.0, 1.0) * extra, lo, hi)
+
+    def torques(force: Any) -> Any:
+        p_ref, v_ref, a_ref = (
+            obs[..., s[k]] for k in ("reference_position", "reference_velocity", "reference_acceleration")
+        )
+        p, v = obs[..., s["position"]], obs[..., s["velocity"]]
+        bad = ~np.all(np.isfinite(np.concatenate([p, v], axis=-1)), axis=-1, keepdims=True)
+        p, v = np.where(bad, p_ref, p), np.where(bad, v_ref, v)
+        matrix = physics.structure_matrix(p, prm)
+        feedforward = physics.inverse_dynamics_tensions(p, a_ref, prm)
+        tensions = project(feedforward, np.linalg.solve(matrix, -force[..., None])[..., 0])
+        if law.motor_motion == "reference":
+            return physics.motion_torques(tensions, p_ref, v_ref, a_ref, prm)
+        achieved = a_ref - (matrix @ (tensions - feedforward)[..., None])[..., 0] / prm.mass
+        return physics.motion_torques(tensions, p, v, achieved, prm)
+
+    p, v = obs[..., s["position"]], obs[..., s["velocity"]]
+    error = np.nan_to_num(obs[..., s["reference_position"]] - p)
+    length = np.linalg.norm(error, axis=-1, keepdims=True)
+    error = error * np.minimum(1.0, law.error_limit / np.maximum(length, 1e-12))
+    feedback = law.kp * error + law.kd * np.nan_to_num(obs[..., s["reference_velocity"]] - v)
+    base = torques(feedback)
+    return base, torques(feedback + law.limit * a) - base
+
+
+@pytest.mark.parametrize("projection", ["clip", "scale"])
+@pytest.mark.parametrize("motor_motion", ["reference", "measured"])
+def test_compiled_bounded_feedback_is_numpys_arithmetic(projection: str, motor_motion: str) -> None:
+    import gymnasium as gym
+
+    from cspr_gym.bounded_residual import BoundedFeedback
+
+    env = gym.make("CSPR-v0", reference="circle")
+    u: Any = env.unwrapped
+    obs, _ = env.reset(seed=0)
+    s = u.observation_structure
+    law = BoundedFeedback(u.nominal_params, s, 20.0, 10.0, 0.4, 5.0, projection, motor_motion, 0.2)
+    rng = np.random.default_rng(3)
+    rows = np.tile(obs, (300, 1)).astype(np.float64)
+    rows[:, s["position"]] = rng.uniform([-0.4, -0.3, -1.3], [0.4, 0.5, -0.3], (300, 3))
+    rows[:, s["velocity"]] = rng.normal(0.0, 1.0, (300, 3))
+    far = rng.choice([0.01, 1.0, 8.0], (300, 1))  # errors within and beyond the error limit
+    rows[:, s["reference_position"]] = rows[:, s["position"]] + far * rng.normal(0.0, 0.1, (300, 3))
+    rows[:, s["reference_velocity"]] = rng.normal(0.0, 1.0, (300, 3))
+    rows[:, s["reference_acceleration"]] = rng.normal(0.0, 5.0, (300, 3))
+    rows[::17, s["position"].start] = np.nan  # an unresolved reading: the law acts at the reference
+    observations = rows.astype(np.float32)
+    actions = rng.uniform(-1.5, 1.5, (300, 3)).astype(np.float32)
+    for got, want in zip(
+        law.torques(observations, actions), _bounded_feedback_in_numpy(law, observations, actions), strict=True
+    ):
+        np.testing.assert_array_equal(got, want)
+    for k in range(0, 300, 7):  # one observation at a time, as the single-env wrapper and RLController call it
+        for got, want in zip(
+            law.torques(observations[k], actions[k]),
+            _bounded_feedback_in_numpy(law, observations[k], actions[k]),
+            strict=True,
+        ):
+            assert got.shape == (3,)
+            np.testing.assert_array_equal(got, want)
+    observations[5, s["velocity"].start + 1] = np.inf  # a reading no force can answer: both refuse it
+    for torques in (law.torques, lambda o, a: _bounded_feedback_in_numpy(law, o, a)):
+        with pytest.raises(ValueError, match="tensions must be finite"):
+            torques(observations[5], actions[5])

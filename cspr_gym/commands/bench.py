@@ -10,11 +10,12 @@ Measures, on this machine and in this run:
 * the native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``) at
   N = 1, 64, 1024, 4096 robots: robot-steps/s, with its default threads and, where that is more
   than one, with one thread too;
-* training: SB3's PPO with the shipped ``rl`` agent's hyperparameters
-  (``train/hyperparams/ppo-residual.yml``) on CSPR-v0 as ``cspr train --vec-env native`` builds
-  it, and the same PPO (n_envs, n_steps, batch, epochs, network, VecNormalize) on
-  ``Pendulum-v1`` in a ``DummyVecEnv``: env-steps/s of ``learn``, their ratio, and the share of
-  the learn time spent in the envs;
+* training: SB3's PPO with the shipped ``rl-bounded`` agent's hyperparameters
+  (``train/hyperparams/ppo.yml``: training paths, bounded residual, log tracking reward, plant
+  bounds cost) on CSPR-v0 as ``cspr train --vec-env native`` builds it, and the same PPO
+  (n_envs, n_steps, batch, epochs, network, VecNormalize) on ``Pendulum-v1`` in a
+  ``DummyVecEnv``: env-steps/s of ``learn``, their ratio, and the share of the learn time spent
+  in the envs;
 * the controllers' control step over one closed-loop episode on the circle: median and p99 of
   the time of ``predict`` (µs), and how many times they fit in the 2 ms control period.
 
@@ -46,9 +47,9 @@ from cspr_gym.sensors import check_count
 
 #: The control period of the paper's robot (s): the real-time budget of one control step.
 BUDGET_S = RobotParams().control_period
-#: The hyperparameter file of the training measurement: the shipped ``rl`` agent's
-#: (baselines/agents/ppo-residual), whose wrappers all have a native vector form.
-TRAIN_HYPERPARAMS = "ppo-residual.yml"
+#: The hyperparameter file of the training measurement: the shipped ``rl-bounded`` agent's
+#: (baselines/agents/ppo-bounded), the default of ``cspr train``.
+TRAIN_HYPERPARAMS = "ppo.yml"
 #: The targets the report prints next to each figure: (comparison, value).
 TARGETS: dict[str, tuple[str, float]] = {
     "env_vs_pendulum": (">=", 1.5),
@@ -173,7 +174,8 @@ def vector_steps_per_s(
 
 
 class _EnvClock:
-    """Wall time (s) spent in the ``step_wait`` and ``reset`` of a VecEnv: the env side of a learn."""
+    """Wall time (s) spent in the ``step_async``, ``step_wait`` and ``reset`` of a VecEnv: the env
+    side of a learn (an action wrapper's work happens in ``step_async``)."""
 
     def __init__(self) -> None:
         self.seconds = 0.0
@@ -191,6 +193,11 @@ class _EnvClock:
                 clock.seconds += time.perf_counter() - t0
                 return obs
 
+            def step_async(self, actions: Any) -> None:
+                t0 = time.perf_counter()
+                self.venv.step_async(actions)
+                clock.seconds += time.perf_counter() - t0
+
             def step_wait(self) -> Any:
                 t0 = time.perf_counter()
                 out = self.venv.step_wait()
@@ -202,10 +209,10 @@ class _EnvClock:
 
 def train_steps_per_s(env_id: str, timesteps: int, repeats: int, seed: int) -> tuple[float, float]:
     """Env-steps/s of SB3's ``PPO.learn`` for ``timesteps`` steps, and the share of its time spent
-    in the envs (their ``step_wait`` and ``reset``, VecNormalize included); best of ``repeats``
-    fresh models.
+    in the envs (their ``step_async``, ``step_wait`` and ``reset``, VecNormalize included); best
+    of ``repeats`` fresh models.
 
-    PPO takes the shipped ``rl`` agent's hyperparameters (:data:`TRAIN_HYPERPARAMS`). ``CSPR-v0``:
+    PPO takes the shipped agent's hyperparameters (:data:`TRAIN_HYPERPARAMS`). ``CSPR-v0``:
     the envs of ``cspr train --vec-env native`` (the native vector env, the file's wrappers,
     VecNormalize); ``Pendulum-v1``: a ``DummyVecEnv`` of as many single envs and the same
     VecNormalize. torch runs in one thread, deterministic, as ``cspr train`` sets it.

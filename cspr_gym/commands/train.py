@@ -253,15 +253,17 @@ def make_envs(
     from cspr_gym.wrappers import FixedReferences, apply_wrappers
 
     if vec_env == "native":
+        from cspr_gym.envs import CSPRVectorEnv
         from cspr_gym.envs.sb3 import CSPRVecEnv
-        from cspr_gym.vec_wrappers import apply_vec_wrappers
+        from cspr_gym.vec_wrappers import apply_vec_wrappers, info_keys, wrap_vector_env
 
         if references:
             raise ValueError("fixed references need single envs: use vec_env='dummy'")
         if monitor_dir is not None:
             os.makedirs(monitor_dir, exist_ok=True)
-        # float64 rewards, cast after the wrappers; no per-step info entries: training reads none
-        native = CSPRVecEnv.make(n_envs, info_keys=(), reward_dtype=np.float64, **env_kwargs)
+        # float64 rewards, cast after the wrappers; of the per-step info entries only those the wrappers read
+        base = wrap_vector_env(CSPRVectorEnv(n_envs, **env_kwargs), wrappers)
+        native = CSPRVecEnv(base, info_keys=info_keys(wrappers), reward_dtype=np.float64)
         native.seed(seed)
         monitor = os.path.join(monitor_dir, "native") if monitor_dir is not None else None
         return apply_vec_wrappers(VecMonitor(native, filename=monitor), wrappers)
