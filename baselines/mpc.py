@@ -1,5 +1,6 @@
 """The paper's pose-dependent MPC with embedded integrator (Bettega et al. 2022, Sections 3.2–3.4),
-and two options beyond the paper: the plant-tension guarantee and the feed-forward (``mpc-ff``).
+and options beyond the paper: the plant-tension guarantee, the feed-forward (``mpc-ff``), a
+tension-change weight scheduled by the cables' lift and a reference governor.
 
 Per control step (period T_s):
 
@@ -616,7 +617,8 @@ class MPC(Controller):
             the previewed reference's future tensions are checked against the bounds and the
             predicted effect of their projection enters Eq. 13 (:func:`_anticipate`), so the MPC
             corrects before the reference becomes infeasible. Registered as ``mpc-ff`` with the
-            preview, the guarantee, a 0.01 N ``tension_margin`` and a 1 N ``friction_margin``.
+            preview, the guarantee, a 0.01 N ``tension_margin``, a 1 N ``friction_margin``, the
+            ``lift_schedule`` and a ``reference_ceiling`` 0.25 m below the workspace's top.
         tension_guarantee: beyond the paper. Eq. 15 with the motor motion the plant will have
             (see :func:`_finish`) instead of the reference's: on the nominal robot the plant's
             tensions are then the optimal tensions up to their drift within one control period,
