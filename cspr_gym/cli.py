@@ -9,29 +9,36 @@ import argparse
 import importlib
 import sys
 
-#: Modules that provide subcommands, in the order of ``cspr --help``.
-SUBCOMMAND_MODULES = (
-    "cspr_gym.commands.demo",
-    "cspr_gym.commands.evaluate",
-    "cspr_gym.commands.reproduce",
-    "cspr_gym.commands.train",
-    "cspr_gym.commands.leaderboard",
-    "cspr_gym.commands.bench",
-)
+#: The module of each subcommand, in the order of ``cspr --help``: ``cspr NAME ...`` imports that
+#: one only (the others pull in the controllers, matplotlib, joblib, ...: start-up a command need not pay).
+SUBCOMMAND_OF = {
+    "demo": "cspr_gym.commands.demo",
+    "evaluate": "cspr_gym.commands.evaluate",
+    "reproduce": "cspr_gym.commands.reproduce",
+    "train": "cspr_gym.commands.train",
+    "agent-report": "cspr_gym.commands.train",
+    "leaderboard": "cspr_gym.commands.leaderboard",
+    "bench": "cspr_gym.commands.bench",
+}
+#: Modules that provide subcommands, each with ``register(subparsers)``.
+SUBCOMMAND_MODULES = tuple(dict.fromkeys(SUBCOMMAND_OF.values()))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``cspr`` argument parser with every subcommand."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``cspr`` argument parser with every subcommand, or only with ``command``'s module's
+    (the subcommands it registers)."""
     parser = argparse.ArgumentParser(prog="cspr", description="cspr-gym: simulate, evaluate, train, compare.")
     sub = parser.add_subparsers(dest="command", required=True)
-    for module in SUBCOMMAND_MODULES:
+    modules = SUBCOMMAND_MODULES if command not in SUBCOMMAND_OF else (SUBCOMMAND_OF[command],)
+    for module in modules:
         importlib.import_module(module).register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``cspr`` with ``argv`` (default: the command line); returns the exit code."""
-    parser = build_parser()
+    words = sys.argv[1:] if argv is None else argv
+    parser = build_parser(words[0] if words else None)  # `cspr --help`: every subcommand
     args = parser.parse_args(argv)
     try:
         result = args.func(args)

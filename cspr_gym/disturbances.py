@@ -23,7 +23,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import lfilter
 
 from cspr_gym.params import RobotParams, Vec3, check_finite, check_non_negative, check_positive
 
@@ -140,6 +139,8 @@ def force_profile(
     gust = config.gust
     if gust is not None:
         a = math.exp(-control_period / gust.correlation_time)
+        from scipy.signal import lfilter  # scipy.signal takes seconds to import: only where gusts are drawn
+
         white = rng.normal(size=(n_periods, 3))
         white[1:] *= gust.std * math.sqrt(1.0 - a * a)
         white[0] *= gust.std  # start in the stationary distribution

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.interpolate import CubicSpline
 
 from cspr_gym._numba import njit_noalloc
 from cspr_gym.params import RobotParams, Workspace
@@ -279,6 +278,8 @@ class Reference(ABC):
     step_to: FloatArray | None = None
     #: For a straight line: (point, unit direction) of the infinite line, else None.
     line: tuple[FloatArray, FloatArray] | None = None
+    #: The workspace the reference was last found inside (:meth:`check_inside`).
+    _inside_of: Workspace | None = None
 
     @abstractmethod
     def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -290,7 +291,14 @@ class Reference(ABC):
         return self.sample(t)[0]
 
     def check_inside(self, workspace: Workspace) -> None:
-        """Raise ValueError if the reference ever leaves ``workspace``."""
+        """Raise ValueError if the reference ever leaves ``workspace``.
+
+        A reference does not change once built (the envs keep its sampled tables too), so a
+        passed check is remembered for that workspace: the env's check of a path that was
+        checked when it was drawn costs nothing.
+        """
+        if self._inside_of == workspace:
+            return
         times = np.linspace(0.0, self.duration, max(int(self.duration / 1e-3), 2))
         low, high = workspace.low, workspace.high
         for pts in (self.positions(times), self.path.vertices, self.initial_position[None]):
@@ -305,6 +313,10 @@ class Reference(ABC):
                 f"the workspace is x in [{workspace.x_min}, {workspace.x_max}], "
                 f"y in [{workspace.y_min}, {workspace.y_max}], z in [{workspace.z_min}, {workspace.z_max}]"
             )
+        try:
+            self._inside_of = workspace
+        except AttributeError:  # a subclass with __slots__: checked every time
+            pass
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, duration={self.duration})"
@@ -539,12 +551,11 @@ class SplineCurve:
         if np.any(np.diff(chord) <= 0.0):
             raise ValueError("consecutive waypoints must differ")
         self.waypoints = w
-        spline = CubicSpline(chord / chord[-1], w, bc_type="natural")
-        # The pieces' coefficients of c, c' and c'' (scipy's PPoly layout), evaluated compiled.
-        self._breaks = np.ascontiguousarray(spline.x, dtype=np.float64)
-        self._coefficients = tuple(
-            np.ascontiguousarray(p.c, dtype=np.float64) for p in (spline, spline.derivative(1), spline.derivative(2))
-        )
+        # The pieces' coefficients of c, c' and c'' (scipy's PPoly layout), built and evaluated compiled.
+        self._breaks = np.ascontiguousarray(chord / chord[-1])
+        pieces = w.shape[0] - 1
+        self._coefficients = (np.empty((4, pieces, 3)), np.empty((3, pieces, 3)), np.empty((2, pieces, 3)))
+        _natural_spline(self._breaks, np.ascontiguousarray(w), *self._coefficients, np.empty((w.shape[0], 10)))
 
     def __call__(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
@@ -560,6 +571,77 @@ class SplineCurve:
         values = np.empty((flat.shape[0], 3))
         _piecewise_polynomial(self._coefficients[derivative], self._breaks, flat, values)
         return values.reshape(arr.shape + (3,))
+
+
+@njit_noalloc
+def _natural_spline(
+    x: FloatArray, y: FloatArray, c: FloatArray, d1: FloatArray, d2: FloatArray, work: FloatArray
+) -> None:
+    """The natural cubic spline through the points ``y`` (n, 3) at the increasing ``x`` (n >= 3):
+    the coefficients of the pieces of c, c' and c'' in scipy's ``PPoly`` layout (``c``: (4, n - 1,
+    3), ``d1``: (3, n - 1, 3), ``d2``: (2, n - 1, 3)); ``work``: (n, 10) scratch.
+
+    The arithmetic of ``scipy.interpolate.CubicSpline(x, y, bc_type="natural")`` and its
+    ``derivative(1)``, ``derivative(2)``, operation for operation, so the same bits
+    (tests/test_references.py compares them): the slopes s_i solve the tridiagonal system
+    dx_i·s_(i-1) + 2(dx_(i-1) + dx_i)·s_i + dx_(i-1)·s_(i+1) = 3(dx_i·m_(i-1) + dx_(i-1)·m_i)
+    (m the chord slopes), with 2dx_0·s_0 + dx_0·s_1 = 3(y_1 - y_0) and its mirror at the end,
+    solved as LAPACK's ``dgtsv`` does (Gaussian elimination with partial pivoting), then the
+    cubic Hermite pieces.
+    """
+    n = x.shape[0]
+    dl, d, du, dx = work[:, 0], work[:, 1], work[:, 2], work[:, 3]
+    b, slope = work[:, 4:7], work[:, 7:10]
+    for i in range(n - 1):
+        dx[i] = x[i + 1] - x[i]
+        for a in range(3):
+            slope[i, a] = (y[i + 1, a] - y[i, a]) / dx[i]
+    for i in range(1, n - 1):
+        d[i] = 2.0 * (dx[i - 1] + dx[i])
+        du[i] = dx[i - 1]
+        dl[i - 1] = dx[i]
+        for a in range(3):
+            b[i, a] = 3.0 * (dx[i] * slope[i - 1, a] + dx[i - 1] * slope[i, a])
+    d[0], du[0] = 2.0 * dx[0], dx[0]
+    d[n - 1], dl[n - 2] = 2.0 * dx[n - 2], dx[n - 2]
+    for a in range(3):  # the natural ends, y'' = 0, as scipy writes them (-0.5·0·dx² + ...)
+        b[0, a] = -0.0 + 3.0 * (y[1, a] - y[0, a])
+        b[n - 1, a] = 0.0 + 3.0 * (y[n - 1, a] - y[n - 2, a])
+    for i in range(n - 1):  # dgtsv's elimination
+        if abs(d[i]) >= abs(dl[i]):
+            fact = dl[i] / d[i]
+            d[i + 1] = d[i + 1] - fact * du[i]
+            for a in range(3):
+                b[i + 1, a] = b[i + 1, a] - fact * b[i, a]
+            if i < n - 2:
+                dl[i] = 0.0
+        else:  # interchange rows i and i + 1
+            fact = d[i] / dl[i]
+            d[i] = dl[i]
+            temp = d[i + 1]
+            d[i + 1] = du[i] - fact * temp
+            if i < n - 2:
+                dl[i] = du[i + 1]
+                du[i + 1] = -fact * dl[i]
+            du[i] = temp
+            for a in range(3):
+                temp = b[i, a]
+                b[i, a] = b[i + 1, a]
+                b[i + 1, a] = temp - fact * b[i + 1, a]
+    for a in range(3):  # dgtsv's back substitution
+        b[n - 1, a] = b[n - 1, a] / d[n - 1]
+        b[n - 2, a] = (b[n - 2, a] - du[n - 2] * b[n - 1, a]) / d[n - 2]
+        for i in range(n - 3, -1, -1):
+            b[i, a] = (b[i, a] - du[i] * b[i + 1, a] - dl[i] * b[i + 2, a]) / d[i]
+    for i in range(n - 1):  # scipy's CubicHermiteSpline pieces, then PPoly.derivative's factors
+        for a in range(3):
+            t = (b[i, a] + b[i + 1, a] - 2.0 * slope[i, a]) / dx[i]
+            c[0, i, a] = t / dx[i]
+            c[1, i, a] = (slope[i, a] - b[i, a]) / dx[i] - t
+            c[2, i, a] = b[i, a]
+            c[3, i, a] = y[i, a]
+            d1[0, i, a], d1[1, i, a], d1[2, i, a] = c[0, i, a] * 3.0, c[1, i, a] * 2.0, c[2, i, a] * 1.0
+            d2[0, i, a], d2[1, i, a] = c[0, i, a] * 6.0, c[1, i, a] * 2.0
 
 
 @njit_noalloc
@@ -1024,6 +1106,8 @@ class SampledPath(Reference):
             raise ValueError(f"path {name!r}: times and positions must be finite")
         if t[0] < 0.0 or np.any(np.diff(t) <= 0.0):
             raise ValueError(f"path {name!r}: times must start at >= 0 s and increase strictly")
+        from scipy.interpolate import CubicSpline  # scipy.interpolate takes a while to import: only here
+
         self.name = name
         self.times, self.sampled_positions = t, p
         self._spline = CubicSpline(t, p, bc_type="clamped")

@@ -256,3 +256,19 @@ def test_train_defaults_to_the_shipped_agents_algorithm() -> None:
     from cspr_gym.baselines.rl import DEFAULT_AGENT, read_agent_config
 
     assert train.Args().algo == read_agent_config(DEFAULT_AGENT)["args"]["algo"] == "ppo"
+
+
+def test_a_subcommand_imports_only_its_own_module() -> None:
+    # `cspr train ...` does not pay the start-up of the controllers, matplotlib or scipy.signal
+    import subprocess
+
+    code = (
+        "import sys; from cspr_gym.cli import build_parser; p = build_parser('train'); "
+        "p.parse_args(['agent-report', 'x']); "
+        "heavy = ('cspr_gym.baselines.mpc', 'matplotlib', 'scipy.signal', 'joblib'); "
+        "print(sorted(m for m in heavy if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    with pytest.raises(SystemExit):  # `cspr --help` and unknown words still see every subcommand
+        main(["--help"])

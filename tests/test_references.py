@@ -265,6 +265,25 @@ def test_spline_curve_gives_scipys_numbers_bit_for_bit() -> None:
         assert curve(s[:500].reshape(5, 100))[1].shape == (5, 100, 3)
 
 
+def test_spline_curve_builds_scipys_pieces_bit_for_bit() -> None:
+    # the compiled construction (the tridiagonal solve as LAPACK's dgtsv does it) against scipy's
+    # CubicSpline, also where the elimination swaps rows (a short segment before a long one)
+    from scipy.interpolate import CubicSpline
+
+    rng = np.random.default_rng(7)
+    cases = [rng.uniform(-1.0, 1.0, (int(rng.integers(2, 9)), 3)) * rng.choice([1e-3, 1.0, 1e3]) for _ in range(300)]
+    cases.append(np.array([[0.0, 0.0, -1.0], [0.001, 0.0, -1.0], [0.5, 0.3, -0.8], [0.6, 0.3, -0.8]]))
+    for waypoints in cases:
+        curve = R.SplineCurve(waypoints)
+        chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))])
+        spline = CubicSpline(chord / chord[-1], waypoints, bc_type="natural")
+        np.testing.assert_array_equal(curve._breaks, spline.x)
+        for ours, theirs in zip(
+            curve._coefficients, (spline.c, spline.derivative(1).c, spline.derivative(2).c), strict=True
+        ):
+            np.testing.assert_array_equal(ours, theirs)
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_random_reference_inside_and_feasible(seed: int) -> None:
     ref = R.random_reference(seed, PARAMS)
