@@ -37,10 +37,10 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from cspr_gym import physics
-from cspr_gym._numba import njit_noalloc, njit_noalloc_using
+from cspr_gym import physics, wrappers
+from cspr_gym._numba import njit_noalloc_using
 from cspr_gym.params import RobotParams, check_non_negative, check_positive
-from cspr_gym.wrappers import FloatArray, Residual, ResidualFeedForward, _nominal_of, _structure_of
+from cspr_gym.wrappers import FloatArray, Residual, ResidualFeedForward, _clip, _finite, _nominal_of, _structure_of
 
 #: How :class:`BoundedFeedback` keeps the commanded tensions feasible: clip each cable's tension
 #: (the Euclidean projection onto the box) or scale the feedback force down until they are feasible
@@ -135,31 +135,7 @@ class BoundedFeedback(Residual):
         return base, commanded - base
 
 
-#: numpy.nan_to_num's value for an infinite float64.
-_BIG = float(np.finfo(np.float64).max)
-
-
-@njit_noalloc
-def _finite(x: float) -> float:
-    """numpy.nan_to_num of one float64: NaN → 0, ±inf → ±the largest float."""
-    if x != x:
-        return 0.0
-    if x == math.inf:
-        return _BIG
-    if x == -math.inf:
-        return -_BIG
-    return x
-
-
-@njit_noalloc
-def _clip(x: float, low: float, high: float) -> float:
-    """numpy.clip of one float (NaN stays NaN)."""
-    if x != x:
-        return x
-    return min(max(x, low), high)
-
-
-@njit_noalloc_using(physics)
+@njit_noalloc_using(physics, wrappers)
 def _feedback_rows(
     obs: FloatArray,
     actions: FloatArray,
@@ -212,7 +188,7 @@ def _feedback_rows(
     physics._inverse_dynamics_rows(pose, accel, prm, feedforward, scratch)  # Eq. 1
 
 
-@njit_noalloc
+@njit_noalloc_using(wrappers)
 def _projected_rows(
     feedforward: FloatArray, extra: FloatArray, low: float, high: float, clip: bool, tensions: FloatArray
 ) -> None:

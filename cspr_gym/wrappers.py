@@ -34,6 +34,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from cspr_gym import physics
+from cspr_gym._numba import njit_noalloc
 from cspr_gym.params import RobotParams, check_positive
 from cspr_gym.references import Reference
 
@@ -252,6 +253,16 @@ class TrackingFeatures:
             start += size
         self.size = start
         self._integral = np.zeros(self._shape)
+        names = ("position", "velocity", "reference_position", "reference_velocity")
+        self._columns = np.array([observation_structure[name].start for name in names], dtype=np.int64)
+        self._limits = np.array([self.error_limit, self.velocity_error_limit, self.integral_limit, self.dt])
+        self._parts = 9 if self.integral else 6
+        self._kept = np.array(
+            [c for k in self.keep for c in range(observation_structure[k].start, observation_structure[k].stop)],
+            dtype=np.int64,
+        )
+        if self.resolution is not None:  # one scale per column of the errors (and the integral)
+            self._scales = np.repeat(np.asarray(self.resolution, dtype=np.float64), 3)[: self._parts]
 
     def reset(self, rows: NDArray[np.bool_] | None = None) -> None:
         """Zero the integral (start of an episode): of every robot, or of the batch's ``rows``."""
@@ -263,26 +274,78 @@ class TrackingFeatures:
     def __call__(self, observation: NDArray[Any], rows: NDArray[np.bool_] | None = None) -> NDArray[np.float32]:
         """Features of a raw observation (or of the batch's observation rows, or of the ``rows``
         given, ``observation`` then holding only those); advances the integrals by one agent period."""
-        # a reading that forward kinematics could not resolve (e.g. a slack cable) is not finite:
-        # it becomes 0 here, and the clipping below bounds the rest
-        obs = np.nan_to_num(np.asarray(observation, dtype=np.float64), nan=0.0)
-        s = self.source
-        error = obs[..., s["reference_position"]] - obs[..., s["position"]]
-        velocity_error = obs[..., s["reference_velocity"]] - obs[..., s["velocity"]]
-        parts = [np.clip(error, -self.error_limit, self.error_limit)]
-        parts.append(np.clip(velocity_error, -self.velocity_error_limit, self.velocity_error_limit))
-        if self.integral:
-            before = self._integral if rows is None else self._integral[rows]
-            after = np.clip(before + error * self.dt, -self.integral_limit, self.integral_limit)
-            if rows is None:
-                self._integral = after
-            else:
-                self._integral[rows] = after
-            parts.append(after)
-        if self.resolution is not None:
-            parts = [np.sign(x) * np.log1p(np.abs(x) / r) for x, r in zip(parts, self.resolution, strict=False)]
-        parts += [np.clip(obs[..., s[k]], -_KEEP_LIMIT, _KEEP_LIMIT) for k in self.keep]
-        return np.concatenate(parts, axis=-1).astype(np.float32)
+        obs = np.asarray(observation, dtype=np.float64)
+        raw = np.ascontiguousarray(obs.reshape(-1, obs.shape[-1]))
+        k = raw.shape[0]
+        # the integrals are updated in place: all rows in order, or those of ``rows``
+        state: FloatArray = self._integral.reshape(-1, 3)
+        which = np.arange(k) if rows is None else np.flatnonzero(rows)
+        parts: FloatArray = np.empty((k, self._parts))
+        kept = np.empty((k, self.size - self._parts))
+        _feature_rows(raw, self._columns, self._limits, self.integral, state, which, self._kept, parts, kept)
+        if self.resolution is not None:  # symlog, with numpy's log1p (a compiled one rounds differently)
+            parts = np.sign(parts) * np.log1p(np.abs(parts) / self._scales)
+        return np.concatenate([parts, kept], axis=-1).astype(np.float32).reshape(obs.shape[:-1] + (self.size,))
+
+
+@njit_noalloc
+def _feature_rows(
+    obs: FloatArray,
+    columns: NDArray[np.int64],
+    limits: FloatArray,
+    integral: bool,
+    state: FloatArray,
+    which: NDArray[np.int64],
+    kept_columns: NDArray[np.int64],
+    parts: FloatArray,
+    kept: FloatArray,
+) -> None:
+    """Per row n of raw observations: the clipped tracking and velocity errors and, if
+    ``integral``, the advanced and clipped integral (row ``which[n]`` of ``state``, updated) into
+    ``parts[n]``; the kept raw entries (``kept_columns``), clipped, into ``kept[n]``.
+
+    A reading forward kinematics could not resolve (e.g. a slack cable) is not finite: it becomes
+    0 (infinities the largest float, as numpy.nan_to_num), and the clipping bounds the rest.
+    ``columns``: where position, velocity, reference position and velocity start in a row;
+    ``limits``: error, velocity error and integral limits (m, m/s, m·s), the agent period (s).
+    """
+    cp, cv, crp, crv = columns[0], columns[1], columns[2], columns[3]
+    e_max, v_max, i_max, dt = limits[0], limits[1], limits[2], limits[3]
+    for n in range(obs.shape[0]):
+        for a in range(3):
+            error = _finite(obs[n, crp + a]) - _finite(obs[n, cp + a])
+            parts[n, a] = _clip(error, -e_max, e_max)
+            parts[n, 3 + a] = _clip(_finite(obs[n, crv + a]) - _finite(obs[n, cv + a]), -v_max, v_max)
+            if integral:
+                r = which[n]
+                state[r, a] = _clip(state[r, a] + error * dt, -i_max, i_max)
+                parts[n, 6 + a] = state[r, a]
+        for j in range(kept_columns.shape[0]):
+            kept[n, j] = _clip(_finite(obs[n, kept_columns[j]]), -_KEEP_LIMIT, _KEEP_LIMIT)
+
+
+#: numpy.nan_to_num's value for an infinite float64.
+_BIG = float(np.finfo(np.float64).max)
+
+
+@njit_noalloc
+def _finite(x: float) -> float:
+    """numpy.nan_to_num of one float64: NaN → 0, ±inf → ±the largest float."""
+    if x != x:
+        return 0.0
+    if x == math.inf:
+        return _BIG
+    if x == -math.inf:
+        return -_BIG
+    return x
+
+
+@njit_noalloc
+def _clip(x: float, low: float, high: float) -> float:
+    """numpy.clip of one float (NaN stays NaN)."""
+    if x != x:
+        return x
+    return min(max(x, low), high)
 
 
 class TrackingErrorObservation(gym.Wrapper[NDArray[np.float32], Any, NDArray[np.float32], Any]):

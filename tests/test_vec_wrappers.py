@@ -260,3 +260,71 @@ def test_compiled_bounded_feedback_is_numpys_arithmetic(projection: str, motor_m
     for torques in (law.torques, lambda o, a: _bounded_feedback_in_numpy(law, o, a)):
         with pytest.raises(ValueError, match="tensions must be finite"):
             torques(observations[5], actions[5])
+
+
+def _features_in_numpy(features: Any, integral: Any, observation: Any, rows: Any = None) -> tuple[Any, Any]:
+    """TrackingFeatures' features and new integral as numpy expressions (the first version's code)."""
+    obs = np.nan_to_num(np.asarray(observation, dtype=np.float64), nan=0.0)
+    s = features.source
+    error = obs[..., s["reference_position"]] - obs[..., s["position"]]
+    parts = [np.clip(error, -features.error_limit, features.error_limit)]
+    velocity_error = obs[..., s["reference_velocity"]] - obs[..., s["velocity"]]
+    parts.append(np.clip(velocity_error, -features.velocity_error_limit, features.velocity_error_limit))
+    integral = integral.copy()
+    if features.integral:
+        before = integral if rows is None else integral[rows]
+        after = np.clip(before + error * features.dt, -features.integral_limit, features.integral_limit)
+        if rows is None:
+            integral = after
+        else:
+            integral[rows] = after
+        parts.append(after)
+    if features.resolution is not None:
+        parts = [np.sign(x) * np.log1p(np.abs(x) / r) for x, r in zip(parts, features.resolution, strict=False)]
+    parts += [np.clip(obs[..., s[k]], -1e4, 1e4) for k in features.keep]
+    return np.concatenate(parts, axis=-1).astype(np.float32), integral
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {
+            "keep": [],
+            "error_limit": 0.5,
+            "velocity_error_limit": 2.0,
+            "integral_limit": 0.02,
+            "resolution": [1e-3, 1e-2, 1e-4],
+        },
+        {"integral": False, "resolution": [1e-3, 1e-2, 1e-4]},
+    ],
+)
+def test_compiled_tracking_features_are_numpys_arithmetic(options: dict[str, Any]) -> None:
+    import gymnasium as gym
+
+    from cspr_gym.wrappers import TrackingFeatures
+
+    env = gym.make("CSPR-v0", reference="circle")
+    u: Any = env.unwrapped
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(5)
+    rows = np.tile(obs, (40, 8, 1)).astype(np.float64)
+    rows += rng.normal(0.0, 1.0, rows.shape) * rng.choice([1e-4, 1e-2, 1.0, 1e5], (40, 8, 1))
+    for value, share in ((np.nan, 0.02), (np.inf, 0.01), (-np.inf, 0.01)):  # unresolved readings
+        rows[rng.random(rows.shape) < share] = value
+    observations = rows.astype(np.float32)
+    single = TrackingFeatures(u.observation_structure, u.dt, **options)
+    batch = TrackingFeatures(u.observation_structure, u.dt, num_envs=8, **options)
+    with np.errstate(over="ignore", invalid="ignore"):  # the infinite readings overflow in numpy
+        for step in observations:
+            want, integral = _features_in_numpy(single, single._integral, step[0])
+            got = single(step[0])
+            np.testing.assert_array_equal(np.signbit(got), np.signbit(want))
+            np.testing.assert_array_equal(got, want)
+            np.testing.assert_array_equal(single._integral, integral)
+            mask = rng.random(8) < 0.5
+            which, before = (None, batch._integral) if not mask.any() else (mask, batch._integral)
+            want, integral = _features_in_numpy(batch, before, step if which is None else step[mask], which)
+            got = batch(step if which is None else step[mask], which)
+            np.testing.assert_array_equal(got, want)
+            np.testing.assert_array_equal(batch._integral, integral)
