@@ -20,8 +20,9 @@ Measures, on this machine and in this run:
   the time of ``predict`` (µs), and how many times they fit in the 2 ms control period.
 
 Each figure is printed with its target (:data:`TARGETS`, issue 15). Each timing is the best of
-``--repeats`` runs (other processes on the machine only ever slow a run down); the load average
-before and after is reported, because it is what makes numbers from a busy machine low. A
+``--repeats`` runs (other processes on the machine only ever slow a run down; the two trainings
+alternate, so that both meet the same load); the load average before and after is reported,
+because it is what makes numbers from a busy machine low. A
 controller that is missing or fails is reported as skipped.
 """
 
@@ -89,6 +90,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         default=8192,
         help="env-steps of each PPO learn (CSPR-v0 and Pendulum-v1), rounded up to whole rollouts; "
         "0 skips the training measurement (default: 8192, two rollouts)",
+    )
+    p.add_argument(
+        "--train-vec-env",
+        choices=("native", "dummy"),
+        default="native",
+        help="the training envs of CSPR-v0, as cspr train --vec-env (default: native)",
     )
     p.add_argument("--controllers", default="mpc,mpc-ff,pid,pid-bounded", help="controllers to time, comma-separated")
     p.add_argument("--reference", default="circle", help="reference of the closed-loop episodes (default: circle)")
@@ -207,14 +214,17 @@ class _EnvClock:
         return Timed(venv)
 
 
-def train_steps_per_s(env_id: str, timesteps: int, repeats: int, seed: int) -> tuple[float, float]:
+def train_steps_per_s(
+    env_id: str, timesteps: int, repeats: int, seed: int, vec_env: str = "native"
+) -> tuple[float, float]:
     """Env-steps/s of SB3's ``PPO.learn`` for ``timesteps`` steps, and the share of its time spent
     in the envs (their ``step_async``, ``step_wait`` and ``reset``, VecNormalize included); best
     of ``repeats`` fresh models.
 
     PPO takes the shipped agent's hyperparameters (:data:`TRAIN_HYPERPARAMS`). ``CSPR-v0``:
-    the envs of ``cspr train --vec-env native`` (the native vector env, the file's wrappers,
-    VecNormalize); ``Pendulum-v1``: a ``DummyVecEnv`` of as many single envs and the same
+    the envs of ``cspr train --vec-env <vec_env>`` (``native``: the native vector env and the
+    file's wrappers in their vector forms; ``dummy``: a ``DummyVecEnv`` of wrapped single envs),
+    VecNormalize; ``Pendulum-v1``: a ``DummyVecEnv`` of as many single envs and the same
     VecNormalize. torch runs in one thread, deterministic, as ``cspr train`` sets it.
     """
     import torch
@@ -232,7 +242,7 @@ def train_steps_per_s(env_id: str, timesteps: int, repeats: int, seed: int) -> t
     for _ in range(repeats):
         if env_id == cspr_gym.ENV_ID:
             env_kwargs = {"reference": "random", **dict(hp.get("env_kwargs") or {})}
-            venv = make_envs(env_kwargs, hp.get("env_wrapper"), n_envs, seed, None, None, "native")
+            venv = make_envs(env_kwargs, hp.get("env_wrapper"), n_envs, seed, None, None, vec_env)
         else:
             venv = make_vec_env(env_id, n_envs=n_envs, seed=seed, vec_env_cls=DummyVecEnv)
         normalize = _normalize_kwargs(hp)
@@ -335,14 +345,20 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     if not isinstance(train_timesteps, int) or train_timesteps < 0:
         raise ValueError(f"--train-timesteps must be an integer >= 0, got {train_timesteps!r}")
     if train_timesteps > 0:
-        rate, env_share = train_steps_per_s(cspr_gym.ENV_ID, train_timesteps, repeats, args.seed)
-        pendulum, pendulum_share = train_steps_per_s("Pendulum-v1", train_timesteps, repeats, args.seed)
+        # the two alternate, so that both meet the same load (the other processes come and go)
+        rate, env_share, pendulum, pendulum_share = 0.0, 0.0, 0.0, 0.0
+        for _ in range(repeats):
+            one = train_steps_per_s(cspr_gym.ENV_ID, train_timesteps, 1, args.seed, args.train_vec_env)
+            rate, env_share = max((rate, env_share), one)
+            one = train_steps_per_s("Pendulum-v1", train_timesteps, 1, args.seed)
+            pendulum, pendulum_share = max((pendulum, pendulum_share), one)
         record.update(
             train_steps_per_s=rate,
             pendulum_train_steps_per_s=pendulum,
             train_vs_pendulum=rate / pendulum,
             train_env_share=env_share,
             pendulum_train_env_share=pendulum_share,
+            train_vec_env=args.train_vec_env,
         )
     record["controller_reference"] = args.reference
     record["controllers_skipped"] = {}
@@ -405,6 +421,7 @@ def format_report(record: dict[str, Any]) -> str:
     if "train_steps_per_s" in record:
         lines += [
             f"PPO learn, CSPR-v0      {record['train_steps_per_s']:>12,.0f} env-steps/s  "
+            f"(--vec-env {record.get('train_vec_env', 'native')}) "
             f"(envs {100 * record['train_env_share']:.0f} % of the time)"
             + _target("train_env_share", record["train_env_share"]),
             f"PPO learn, Pendulum-v1  {record['pendulum_train_steps_per_s']:>12,.0f} env-steps/s  "
