@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cspr_gym.references import Reference
+from cspr_gym.references import Polyline, Reference
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -59,6 +59,8 @@ METRIC_KEYS = (
     "contour_error_line_rms_m",
     "contour_error_line_motion_max_m",
     "contour_error_line_motion_rms_m",
+    "path_coverage_max_m",
+    "path_coverage_rms_m",
     "overshoot_of_final_value_pct",
     "commanded_time_at_lower_bound_s",
     "commanded_time_at_upper_bound_s",
@@ -150,6 +152,19 @@ def contour_error(positions: ArrayLike, reference: Reference) -> FloatArray:
     Exact point-to-polyline distance (``reference.path.distance``), the paper's contour error.
     """
     return reference.path.distance(np.asarray(positions, dtype=float))
+
+
+def path_coverage(positions: ArrayLike, reference_positions: ArrayLike) -> FloatArray:
+    """Distance (m) from each reference position to the nearest point of the mass's trajectory.
+
+    The contour error's other side: the contour error measures how far the mass strays from the
+    path, but a mass that stays at the start of a path, or turns back before a part of it it cannot
+    reach, has no contour error; its path coverage is the distance between the part of the path it
+    skipped and where it went. The trajectory is the polyline through the sampled positions (exact
+    point-to-polyline distance, as for the contour error).
+    """
+    trajectory = Polyline(np.asarray(positions, dtype=float))
+    return trajectory.distance(np.asarray(reference_positions, dtype=float))
 
 
 def line_distance(positions: ArrayLike, point: ArrayLike, direction: ArrayLike) -> FloatArray:
@@ -372,6 +387,9 @@ def episode_metrics(episode: Episode, bound_tolerance: float = BOUND_TOLERANCE_N
       (:func:`line_distance`), whole episode and motion only — the paper's straight-line numbers
       match this one; None for other references.
     - ``tracking_error_*``: |p − p_ref| at the same time (:func:`tracking_error`).
+    - ``path_coverage_max_m`` / ``_rms_m``: over every sample, the distance from the reference
+      position to the mass's trajectory (:func:`path_coverage`): large where the mass skipped a
+      part of the path, which the contour error does not see.
     - ``rise_time_s``, ``settling_time_s``, ``overshoot_pct``, ``overshoot_of_final_value_pct``:
       for a step reference only (:func:`step_response` on the position projected on the step
       direction, the world origin at the anchors' plane), else None.
@@ -394,6 +412,7 @@ def episode_metrics(episode: Episode, bound_tolerance: float = BOUND_TOLERANCE_N
         line_max, line_rms = max_rms(dl)
         line_motion_max, line_motion_rms = max_rms(dl[moving])
     te_max, te_rms = max_rms(tracking_error(episode.position, episode.reference_position))
+    coverage_max, coverage_rms = max_rms(path_coverage(episode.position, episode.reference_position))
     step = StepResponse(None, None, None)
     if ref.step_from is not None and ref.step_to is not None:
         progress = step_progress(episode.position, ref.step_from, ref.step_to)
@@ -435,6 +454,8 @@ def episode_metrics(episode: Episode, bound_tolerance: float = BOUND_TOLERANCE_N
         "contour_error_line_rms_m": line_rms,
         "contour_error_line_motion_max_m": line_motion_max,
         "contour_error_line_motion_rms_m": line_motion_rms,
+        "path_coverage_max_m": coverage_max,
+        "path_coverage_rms_m": coverage_rms,
         "overshoot_of_final_value_pct": step.overshoot_of_final_value_pct,
         "commanded_time_at_lower_bound_s": None if commanded is None else commanded.time_at_lower_bound,
         "commanded_time_at_upper_bound_s": None if commanded is None else commanded.time_at_upper_bound,

@@ -294,6 +294,20 @@ def test_ratios_have_a_floor_and_the_overall_score_weighs_families_equally() -> 
     assert [s.score for s in rank(tiny, "nominal")] == pytest.approx([1.0, 1.0, 2.0])  # below 10 µm: a tie
 
 
+def test_a_controller_that_stops_short_of_the_path_does_not_win_on_contour_error() -> None:
+    """The score takes the larger of contour and coverage RMS: a mass parked on the path has no
+    contour error, but the path's points it never reached give it a coverage error."""
+    follows = _result("follows", "p", "f", 2e-3)
+    follows.metrics["path_coverage_rms_m"] = 2e-3
+    parked = _result("parked", "p", "f", 1e-4)
+    parked.metrics["path_coverage_rms_m"] = 0.2
+    standings = rank(aggregate([follows, parked]), "nominal", ["f"])
+    assert [s.controller for s in standings] == ["follows", "parked"]
+    assert standings[1].score == pytest.approx(100.0) and standings[1].coverage_rms_m == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="path_coverage_rms_m_mean"):
+        L.path_error({"controller": "x", "reference": "p", "contour_error_rms_m_mean": 1e-3})
+
+
 def test_markdown_shows_a_dash_for_failed_and_early_ended_rows() -> None:
     rows = _synthetic()
     paths = [{"name": n, "family": f, "step": False, "duration_s": 1.0, "source": "x", "needs": {}}
@@ -302,7 +316,7 @@ def test_markdown_shows_a_dash_for_failed_and_early_ended_rows() -> None:
             "uncommitted_changes": False, "machine": {"usable_cpus": 2, "processor": "p", "python": "3"},
             "elapsed_s": 1.0, "load_average_before": None, "load_average_after": None, "partial": False}  # fmt: skip
     md = L.markdown(rows, info)
-    assert "| 4 | c | – (1.5 on 1) | – | – | 1/2 | – | – | – | – | – | – |" in md
+    assert "| 4 | c | – (1.5 on 1) | – | – | – | 1/2 | – | – | – | – | – | – |" in md
     assert "| f | p2 | c | – | – | – |" in md  # the early-ended row: no number for it
     assert "| f | p1 | d | – | – | – |" in md and "1 / 0: RuntimeError: boom" in md
 

@@ -266,3 +266,17 @@ def test_episode_rejects_inconsistent_arrays() -> None:
         synthetic_episode(ref, t, np.zeros((9, 3)))
     with pytest.raises(ValueError, match="compute_times"):
         synthetic_episode(ref, t, np.zeros((10, 3)), compute_times=np.zeros(3))
+
+
+def test_path_coverage_sees_the_part_of_the_path_a_parked_mass_skipped() -> None:
+    """A mass that stays at the start of a line has no contour error but a coverage error of up
+    to the line's length; a mass on the reference has neither."""
+    from cspr_gym.metrics import path_coverage
+
+    reference = np.linspace([0.0, 0.0, -0.5], [0.0, 0.0, -0.9], 201)
+    parked = np.repeat(reference[:1], 201, axis=0)
+    assert np.max(path_coverage(parked, reference)) == pytest.approx(0.4)
+    assert np.max(path_coverage(reference, reference)) == pytest.approx(0.0, abs=1e-12)
+    lagging = np.concatenate([np.repeat(reference[:1], 20, axis=0), reference])  # 20 samples late, then all of it
+    assert np.max(path_coverage(lagging, reference)) == pytest.approx(0.0, abs=1e-12)
+    assert np.max(path_coverage(lagging[:-20], reference)) == pytest.approx(0.04)  # stopped 20 samples short

@@ -505,6 +505,22 @@ def aggregate(results: list[EpisodeResult]) -> list[dict[str, Any]]:
 # --- ranking (computed apart from any rendering) ---------------------------------------------
 
 
+def path_error(row: dict[str, Any]) -> float:
+    """What a path's score ratio is taken of (m): the larger of the mean contour RMS and the mean
+    path coverage RMS (:func:`cspr_gym.metrics.path_coverage`) of a row.
+
+    The contour error alone cannot tell a controller that follows the path from one that stays
+    put on it (or turns back below a part it cannot reach: a vertical move's contour error is
+    zero wherever on the vertical line the mass stops); the coverage is the distance from the
+    reference to where the mass went, so the score needs both small."""
+    if "path_coverage_rms_m_mean" not in row:
+        raise ValueError(
+            f"leaderboard row {row['controller']!r} on {row['reference']!r} has no 'path_coverage_rms_m_mean': "
+            "it was made by an older cspr-gym; run the leaderboard again"
+        )
+    return max(row["contour_error_rms_m_mean"], row["path_coverage_rms_m_mean"])
+
+
 @dataclass(frozen=True)
 class Standing:
     """A controller's place on a set of paths in one scenario.
@@ -518,9 +534,11 @@ class Standing:
     finished: bool
     paths_finished: int
     paths: int
-    #: Geometric mean over the paths of (contour RMS) / (best contour RMS on the path); 1 = best everywhere.
+    #: Geometric mean over the paths of (path error) / (best path error on the path), the path error
+    #: being the larger of contour RMS and coverage RMS (:func:`path_error`); 1 = best everywhere.
     score: float | None
     contour_rms_m: float | None
+    coverage_rms_m: float | None
     tracking_rms_m: float | None
     time_outside_bounds_s: float | None
     violation_integral_ns: float | None
@@ -556,14 +574,14 @@ def rank(
     complete = {(r["controller"], r["reference"]): r for r in sub if r["finished"] == r["episodes"]}
     best = {}
     for p in paths:
-        values = [r["contour_error_rms_m_mean"] for (c, q), r in complete.items() if q == p]
+        values = [path_error(r) for (c, q), r in complete.items() if q == p]
         if values:
             best[p] = max(min(values), SCORE_FLOOR_M)
     entries = []
     for c in controllers:
         mine = [complete[(c, p)] for p in paths if (c, p) in complete]
         finished = len(mine) == len(paths) and len(paths) > 0
-        ratios = [max(r["contour_error_rms_m_mean"], SCORE_FLOOR_M) / best[r["reference"]] for r in mine]
+        ratios = [max(path_error(r), SCORE_FLOOR_M) / best[r["reference"]] for r in mine]
         score = float(np.exp(np.mean(np.log(np.maximum(ratios, 1e-12))))) if ratios else None
         entries.append((c, finished, len(mine), score, mine))
     entries.sort(key=lambda e: (not e[1], -e[2], math.inf if e[3] is None else e[3], e[0]))
@@ -586,6 +604,7 @@ def rank(
                 score=score if finished else None,
                 partial_score=None if finished else score,
                 contour_rms_m=mean("contour_error_rms_m"),
+                coverage_rms_m=mean("path_coverage_rms_m"),
                 tracking_rms_m=mean("tracking_error_rms_m"),
                 time_outside_bounds_s=mean("time_outside_bounds_s"),
                 violation_integral_ns=mean("tension_violation_integral_ns"),
@@ -680,10 +699,10 @@ def _standings_table(standings: list[Standing]) -> list[str]:
     lines = [
         "| rank | controller | score "
         + "".join(f"| {f} " for f in families)
-        + "| contour RMS (mm) | tracking RMS (mm) | paths finished "
+        + "| contour RMS (mm) | coverage RMS (mm) | tracking RMS (mm) | paths finished "
         "| plant outside bounds (s) | violation (N·s) | max violation (N) | commanded at a bound (s) "
         "| slack (s) | p99 step (µs)¹ |",
-        "|---|---|---" + "|---" * len(families) + "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---" + "|---" * len(families) + "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in standings:
         by_family = "".join(f"| {_fmt((s.family_scores or {}).get(f))} " for f in families)
@@ -692,7 +711,7 @@ def _standings_table(standings: list[Standing]) -> list[str]:
             score += f" ({_fmt(s.partial_score)} on {s.paths_finished})"
         lines.append(
             f"| {s.rank} | {s.controller} | {score} {by_family}| {_fmt(s.contour_rms_m, 1e3)} "
-            f"| {_fmt(s.tracking_rms_m, 1e3)} | {s.paths_finished}/{s.paths} | {_fmt(s.time_outside_bounds_s)} "
+            f"| {_fmt(s.coverage_rms_m, 1e3)} | {_fmt(s.tracking_rms_m, 1e3)} | {s.paths_finished}/{s.paths} | {_fmt(s.time_outside_bounds_s)} "
             f"| {_fmt(s.violation_integral_ns)} | {_fmt(s.violation_max_n)} | {_fmt(s.commanded_at_bounds_s)} "
             f"| {_fmt(s.time_slack_s)} | {_fmt(s.compute_p99_us, 1, 4)} |"
         )
@@ -728,9 +747,12 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
         f"{info['machine']['python']}; {info['elapsed_s']} s; {load}. Mean over the seeds that ran to the "
         "end; a scenario the seed cannot change (`nominal`) runs once per path.",
         "",
-        "**Score**: geometric mean over the paths of the controller's contour RMS divided by the best "
+        "**Score**: geometric mean over the paths of the controller's path error divided by the best "
         f"controller's on that path (both taken to at least {SCORE_FLOOR_M * 1e6:g} µm); 1 = best on every path, "
-        "and no single path dominates. Overall: geometric mean of the family scores. A controller that "
+        "and no single path dominates. The path error is the larger of the contour RMS (how far the mass "
+        "strays from the path) and the coverage RMS (how far the path's points are from where the mass "
+        "went: a mass that stops short of a part of the path has no contour error there, but a coverage "
+        "error). Overall: geometric mean of the family scores. A controller that "
         "failed or ended early on any episode of a table ranks below every one that finished, and its "
         "means show `–` (in a family, its score on the paths it finished follows in brackets). Bound "
         "columns are means per path of the plant's tensions (violation: Σ over the cables of "
@@ -811,10 +833,11 @@ def _detail_table(rows: list[dict[str, Any]], scenario: str, paths: list[str]) -
     lines = [
         f"## Every path, {scenario}",
         "",
-        "| family | path | controller | contour max (mm) | contour RMS (mm) | tracking RMS (mm) "
+        "| family | path | controller | contour max (mm) | contour RMS (mm) | coverage RMS (mm) "
+        "| tracking RMS (mm) "
         "| T min / max (N) | outside bounds (s) | violation (N·s) / max (N) | commanded at a bound (s) "
         "| slack (s) | step mean / p99 (µs)¹ | failed / ended early |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for ref in paths:
         for r in rows:
@@ -830,6 +853,7 @@ def _detail_table(rows: list[dict[str, Any]], scenario: str, paths: list[str]) -
                 bad += f": {r['termination_reason']}"
             lines.append(
                 f"| {r['family']} | {ref} | {r['controller']} | {_fmt(r['contour_error_max_m_mean'], 1e3)} | {rms} "
+                f"| {_fmt(r['path_coverage_rms_m_mean'], 1e3)} "
                 f"| {_fmt(r['tracking_error_rms_m_mean'], 1e3)} "
                 f"| {_fmt(r['tension_min_n_mean'])} / {_fmt(r['tension_max_n_mean'])} "
                 f"| {_fmt(r['time_outside_bounds_s_mean'])} "
