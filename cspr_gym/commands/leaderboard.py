@@ -711,7 +711,8 @@ def _standings_table(standings: list[Standing]) -> list[str]:
             score += f" ({_fmt(s.partial_score)} on {s.paths_finished})"
         lines.append(
             f"| {s.rank} | {s.controller} | {score} {by_family}| {_fmt(s.contour_rms_m, 1e3)} "
-            f"| {_fmt(s.coverage_rms_m, 1e3)} | {_fmt(s.tracking_rms_m, 1e3)} | {s.paths_finished}/{s.paths} | {_fmt(s.time_outside_bounds_s)} "
+            f"| {_fmt(s.coverage_rms_m, 1e3)} | {_fmt(s.tracking_rms_m, 1e3)} | {s.paths_finished}/{s.paths} "
+            f"| {_fmt(s.time_outside_bounds_s)} "
             f"| {_fmt(s.violation_integral_ns)} | {_fmt(s.violation_max_n)} | {_fmt(s.commanded_at_bounds_s)} "
             f"| {_fmt(s.time_slack_s)} | {_fmt(s.compute_p99_us, 1, 4)} |"
         )
