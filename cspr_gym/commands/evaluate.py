@@ -32,6 +32,8 @@ DISPLAY: dict[str, tuple[str, float, str]] = {
     "contour_error_line_rms_m": ("distance to the infinite line, RMS", 1e3, "mm"),
     "contour_error_line_motion_max_m": ("distance to the line during motion, max", 1e3, "mm"),
     "contour_error_line_motion_rms_m": ("distance to the line during motion, RMS", 1e3, "mm"),
+    "path_coverage_max_m": ("path coverage (reference to trajectory), max", 1e3, "mm"),
+    "path_coverage_rms_m": ("path coverage (reference to trajectory), RMS", 1e3, "mm"),
     "tracking_error_max_m": ("tracking error, max", 1e3, "mm"),
     "tracking_error_rms_m": ("tracking error, RMS", 1e3, "mm"),
     "rise_time_s": ("rise time 10-90 %", 1.0, "s"),
