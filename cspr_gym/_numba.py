@@ -62,19 +62,23 @@ except ImportError:  # pragma: no cover - exercised only without numba
         return fn
 
 
-def njit_noalloc_using(*modules: ModuleType, parallel: bool = False) -> Callable[[F], F]:
+def njit_noalloc_using(*modules: ModuleType, parallel: bool = False, inline: bool = False) -> Callable[[F], F]:
     """:func:`njit_noalloc` for a kernel that calls kernels of ``modules`` (other files) or
     reads their constants.
 
     numba's cache only checks the kernel's own file: after an edit of a called module the cached
     kernel would go on running the old code. The modules' file stamps (time, size) go into the
-    kernel's cache name instead, so such an edit compiles it anew.
+    kernel's cache name instead, so such an edit compiles it anew. ``inline``: compiled into
+    every compiled caller (numba's ``inline="always"``) instead of called, which saves passing
+    its arguments when the call does little work.
     """
     stamps = [(os.stat(m.__file__ or "").st_mtime_ns, os.stat(m.__file__ or "").st_size) for m in modules]
     tag = hashlib.sha1(repr(stamps).encode()).hexdigest()[:10]
 
     def wrap(fn: F) -> F:
         fn.__qualname__ = f"{fn.__qualname__}_{tag}"
+        if inline and HAVE_NUMBA:
+            return _njit(**_NOALLOC, inline="always")(fn)  # type: ignore[no-any-return]
         return njit_parallel_noalloc(fn) if parallel else njit_noalloc(fn)
 
     return wrap

@@ -499,3 +499,47 @@ def test_reward_is_the_sum_of_its_terms_and_minus_1000_for_a_non_finite_state() 
     env.reset(seed=0)
     _, r_env, _, _, info = env.step(np.zeros(3, dtype=np.float32))
     assert r_env == info["reward_tracking"] + info["reward_tension"] + info["reward_torque_change"]
+
+
+# --- the one-call step --------------------------------------------------------------------
+
+
+def test_the_one_call_step_gives_what_the_general_step_gives() -> None:
+    # the single env's step without hooks (Simulation.step_one, numba's compiled entry after the
+    # first call of each action dtype) against Simulation.step + observe + StepResult.returns on
+    # the same actions: the same observation, reward, flags and info, key order included
+    from cspr_gym.envs.layout import INFO_NAMES
+
+    fast, general = CSPREnv("lemniscate", preview_steps=2), CSPREnv("lemniscate", preview_steps=2)
+    general._sim.one_call = False  # white box: take the general path
+    fast.reset(seed=1)
+    general.reset(seed=1)
+    actions = _wobbly_torques(fast, 300, seed=2, scale=1.5)
+    mixed = [a if k % 3 else a.astype(np.float64) for k, a in enumerate(actions)]  # both dtypes' entries
+    mixed[5] = list(map(float, actions[5]))  # and a list
+    a, b = _rollout(fast, mixed), _rollout(general, mixed)
+    _assert_same(a, b)
+    assert all(list(info) == list(INFO_NAMES) for *_, info in a)
+    assert any(info["slack"].any() for *_, info in a) and any(info["cost"] > 0 for *_, info in a)
+    # infos are kept: a later step never overwrites an earlier one's arrays
+    first = a[0][4]
+    assert not np.shares_memory(first["position"], a[1][4]["position"])
+    # the compiled entry checks the actions as the dispatch does, and nothing moves
+    state = fast.state
+    with pytest.raises(ValueError, match=r"^action must be finite motor torques \(N·m\), got \[\[nan, 0\.0, 0\.0\]\]"):
+        fast.step(np.array([np.nan, 0.0, 0.0], np.float32))
+    np.testing.assert_array_equal(fast.state, state)
+
+
+def test_robot_arrays_are_views_of_the_packed_buffers_also_after_pickling() -> None:
+    env = CSPREnv()
+    env.reset(seed=0)
+    env.step(np.zeros(3, np.float32))
+    clone = pickle.loads(pickle.dumps(env))
+    for sim in (env._sim, clone._sim):
+        for name in ("state", "torque", "tensions", "packed", "nominal_packed", "force"):
+            assert np.shares_memory(getattr(sim, name), sim._floats), name
+        assert np.shares_memory(sim.step_index, sim._ints)
+        assert sim._fused_args[0] is sim._floats
+    np.testing.assert_array_equal(env.state, clone.state)
+    _assert_same(_rollout(env, np.zeros((20, 3), np.float32)), _rollout(clone, np.zeros((20, 3), np.float32)))

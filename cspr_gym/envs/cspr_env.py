@@ -12,7 +12,6 @@ from numpy.typing import NDArray
 
 from cspr_gym.config import RewardWeights, SimulationConfig, reward_weights_from
 from cspr_gym.disturbances import DisturbanceConfig, RandomizationConfig
-from cspr_gym.envs.layout import STEP_FLAGS, STEP_FLOATS, termination_reason
 from cspr_gym.envs.simulation import Simulation
 from cspr_gym.params import RobotParams
 from cspr_gym.references import Reference, make_reference, random_reference
@@ -20,9 +19,6 @@ from cspr_gym.scenarios import scenario_env_kwargs
 from cspr_gym.sensors import SensorConfig
 
 INFO_BOUNDS = ("tension_min", "tension_max")
-TERMINATED = STEP_FLAGS["terminated"].start
-TRUNCATED = STEP_FLAGS["truncated"].start
-REWARD = STEP_FLOATS["reward"].start
 
 
 class ConfigView:
@@ -328,23 +324,25 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self, action: NDArray[np.float32]
     ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
         """Advance one agent step (Gymnasium API)."""
-        if self._sim.references[0] is None:
+        sim = self._sim
+        if sim.references[0] is None:
             raise RuntimeError("call reset() before step()")
-        if np.shape(action) != (3,):
-            raise ValueError(f"action must be motor torques of shape (3,) (N·m), got shape {np.shape(action)}")
-        out = self._sim.step(action)
-        obs = self._sim.observe()[0]
-        info = out.info(0)
-        info["tension_min"], info["tension_max"] = self._tension_bounds
-        info["termination_reason"] = termination_reason(out, 0)
-        info["observation_clipped"] = bool(self._sim.observation_clipped[0])
-        self._time = float(info["time"])
+        if sim.one_call and type(action) is np.ndarray and action.shape == (3,):
+            returns = sim.step_one(action)
+        else:
+            if np.shape(action) != (3,):
+                raise ValueError(f"action must be motor torques of shape (3,) (N·m), got shape {np.shape(action)}")
+            if sim.one_call:
+                returns = sim.step_one(action)
+            else:
+                result = sim.step(action)
+                returns = result.returns(sim.observe()[0], 0, self._tension_bounds)
+        self._time = returns[4]["time"]
         if self.render_mode is not None:
-            self._trace.append(self._sim.state[0, :3].copy())
+            self._trace.append(sim.state[0, :3].copy())
             if self.render_mode == "human":
                 self.render()
-        flags = out.flags[0].tolist()
-        return obs, out.out[0, REWARD].item(), flags[TERMINATED], flags[TRUNCATED], info
+        return returns
 
     def render(self) -> NDArray[np.uint8] | None:
         """Render the current frame (Gymnasium API)."""

@@ -11,6 +11,7 @@ end flags, :func:`observe` the observation. They write into the columns of
 from __future__ import annotations
 
 import math
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -50,6 +51,7 @@ _TERMINATED = STEP_FLAGS["terminated"].start
 _TRUNCATED = STEP_FLAGS["truncated"].start
 _LEFT = STEP_FLAGS["left_workspace"].start
 _NON_FINITE = STEP_FLAGS["non_finite"].start
+_CLIPPED = STEP_FLAGS["observation_clipped"].start
 
 
 @njit_noalloc
@@ -286,9 +288,74 @@ def observe(
                 clipped[n] = True
 
 
-#: Entries of the ``constants`` (float) and ``settings`` (int) arrays of :func:`step_robots`.
+def _inlined(kernel: Callable[..., Any]) -> Callable[..., Any]:
+    """``kernel`` compiled into its compiled callers instead of called (the same function): the
+    one-call step calls each kernel once for a whole range of robots, and passing their ~20
+    arrays costs more than their work for one robot."""
+    fn = getattr(kernel, "py_func", kernel)
+    twin = types.FunctionType(fn.__code__, fn.__globals__, f"{fn.__name__}_inlined", fn.__defaults__, fn.__closure__)
+    twin.__qualname__ = f"{fn.__qualname__}_inlined"
+    return njit_noalloc_using(physics, references, layout, inline=True)(twin)
+
+
+_advance, _evaluate, _observe = _inlined(advance), _inlined(evaluate), _inlined(observe)
+
+
+#: The one-call step (:func:`step_robots`) reads and writes every robot's quantities in two
+#: packed buffers instead of ~20 separate arrays: numba checks each array argument of a call in
+#: turn, which would cost more than the arithmetic of one robot's step. ``floats`` starts with
+#: :data:`N_SHARED_FLOATS` values shared by the robots (the ``C_*`` entries, the workspace box,
+#: the reward weights), then holds one (N, width) block per entry of :data:`FLOAT_BLOCKS`;
+#: ``ints`` starts with the :data:`N_SHARED_INTS` ``S_*`` settings, then one (N,) block per entry
+#: of :data:`INT_BLOCKS`. :func:`float_block` and :func:`int_block` are the views (the
+#: Simulation's arrays are such views, so both sides always see the same numbers).
 C_TORQUE_LIMIT, C_CONTROL_PERIOD, C_TENSION_MIN, C_TENSION_MAX, C_AGENT_PERIOD = 0, 1, 2, 3, 4
+C_BOUNDS = 5  # the workspace box (low, high): 6 floats, m
+C_WEIGHTS = 11  # the reward weights (tracking, tension, torque change): 3 floats
+N_SHARED_FLOATS = 14
 S_SUBSTEPS, S_PERIODS, S_PREVIEW_STEPS, S_PREVIEW_STRIDE = 0, 1, 2, 3
+N_SHARED_INTS = 4
+FLOAT_BLOCKS = (
+    ("state", physics.N_STATE),
+    ("torque", 3),  # the commanded torques of the last step (N·m)
+    ("previous", 3),  # those of the step before it
+    ("force", 3),
+    ("tensions", 3),
+    ("packed", physics.N_PARAMS),  # the true robot
+    ("nominal_packed", physics.N_PARAMS),  # the robot the encoders' forward kinematics uses
+    ("encoder_position", 3),  # scratch of the observation's pose
+    ("encoder_velocity", 3),
+)
+INT_BLOCKS = ("step_index", "n_steps", "table_start", "path_start", "path_vertices", "path_hint")
+_FLOAT_WIDTHS = tuple(width for _, width in FLOAT_BLOCKS)
+B_STATE, B_TORQUE, B_PREVIOUS, B_FORCE, B_TENSIONS, B_PACKED, B_NOMINAL, B_POSITION, B_VELOCITY = range(9)
+I_STEP_INDEX, I_N_STEPS, I_TABLE_START, I_PATH_START, I_PATH_VERTICES, I_PATH_HINT = range(6)
+
+
+def packed_sizes(num_envs: int) -> tuple[int, int]:
+    """Lengths of the ``floats`` and ``ints`` buffers of ``num_envs`` robots."""
+    return N_SHARED_FLOATS + num_envs * sum(_FLOAT_WIDTHS), N_SHARED_INTS + num_envs * len(INT_BLOCKS)
+
+
+@njit_noalloc
+def float_block_start(n: int, k: int) -> int:
+    """Where the block of entry k of :data:`FLOAT_BLOCKS` starts in a ``floats`` buffer of n robots."""
+    start = N_SHARED_FLOATS
+    for j in range(k):
+        start += n * _FLOAT_WIDTHS[j]
+    return start
+
+
+def float_block(floats: FloatArray, n: int, k: int) -> FloatArray:
+    """The (n, width) block of entry k of :data:`FLOAT_BLOCKS` in a ``floats`` buffer of n robots (a view)."""
+    start = float_block_start(n, k)
+    return floats[start : start + n * _FLOAT_WIDTHS[k]].reshape(n, _FLOAT_WIDTHS[k])
+
+
+def int_block(ints: NDArray[np.int64], n: int, k: int) -> NDArray[np.int64]:
+    """The (n,) block of entry k of :data:`INT_BLOCKS` in an ``ints`` buffer of n robots (a view)."""
+    start = N_SHARED_INTS + n * k
+    return ints[start : start + n]
 
 
 @njit_noalloc_using(physics, references, layout)
@@ -297,54 +364,74 @@ def step_robots(
     hi: int,
     thread: int,
     actions: FloatArray,
-    constants: FloatArray,
-    settings: NDArray[np.int64],
-    torque: FloatArray,
-    previous: FloatArray,
-    state: FloatArray,
-    force: FloatArray,
-    packed: FloatArray,
-    tensions: FloatArray,
+    floats: FloatArray,
+    ints: NDArray[np.int64],
     slack: BoolArray,
-    step_index: NDArray[np.int64],
-    n_steps: NDArray[np.int64],
-    table_start: NDArray[np.int64],
-    path_start: NDArray[np.int64],
-    path_vertices: NDArray[np.int64],
-    path_hint: NDArray[np.int64],
     tables: FloatArray,
     paths: FloatArray,
-    bounds: FloatArray,
-    weights: FloatArray,
-    nominal: FloatArray,
     high: NDArray[np.float32],
-    pose: FloatArray,
     work: FloatArray,
     stages: FloatArray,
-    out: FloatArray,
-    flags: BoolArray,
+    results: FloatArray,
+    marks: BoolArray,
     obs: NDArray[np.float32],
-    clipped: NDArray[np.bool_],
 ) -> bool:
     """A whole agent step of robots ``lo`` to ``hi - 1`` in one call, when nothing happens between
-    the control periods (no delays, disturbances or sensor models): :func:`command` (``torque``,
-    the commanded torques, updated in place; the last ones copied to ``previous``), then
+    the control periods (no delays, disturbances or sensor models): :func:`command` (the
+    commanded torques of ``floats`` updated in place; the last ones copied to the previous), then
     :func:`advance`, :func:`evaluate` and :func:`observe` with the true encoder readings, exactly
-    as the separate calls do. False, before anything moves, if an action is not finite.
-    ``constants`` and ``settings`` hold the scalars at the ``C_*`` and ``S_*`` entries."""
+    as the separate calls do (the observation's clipped flags go to the ``observation_clipped``
+    column of the flags). The results and flags are ``results`` (N, N_STEP_FLOATS / 3, 3) and
+    ``marks`` (N, N_STEP_FLAGS / 3, 3): the (N, N_STEP_FLOATS) and (N, N_STEP_FLAGS) arrays of
+    :mod:`~cspr_gym.envs.layout` in rows of 3 (so that each vector result is one row); ``obs``
+    is (N, D). For one robot they may also be (N_STEP_FLOATS / 3, 3), (N_STEP_FLAGS / 3, 3) and
+    (D,), the arrays the single env returns.
+    ``actions`` are the robots' (N, 3) torques flattened (robot n's at ``3n`` to ``3n + 2``).
+    False, before anything moves, if an action is not finite.
+    ``floats`` and ``ints`` are the packed buffers of all the robots (see :data:`FLOAT_BLOCKS`)."""
     for n in range(lo, hi):
         for i in range(3):
-            if not math.isfinite(actions[n, i]):
+            if not math.isfinite(actions[3 * n + i]):
                 return False
-    limit = constants[C_TORQUE_LIMIT]
+    # the blocks of the packed buffers (views: a compiled kernel without reference counting can
+    # make them but not return them, hence written out here)
+    m = actions.shape[0] // 3
+    out = results.reshape((m, layout.N_STEP_FLOATS))
+    flags = marks.reshape((m, layout.N_STEP_FLAGS))
+    observations = obs.reshape((m, obs.size // m))
+    o = float_block_start(m, B_STATE)
+    state = floats[o : o + m * physics.N_STATE].reshape((m, physics.N_STATE))
+    o = float_block_start(m, B_TORQUE)
+    torque = floats[o : o + 3 * m].reshape((m, 3))
+    o = float_block_start(m, B_PREVIOUS)
+    previous = floats[o : o + 3 * m].reshape((m, 3))
+    o = float_block_start(m, B_FORCE)
+    force = floats[o : o + 3 * m].reshape((m, 3))
+    o = float_block_start(m, B_TENSIONS)
+    tensions = floats[o : o + 3 * m].reshape((m, 3))
+    o = float_block_start(m, B_PACKED)
+    packed = floats[o : o + physics.N_PARAMS * m].reshape((m, physics.N_PARAMS))
+    o = float_block_start(m, B_NOMINAL)
+    nominal = floats[o : o + physics.N_PARAMS * m].reshape((m, physics.N_PARAMS))
+    o = float_block_start(m, B_POSITION)
+    position = floats[o : o + 3 * m].reshape((m, 3))
+    o = float_block_start(m, B_VELOCITY)
+    velocity = floats[o : o + 3 * m].reshape((m, 3))
+    step_index = ints[N_SHARED_INTS + m * I_STEP_INDEX : N_SHARED_INTS + m * (I_STEP_INDEX + 1)]
+    n_steps = ints[N_SHARED_INTS + m * I_N_STEPS : N_SHARED_INTS + m * (I_N_STEPS + 1)]
+    table_start = ints[N_SHARED_INTS + m * I_TABLE_START : N_SHARED_INTS + m * (I_TABLE_START + 1)]
+    path_start = ints[N_SHARED_INTS + m * I_PATH_START : N_SHARED_INTS + m * (I_PATH_START + 1)]
+    path_vertices = ints[N_SHARED_INTS + m * I_PATH_VERTICES : N_SHARED_INTS + m * (I_PATH_VERTICES + 1)]
+    path_hint = ints[N_SHARED_INTS + m * I_PATH_HINT : N_SHARED_INTS + m * (I_PATH_HINT + 1)]
+    limit = floats[C_TORQUE_LIMIT]
     for n in range(lo, hi):
         for i in range(3):
-            a = actions[n, i]
+            a = actions[3 * n + i]
             c = min(max(a, -limit), limit)
             previous[n, i] = torque[n, i]
             torque[n, i] = c
             flags[n, _SATURATED + i] = c != a
-    advance(
+    _advance(
         lo,
         hi,
         thread,
@@ -352,11 +439,11 @@ def step_robots(
         torque,
         force,
         packed,
-        constants[C_CONTROL_PERIOD],
-        settings[S_SUBSTEPS],
-        settings[S_PERIODS],
-        constants[C_TENSION_MIN],
-        constants[C_TENSION_MAX],
+        floats[C_CONTROL_PERIOD],
+        ints[S_SUBSTEPS],
+        ints[S_PERIODS],
+        floats[C_TENSION_MIN],
+        floats[C_TENSION_MAX],
         tensions,
         slack,
         out,
@@ -364,7 +451,7 @@ def step_robots(
         work,
         stages,
     )
-    evaluate(
+    _evaluate(
         lo,
         hi,
         thread,
@@ -382,13 +469,13 @@ def step_robots(
         path_start,
         path_vertices,
         path_hint,
-        bounds,
-        weights,
-        constants[C_AGENT_PERIOD],
+        floats[C_BOUNDS : C_BOUNDS + 6].reshape((2, 3)),
+        floats[C_WEIGHTS : C_WEIGHTS + 3],
+        floats[C_AGENT_PERIOD],
         out,
         flags,
     )
-    observe(
+    _observe(
         lo,
         hi,
         thread,
@@ -398,16 +485,31 @@ def step_robots(
         step_index,
         tables,
         table_start,
-        settings[S_PREVIEW_STEPS],
-        settings[S_PREVIEW_STRIDE],
+        ints[S_PREVIEW_STEPS],
+        ints[S_PREVIEW_STRIDE],
         high,
-        pose[0],
-        pose[1],
+        position,
+        velocity,
         work,
-        obs,
-        clipped,
+        observations,
+        flags[:, _CLIPPED],
     )
     return True
+
+
+def compiled_entry(kernel: Callable[..., Any], *args: Any) -> Callable[..., Any]:
+    """The compiled form of ``kernel`` that a call with ``args`` ran, to call it again without
+    numba's dispatch: that checks the type of every argument at every call, a large part of a
+    one-robot step. Only for arguments of exactly these types (dtype, dimensions, C order): the
+    compiled form does not check them. Without numba, or if numba's dispatcher has no such form
+    (the call did not run), ``kernel`` itself."""
+    try:
+        import numba
+
+        signature = tuple(numba.typeof(a) for a in args)
+        return kernel.overloads[signature].entry_point  # type: ignore[attr-defined, no-any-return]
+    except (ImportError, AttributeError, KeyError):
+        return kernel
 
 
 # One parallel form per kernel, not one generic form taking the kernel as an argument: numba
@@ -438,10 +540,9 @@ def observe_ranges(bounds: NDArray[np.int64], *args: Any) -> None:
 def step_robots_ranges(bounds: NDArray[np.int64], actions: FloatArray, *args: Any) -> bool:
     """:func:`step_robots` on the robot ranges ``bounds[k]`` to ``bounds[k + 1] - 1``, in numba's
     threads; False, before anything moves, if any action is not finite."""
-    for n in range(actions.shape[0]):
-        for i in range(3):
-            if not math.isfinite(actions[n, i]):
-                return False
+    for j in range(actions.shape[0]):
+        if not math.isfinite(actions[j]):
+            return False
     for k in prange(bounds.shape[0] - 1):
         step_robots(bounds[k], bounds[k + 1], k, actions, *args)
     return True

@@ -19,8 +19,17 @@ from numpy.typing import ArrayLike, NDArray
 from cspr_gym import physics
 from cspr_gym.config import SimulationConfig
 from cspr_gym.disturbances import ForceProfiles, randomize_params
-from cspr_gym.envs.kernels import IN_RANGES, advance, command, evaluate, observe, step_robots
-from cspr_gym.envs.layout import N_STEP_FLAGS, N_STEP_FLOATS, StepResult
+from cspr_gym.envs import kernels
+from cspr_gym.envs.kernels import IN_RANGES, advance, command, compiled_entry, evaluate, observe, step_robots
+from cspr_gym.envs.layout import (
+    N_FLAG_ROWS,
+    N_FLOAT_ROWS,
+    N_STEP_FLAGS,
+    N_STEP_FLOATS,
+    STEP_FLAGS,
+    StepResult,
+    robot_returns,
+)
 from cspr_gym.envs.rows import SharedRows
 from cspr_gym.envs.threads import ParallelState, ThreadChoice, thread_scratch, usable_cpus
 from cspr_gym.params import RobotParams
@@ -29,6 +38,7 @@ from cspr_gym.sensors import DelayLine, EncoderSensors, check_count
 
 FloatArray = NDArray[np.float64]
 _FLOAT_DTYPES = (np.dtype(np.float64), np.dtype(np.float32))
+_CLIPPED = STEP_FLAGS["observation_clipped"].start
 
 #: From this many robots on, a Simulation steps them in threads by default (at most MAX_THREADS;
 #: docs/speed.md shows the measurements behind it).
@@ -56,39 +66,48 @@ class Simulation:
         self.config = config
         self.num_envs = num_envs
         p = config.params
-        self.packed = np.tile(physics.pack_params(p), (num_envs, 1))
-        self.state = np.zeros((num_envs, physics.N_STATE))
-        self.torque = np.zeros((num_envs, 3))
-        self.force = np.zeros((num_envs, 3))
-        self.tensions = np.zeros((num_envs, 3))
+        # Every robot's numbers live in two packed buffers (the one-call step takes them whole);
+        # state, torque, ... are views of their blocks (kernels.FLOAT_BLOCKS, INT_BLOCKS).
+        floats, ints = kernels.packed_sizes(num_envs)
+        self._floats = np.zeros(floats)
+        self._ints = np.zeros(ints, dtype=np.int64)
+        self._floats[kernels.C_TORQUE_LIMIT] = p.motor_torque_limit
+        self._floats[kernels.C_CONTROL_PERIOD] = p.control_period
+        self._floats[kernels.C_TENSION_MIN] = p.tension_min
+        self._floats[kernels.C_TENSION_MAX] = p.tension_max
+        self._floats[kernels.C_AGENT_PERIOD] = config.agent_period
+        self._floats[kernels.C_BOUNDS : kernels.C_BOUNDS + 6] = np.concatenate([p.workspace.low, p.workspace.high])
+        weights = config.reward_weights
+        self._floats[kernels.C_WEIGHTS : kernels.C_WEIGHTS + 3] = [
+            weights.tracking,
+            weights.tension,
+            weights.torque_change,
+        ]
+        self._ints[kernels.S_SUBSTEPS] = config.physics_substeps
+        self._ints[kernels.S_PERIODS] = config.frame_skip
+        self._ints[kernels.S_PREVIEW_STEPS] = config.preview_steps
+        self._ints[kernels.S_PREVIEW_STRIDE] = config.preview_stride
+        self._bind_views()
+        self.packed[:] = physics.pack_params(p)
+        self.n_steps[:] = 1
         self.slack = np.zeros((num_envs, 3), dtype=bool)
-        self.step_index = np.zeros(num_envs, dtype=np.int64)
-        self.n_steps = np.ones(num_envs, dtype=np.int64)
         self.references: list[Reference | None] = [None] * num_envs
         # Reference tables (position, velocity, acceleration per agent step) and geometric paths.
         self._tables = SharedRows(9)
         self._paths = SharedRows(4)
-        self._table_start = np.zeros(num_envs, dtype=np.int64)
-        self._path_start = np.zeros(num_envs, dtype=np.int64)
-        self._path_vertices = np.ones(num_envs, dtype=np.int64)
-        self._path_hint = np.full(num_envs, -1, dtype=np.int64)
+        self._path_vertices[:] = 1
+        self._path_hint[:] = -1
         self._layout = (0, 0)
         self._unset = num_envs  # robots that never had a reference
-        self._bounds = np.stack([p.workspace.low, p.workspace.high])
-        self._weights = np.array(
-            [config.reward_weights.tracking, config.reward_weights.tension, config.reward_weights.torque_change]
-        )
         self._torque_limit = p.motor_torque_limit
         self._obs_high = config.observation_high
         self._substeps = config.physics_substeps
         # Scratch of the compiled kernels, one per thread.
         self._work = thread_scratch(self.num_threads, physics.WORK_ROWS, 3)
         self._stages = thread_scratch(self.num_threads, physics.N_STAGES, physics.N_STATE)
-        self._pose = np.empty((2, num_envs, 3))
         #: The true robot of each robot's current episode (``params`` unless randomized).
         self.true_params: list[RobotParams] = [p] * num_envs
-        #: The nominal robot, packed: the encoders' forward kinematics uses it, as a real controller would.
-        self.nominal_packed = np.tile(physics.pack_params(config.nominal), (num_envs, 1))
+        self.nominal_packed[:] = physics.pack_params(config.nominal)
         self.sensors = None if config.sensors.ideal else EncoderSensors(config.sensors, num_envs, p.control_period)
         self._torque_line = DelayLine(num_envs, 3, config.torque_delay) if config.torque_delay > 0 else None
         self.disturbance = (
@@ -97,17 +116,63 @@ class Simulation:
         # Per-period work between physics steps (delays, disturbances, sensors) splits the agent
         # step into several kernel calls; without it one call (step_robots) does the whole step.
         self._hooks = self._torque_line is not None or self.disturbance is not None or self.sensors is not None
-        self._previous = np.zeros((num_envs, 3))
-        self._constants = np.array(
-            [p.motor_torque_limit, p.control_period, p.tension_min, p.tension_max, config.agent_period]
-        )
-        self._settings = np.array(
-            [self._substeps, config.frame_skip, config.preview_steps, config.preview_stride], dtype=np.int64
-        )
-        self._step_args: tuple[Any, ...] = ()
-        self._step_data: tuple[FloatArray | None, FloatArray | None] = (None, None)  # tables, paths packed
-        #: The observation the last one-call step computed, until ``observe`` returns it.
+        #: The observation the last one-call step computed and its flags, until ``observe`` returns it.
         self._pending: tuple[NDArray[np.float32], NDArray[np.bool_]] | None = None
+        self._clipped: NDArray[np.bool_] | None = np.zeros(num_envs, dtype=np.bool_)
+        self._clipped_flags = np.zeros((num_envs, N_FLAG_ROWS, 3), dtype=np.bool_)
+        self._fused_args: tuple[Any, ...] = ()
+        self._pack_fused_args()
+        #: Whether a step is one compiled call (no per-period hooks: delays, disturbances, sensors);
+        #: then a simulation of one robot can :meth:`step_one`.
+        self.one_call = not self._hooks and num_envs == 1
+        self._tension_bounds = (p.tension_min, p.tension_max)
+        self._entries: dict[np.dtype[Any], Callable[..., bool]] = {}  # step_robots by action dtype
+
+    def _bind_views(self) -> None:
+        """The robots' arrays as views of the packed buffers (again after unpickling: pickle copies views)."""
+        n = self.num_envs
+        block = kernels.float_block
+        int_block = kernels.int_block
+        self.state = block(self._floats, n, kernels.B_STATE)
+        self.torque = block(self._floats, n, kernels.B_TORQUE)
+        self._previous = block(self._floats, n, kernels.B_PREVIOUS)
+        self.force = block(self._floats, n, kernels.B_FORCE)
+        self.tensions = block(self._floats, n, kernels.B_TENSIONS)
+        self.packed = block(self._floats, n, kernels.B_PACKED)
+        #: The nominal robot, packed: the encoders' forward kinematics uses it, as a real controller would.
+        self.nominal_packed = block(self._floats, n, kernels.B_NOMINAL)
+        self._pose = (block(self._floats, n, kernels.B_POSITION), block(self._floats, n, kernels.B_VELOCITY))
+        self.step_index = int_block(self._ints, n, kernels.I_STEP_INDEX)
+        self.n_steps = int_block(self._ints, n, kernels.I_N_STEPS)
+        self._table_start = int_block(self._ints, n, kernels.I_TABLE_START)
+        self._path_start = int_block(self._ints, n, kernels.I_PATH_START)
+        self._path_vertices = int_block(self._ints, n, kernels.I_PATH_VERTICES)
+        self._path_hint = int_block(self._ints, n, kernels.I_PATH_HINT)
+        self._bounds = self._floats[kernels.C_BOUNDS : kernels.C_BOUNDS + 6].reshape(2, 3)
+        self._weights = self._floats[kernels.C_WEIGHTS : kernels.C_WEIGHTS + 3]
+
+    def _pack_fused_args(self) -> None:
+        # the arguments of step_robots between the actions and the results (again whenever the
+        # shared tables may have moved: at a reset)
+        self._fused_args = (
+            self._floats, self._ints, self.slack, self._tables.data, self._paths.data, self._obs_high,
+            self._work, self._stages,
+        )  # fmt: skip
+
+    _VIEWS = (
+        "state", "torque", "_previous", "force", "tensions", "packed", "nominal_packed", "_pose", "step_index",
+        "n_steps", "_table_start", "_path_start", "_path_vertices", "_path_hint", "_bounds", "_weights",
+        "_fused_args", "_entries",
+    )  # fmt: skip
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
+        self._pack_fused_args()
+        self._entries = {}
 
     # --- episodes -------------------------------------------------------------------------
     def _reference_table(self, reference: Reference) -> FloatArray:
@@ -147,6 +212,7 @@ class Simulation:
         self._path_start[i] = path.start
         self._path_vertices[i] = reference.path.vertices.shape[0]
         self._path_hint[i] = -1
+        self._pack_fused_args()  # the tables may have grown
         n_steps = max(round(reference.duration / cfg.agent_period), 1)
         self.n_steps[i] = n_steps
         self.step_index[i] = 0
@@ -188,8 +254,9 @@ class Simulation:
         ``observation_clipped`` (N,) then says which robots' observation had a value outside the
         Box (clipped to it) or NaN (read as 0), e.g. the encoders' pose while a cable is slack.
         """
-        if self._pending is not None:  # computed by the step that just ran
-            obs, self.observation_clipped = self._pending
+        if self._pending is not None:  # computed by the step that just ran (its flags say which were clipped)
+            obs, self._clipped_flags = self._pending
+            self._clipped = None
             self._pending = None
             return obs
         cfg = self.config
@@ -217,8 +284,16 @@ class Simulation:
             obs,
             clipped := np.empty(self.num_envs, dtype=np.bool_),
         )
-        self.observation_clipped = clipped
+        self._clipped = clipped
         return obs
+
+    @property
+    def observation_clipped(self) -> NDArray[np.bool_]:
+        """(N,) bool: which robots' last observation (:meth:`observe`) had a value outside the
+        Box (clipped to it) or NaN (read as 0)."""
+        if self._clipped is None:
+            self._clipped = self._clipped_flags.reshape(self.num_envs, N_STEP_FLAGS)[:, _CLIPPED]
+        return self._clipped
 
     def _for_robots(self, kernel: Callable[..., Any], *args: Any) -> Any:
         """``kernel(lo, hi, thread, *args)`` on every robot range: one call for all robots when
@@ -239,9 +314,10 @@ class Simulation:
 
     # --- one agent step ------------------------------------------------------------------
     def _shaped_actions(self, actions: object) -> FloatArray:
-        """Actions as a float (N, 3) array (float32 arrays stay float32: the kernels read them
-        as float64, exactly); ValueError for a wrong shape, a masked array (its mask would be
-        ignored), complex values (their imaginary part would be dropped) or non-numbers."""
+        """Actions as a C-contiguous float (N, 3) array, or (3,) for one robot (float32 arrays
+        stay float32: the kernels read them as float64, exactly); ValueError for a wrong shape,
+        a masked array (its mask would be ignored), complex values (their imaginary part would
+        be dropped) or non-numbers."""
         if type(actions) is np.ndarray and actions.dtype in _FLOAT_DTYPES and actions.flags.c_contiguous:
             arr = actions
         else:
@@ -252,11 +328,9 @@ class Simulation:
                 raise ValueError(f"action must be real motor torques (N·m), got {raw.dtype} values {raw.tolist()!r}")
             arr = np.ascontiguousarray(raw, dtype=np.float64)
         expected = (self.num_envs, 3)
-        if arr.shape != expected:
-            if not (self.num_envs == 1 and arr.shape == (3,)):
-                shown = "(3,)" if self.num_envs == 1 else str(expected)
-                raise ValueError(f"action must be motor torques of shape {shown} (N·m), got shape {arr.shape}")
-            arr = arr.reshape(expected)
+        if arr.shape != expected and not (self.num_envs == 1 and arr.shape == (3,)):
+            shown = "(3,)" if self.num_envs == 1 else str(expected)
+            raise ValueError(f"action must be motor torques of shape {shown} (N·m), got shape {arr.shape}")
         return arr
 
     def step(self, actions: ArrayLike) -> StepResult:
@@ -271,16 +345,18 @@ class Simulation:
         if self._unset:
             raise RuntimeError("every robot needs reset_robot() before step()")
         self.threads.begin_step()
-        out = np.zeros((n, N_STEP_FLOATS))
-        flags = np.zeros((n, N_STEP_FLAGS), dtype=bool)
         arr = self._shaped_actions(actions)
         if not self._hooks:
-            return self._step_in_one_call(arr, out, flags)
+            return self._step_in_one_call(arr)
+        out = np.zeros((n, N_STEP_FLOATS))
+        flags = np.zeros((n, N_STEP_FLAGS), dtype=bool)
+        arr = arr.reshape(n, 3)
         commanded = np.empty((n, 3))
         if not command(arr, self._torque_limit, commanded, flags):
             raise ValueError(f"action must be finite motor torques (N·m), got {arr.tolist()}")
-        previous = self.torque
-        self.torque = commanded
+        previous = self._previous
+        previous[:] = self.torque
+        self.torque[:] = commanded
         acting = commanded
         hooks = self._hooks
         for j in range(cfg.frame_skip if hooks else 1):
@@ -330,54 +406,61 @@ class Simulation:
             out,
             flags,
         )
+        # the observation after the step, as the one-call step leaves it (its flags in ``flags``)
+        self._pending = None
+        obs = self.observe()
+        flags[:, _CLIPPED] = self.observation_clipped
+        self._pending = (obs, flags)
         return StepResult(out, flags)
 
-    def _step_in_one_call(self, actions: FloatArray, out: FloatArray, flags: NDArray[np.bool_]) -> StepResult:
+    def _step_in_one_call(self, actions: FloatArray) -> StepResult:
         """The whole agent step (and the observation after it) in one kernel call (no per-period hooks)."""
         n = self.num_envs
+        results, marks, obs = self._fused_step(actions)
+        self._pending = (obs, marks)
+        return StepResult(results.reshape(n, N_STEP_FLOATS), marks.reshape(n, N_STEP_FLAGS))
+
+    def _fused_step(self, actions: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.float32]]:
+        """:func:`~cspr_gym.envs.kernels.step_robots` on new result arrays: results and flags in
+        rows of 3 (see the kernel), the observation."""
+        n = self.num_envs
+        results = np.zeros((n, N_FLOAT_ROWS, 3))
+        marks = np.zeros((n, N_FLAG_ROWS, 3), dtype=np.bool_)
         obs = np.empty((n, self._obs_high.shape[0]), dtype=np.float32)
-        clipped = np.empty(n, dtype=np.bool_)
-        if self._step_data[0] is not self._tables.data or self._step_data[1] is not self._paths.data:
-            self._step_args = self._pack_step_args()
-            self._step_data = (self._tables.data, self._paths.data)
+        flat = actions if actions.ndim == 1 else actions.reshape(-1)
         threads = self.threads
         if threads.parallel or threads.adaptive or ParallelState.forbidden:
-            done = self._for_robots(step_robots, actions, *self._step_args, out, flags, obs, clipped)
+            done = self._for_robots(step_robots, flat, *self._fused_args, results, marks, obs)
         else:  # one thread, nothing to measure: the call itself
             kernel: Callable[..., bool] = step_robots
-            done = kernel(0, n, 0, actions, *self._step_args, out, flags, obs, clipped)
+            done = kernel(0, n, 0, flat, *self._fused_args, results, marks, obs)
         if not done:
-            raise ValueError(f"action must be finite motor torques (N·m), got {actions.tolist()}")
-        self._pending = (obs, clipped)
-        return StepResult(out, flags)
+            raise ValueError(f"action must be finite motor torques (N·m), got {actions.reshape(n, 3).tolist()}")
+        return results, marks, obs
 
-    def _pack_step_args(self) -> tuple[Any, ...]:
-        """The arguments of :func:`~cspr_gym.envs.kernels.step_robots` that stay the same from step
-        to step (packed once, again when the shared tables move)."""
-        tables, paths = self._tables.data, self._paths.data
-        return (
-            self._constants,
-            self._settings,
-            self.torque,
-            self._previous,
-            self.state,
-            self.force,
-            self.packed,
-            self.tensions,
-            self.slack,
-            self.step_index,
-            self.n_steps,
-            self._table_start,
-            self._path_start,
-            self._path_vertices,
-            self._path_hint,
-            tables,
-            paths,
-            self._bounds,
-            self._weights,
-            self.nominal_packed,
-            self._obs_high,
-            self._pose,
-            self._work,
-            self._stages,
-        )
+    def step_one(self, action: object) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """The agent step of a simulation of one robot that steps in one call (:attr:`one_call`),
+        as the single env returns it: :func:`~cspr_gym.envs.layout.robot_returns` (observation,
+        reward, terminated, truncated, info). The checks and numbers of :meth:`step` and
+        :meth:`observe`, with less around them (this is most of the single env's step)."""
+        if self._unset:
+            raise RuntimeError("every robot needs reset_robot() before step()")
+        kernel = None
+        if type(action) is np.ndarray and action.shape == (3,) and action.flags.c_contiguous:
+            kernel = self._entries.get(action.dtype)  # only float dtypes are ever added
+        flat: FloatArray = action if kernel is not None else self._shaped_actions(action).reshape(-1)  # type: ignore[assignment]
+        self.threads.steps += 1  # one robot: one thread, nothing to measure
+        results = np.zeros((N_FLOAT_ROWS, 3))  # one robot's: the arrays it returns
+        marks = np.zeros((N_FLAG_ROWS, 3), dtype=np.bool_)
+        obs = np.empty(self._obs_high.shape[0], dtype=np.float32)
+        if kernel is not None:  # the types of the arguments are those of the first call, by construction
+            done = kernel(0, 1, 0, flat, *self._fused_args, results, marks, obs)
+        else:  # numba's dispatch (the first call of this action dtype compiles or loads it)
+            dispatch: Callable[..., bool] = step_robots
+            done = dispatch(0, 1, 0, flat, *self._fused_args, results, marks, obs)
+            self._entries[flat.dtype] = compiled_entry(dispatch, 0, 1, 0, flat, *self._fused_args, results, marks, obs)
+        if not done:
+            raise ValueError(f"action must be finite motor torques (N·m), got {flat.reshape(1, 3).tolist()}")
+        self._pending = None
+        self._clipped, self._clipped_flags = None, marks
+        return robot_returns(obs, results, marks, self._tension_bounds)
