@@ -113,6 +113,12 @@ def _rl_bounded(params: RobotParams, structure: dict[str, slice]) -> PolicyPredi
     return RLController(params, structure, BOUNDED_AGENT)  # baselines/agents/ppo-bounded (docs/rl.md)
 
 
+def _rl_mpc(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from .rl import MPC_AGENT, RLController
+
+    return RLController(params, structure, MPC_AGENT)  # baselines/agents/ppo-mpc: a residual on mpc-ff (docs/rl.md)
+
+
 def _pid_antiwindup(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .pid import PID
 
@@ -132,6 +138,7 @@ CONTROLLERS: dict[str, Factory] = {
     "pid-bounded": _pid_bounded,
     "rl": _rl,
     "rl-bounded": _rl_bounded,
+    "rl-mpc": _rl_mpc,
 }
 
 
@@ -140,6 +147,7 @@ CONTROLLERS: dict[str, Factory] = {
 ENV_REQUIREMENTS: dict[str, dict[str, Any]] = {
     "mpc-preview": MPC.env_requirements(prediction_horizon=90),
     "mpc-ff": MPC.env_requirements(prediction_horizon=90),
+    "rl-mpc": MPC.env_requirements(prediction_horizon=90),  # its base is mpc-ff
 }
 
 

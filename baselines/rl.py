@@ -33,6 +33,8 @@ from .base import Controller, FloatArray
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 DEFAULT_AGENT = AGENTS_DIR / "ppo-residual"
 BOUNDED_AGENT = AGENTS_DIR / "ppo-bounded"
+#: ``rl-mpc``: a residual on ``mpc-ff``'s command (cspr_gym.baselines.residual, docs/rl.md).
+MPC_AGENT = AGENTS_DIR / "ppo-mpc"
 #: Wrappers that only shape the training reward or choose its paths: nothing to apply at deployment.
 TRAINING_ONLY_WRAPPERS = (
     "cspr_gym.wrappers.AliveBonus",
@@ -71,9 +73,6 @@ class RLController(Controller):
         config = read_agent_config(directory)
         self.config = config
         env_kwargs = dict(config.get("env_kwargs") or {})
-        for key in ("preview_steps", "preview_stride"):
-            if int(env_kwargs.get(key, 0 if key == "preview_steps" else 1)) != (0 if key == "preview_steps" else 1):
-                raise ValueError(f"the agent was trained with {key}={env_kwargs[key]}; RLController supports none")
         frame_skip = int(env_kwargs.get("frame_skip", 1))
         period = params.control_period if call_period is None else float(call_period)
         if not (math.isfinite(period) and period > 0.0):
@@ -88,7 +87,10 @@ class RLController(Controller):
         agent_period = frame_skip * params.control_period
 
         self.features: TrackingFeatures | None = None
-        self.residual: Residual | None = None
+        #: The action transform: a :class:`Residual`, a :class:`BoundedFeedback`, or the
+        #: ``controller_transform`` of a wrapper that has one (e.g. the MPC residual of ``rl-mpc``,
+        #: which is stateful: it has ``reset``).
+        self.residual: Any = None
         self.rescale: tuple[float, float] | None = None
         for name, kwargs in wrapper_specs(config.get("env_wrapper")):
             short = name.rpartition(".")[2]
@@ -103,7 +105,16 @@ class RLController(Controller):
             elif short == "RescaleAction":
                 self.rescale = (float(kwargs.get("min_action", -1.0)), float(kwargs.get("max_action", 1.0)))
             else:
-                raise ValueError(f"RLController cannot reproduce the training wrapper {name!r}")
+                transform = getattr(_wrapper_class(name), "controller_transform", None)
+                if not callable(transform):
+                    raise ValueError(f"RLController cannot reproduce the training wrapper {name!r}")
+                self.residual = transform(params, observation_structure, **kwargs)
+        # an agent whose transform needs the reference's preview (an MPC base) was trained with it;
+        # any other transform reads none, so a preview in training means an observation we cannot rebuild
+        if not hasattr(self.residual, "env_requirements"):
+            for key in ("preview_steps", "preview_stride"):
+                if int(env_kwargs.get(key, 0 if key == "preview_steps" else 1)) != (0 if key == "preview_steps" else 1):
+                    raise ValueError(f"the agent was trained with {key}={env_kwargs[key]}; RLController supports none")
         if self.base_only and self.residual is None:
             raise ValueError("base_only needs an agent trained with a residual wrapper (it has no base law)")
 
@@ -128,6 +139,7 @@ class RLController(Controller):
             self.normalizer = load_normalizer(stats, observation_space=self.model.observation_space)
         self._count = 0
         self._torque = np.zeros(3)
+        self._action = np.zeros(int(getattr(self.residual, "action_size", 3)))
 
     def reset(self) -> None:
         """Start an episode: zero the integral, decide at the next call."""
@@ -135,6 +147,8 @@ class RLController(Controller):
         self._count = 0
         if self.features is not None:
             self.features.reset()
+        if callable(getattr(self.residual, "reset", None)):
+            self.residual.reset()  # a stateful base controller (the MPC of rl-mpc)
 
     def clone(self) -> RLController:
         """A twin sharing the (read-only) network and statistics, with its own episode state."""
@@ -143,30 +157,45 @@ class RLController(Controller):
         twin = copy.copy(self)
         twin._batch = []
         twin.features = copy.deepcopy(self.features)
+        if callable(getattr(self.residual, "reset", None)):
+            twin.residual = copy.deepcopy(self.residual)
         twin.compute_times = []
         twin.reset()
         return twin
 
     def control(self, obs: dict[str, FloatArray]) -> FloatArray:
-        """Motor torques (N·m): a new decision every ``hold`` calls, held in between."""
+        """Motor torques (N·m): a new decision every ``hold`` calls, held in between. A transform
+        that acts every control period (the MPC residual, ``steps`` > 1 or not) holds the *action*
+        for its ``hold`` periods and computes the torques at every call, as its training wrapper."""
+        raw = np.zeros(self.observation_size)
+        for name, sl in self.observation_structure.items():
+            raw[sl] = obs[name]
+        every = getattr(self.residual, "hold", None)
+        if every is not None:
+            if self._count % int(every) == 0:
+                self._action = self.decide(raw)
+            self._count += 1
+            base, correction = self.residual.torques(raw, self._action)
+            return np.asarray(base + correction, dtype=np.float64)
         if self._count % self.hold == 0:
-            raw = np.zeros(self.observation_size)
-            for name, sl in self.observation_structure.items():
-                raw[sl] = obs[name]
             self._torque = self.torques(raw)
         self._count += 1
         return self._torque.copy()
 
-    def torques(self, raw: FloatArray) -> FloatArray:
-        """One decision of the agent for a raw flat observation (N·m)."""
+    def decide(self, raw: FloatArray) -> FloatArray:
+        """The agent's action for a raw flat observation: features, normalization, the policy's mean
+        (advances the features' integral by one agent period)."""
         x = self.features(raw) if self.features is not None else raw.astype(np.float32)
         if self.normalizer is not None:
             x = self.normalizer.normalize_obs(x[None])[0]
         if self.base_only:
-            a = np.zeros(3)
-        else:
-            action, _ = self.model.predict(x.astype(np.float32), deterministic=True)
-            a = np.asarray(action, dtype=np.float64).reshape(3)
+            return np.zeros(int(getattr(self.residual, "action_size", 3)))
+        action, _ = self.model.predict(x.astype(np.float32), deterministic=True)
+        return np.asarray(action, dtype=np.float64).reshape(-1)
+
+    def torques(self, raw: FloatArray) -> FloatArray:
+        """One decision of the agent for a raw flat observation (N·m)."""
+        a = self.decide(raw)
         if self.residual is not None:
             feedforward, correction = self.residual.torques(raw, a)
             return np.asarray(feedforward + correction, dtype=np.float64)
@@ -239,10 +268,33 @@ def load_agent(
     return load_model(algo, model_path, env=venv, device="cpu"), venv
 
 
+def agent_env_requirements(agent: str | Path) -> dict[str, Any]:
+    """Env options an agent folder's controller needs beyond the scenario's: the reference preview
+    it was trained with (an MPC base reads it), at ``frame_skip=1``; none for the other agents."""
+    kwargs = dict(read_agent_config(agent).get("env_kwargs") or {})
+    steps = int(kwargs.get("preview_steps", 0))
+    if steps == 0:
+        return {}
+    return {"preview_steps": steps, "preview_stride": int(kwargs.get("preview_stride", 1)), "frame_skip": 1}
+
+
+def _wrapper_class(name: str) -> Any:
+    """The class of a training wrapper named ``module.Class`` in an agent's ``config.yml``."""
+    import importlib
+
+    module_name, _, class_name = name.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError, ValueError) as exc:
+        raise ValueError(f"RLController cannot import the training wrapper {name!r} ({_one_line(exc)})") from exc
+
+
 # --- agent folders: each file read with an error that names it ------------------------------------
 
 #: Where SB3 keeps each algorithm's policies (the ``__module__`` saved in ``model.zip``'s ``data``).
 _POLICY_MODULES = {"sac": "stable_baselines3.sac.", "td3": "stable_baselines3.td3.", "ppo": "stable_baselines3.common."}
+#: Policies of our own (``cspr_gym.baselines.residual.ZeroMeanPolicy``), subclasses of SB3's.
+_OWN_POLICIES = "cspr_gym."
 
 
 def _one_line(exc: BaseException, limit: int = 200) -> str:
@@ -292,7 +344,7 @@ def load_model(algo: str, path: str | Path, **kwargs: Any) -> Any:
             saved = json.loads(archive.read("data")).get("policy_class", {}).get("__module__", "")
     except (zipfile.BadZipFile, KeyError, ValueError, AttributeError) as exc:
         raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model archive ({_one_line(exc)})") from exc
-    if saved and not str(saved).startswith(_POLICY_MODULES[algo]):
+    if saved and not str(saved).startswith((_POLICY_MODULES[algo], _OWN_POLICIES)):
         holds = next((name for name, prefix in _POLICY_MODULES.items() if str(saved).startswith(prefix)), saved)
         raise ValueError(f"{str(path)!r} holds a {holds} policy ({saved}), but the agent's algo is {algo!r}")
     algos: dict[str, Any] = {"sac": SAC, "td3": TD3, "ppo": PPO}

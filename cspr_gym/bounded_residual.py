@@ -250,15 +250,25 @@ class PlantBoundsCost(gym.Wrapper[Any, Any, Any, Any]):
     """Subtract ``weight``·``info["cost"]`` (N outside [T_min, T_max], plant tensions) and
     ``slack_penalty`` if a cable went slack during the step from the reward. For training only."""
 
-    def __init__(self, env: gym.Env[Any, Any], weight: float = 0.5, slack_penalty: float = 1.0) -> None:
+    def __init__(
+        self, env: gym.Env[Any, Any], weight: float = 0.5, slack_penalty: float = 1.0, relative: bool = False
+    ) -> None:
         super().__init__(env)
         self.weight = check_non_negative("weight", weight, "reward per N")
         self.slack_penalty = check_non_negative("slack_penalty", slack_penalty, "reward")
+        #: Charge the difference from the base controller's (``info["baseline"]``, see LogTrackingReward).
+        self.relative = bool(relative)
+
+    def _charge(self, terms: dict[str, Any]) -> float:
+        return self.weight * float(terms["cost"]) + self.slack_penalty * float(np.any(terms["slack"]))
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the env and charge the plant's bound violation and slack."""
         obs, reward, terminated, truncated, info = self.env.step(action)
-        charge = self.weight * float(info["cost"]) + self.slack_penalty * float(np.any(info["slack"]))
+        charge = self._charge(info)
+        base = info.get("baseline") if self.relative else None
+        if base is not None:
+            charge -= self._charge(base)
         return obs, float(reward) - charge, terminated, truncated, info
 
 
@@ -269,17 +279,47 @@ class LogTrackingReward(gym.Wrapper[Any, Any, Any, Any]):
     than the bounds allow (decimetre errors). A term linear in |e| lets the large errors decide
     what the agent learns; the logarithm makes 1 → 10 mm count as much as 10 → 100 mm, so the
     precision on the smooth paths is not traded for a little less error where no controller can
-    track. The env's tension and torque-change terms stay. For training only.
+    track. The env's tension and torque-change terms stay. With ``contour_weight`` > 0 the
+    contour error |e_c| (m, the distance to the path, what the leaderboard ranks) adds
+    ``-contour_weight·log(1 + |e_c|/scale)``: the tracking term alone also charges a lag along the
+    path, which the contour error does not. For training only.
+
+    With ``relative`` the reward is the difference from the same reward of the base controller
+    alone on the same path and world (``info["baseline"]``, from a wrapper that runs it, e.g. the
+    MPC residual's ``MPCResidualFeedback(baseline=True)`` in the baselines): the agent's actions do
+    not change the base's reward, so the best policy is the same, but the return no longer carries
+    how hard the path is, which the value function cannot see coming.
     """
 
-    def __init__(self, env: gym.Env[Any, Any], weight: float = 0.2, scale: float = 1e-3) -> None:
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        weight: float = 0.2,
+        scale: float = 1e-3,
+        contour_weight: float = 0.0,
+        relative: bool = False,
+    ) -> None:
         super().__init__(env)
         self.weight = check_non_negative("weight", weight, "reward")
         self.scale = check_positive("scale", scale, "m")
+        self.contour_weight = check_non_negative("contour_weight", contour_weight, "reward")
+        self.relative = bool(relative)
+
+    def _shaped(self, terms: dict[str, Any], reward: float) -> float:
+        error = float(terms["tracking_error"])
+        if not math.isfinite(error):
+            return reward
+        shaped = reward - float(terms["reward_tracking"]) - self.weight * math.log1p(error / self.scale)
+        if self.contour_weight > 0.0:
+            contour = float(terms["contour_error"])
+            shaped -= self.contour_weight * math.log1p(contour / self.scale) if math.isfinite(contour) else 0.0
+        return shaped
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the env; swap the tracking term."""
         obs, reward, terminated, truncated, info = self.env.step(action)
-        error = float(info["tracking_error"])
-        shaped = float(reward) - float(info["reward_tracking"]) - self.weight * math.log1p(error / self.scale)
-        return obs, shaped if math.isfinite(error) else float(reward), terminated, truncated, info
+        shaped = self._shaped(info, float(reward))
+        base = info.get("baseline") if self.relative else None
+        if base is not None and math.isfinite(shaped):
+            shaped -= self._shaped(base, float(base["reward"]))
+        return obs, shaped, terminated, truncated, info

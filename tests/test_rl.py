@@ -508,3 +508,127 @@ def test_rl_bounded_agent_has_its_provenance_and_its_metrics_are_reproduced() ->
     ctrl = RLController(u.nominal_params, u.observation_structure, BOUNDED_AGENT)
     _, metrics = evaluate(ctrl, "line", seed=row["seed"])
     assert metrics["contour_error_rms_m"] == pytest.approx(row["metrics"]["contour_error_rms_m"], rel=1e-6)
+
+
+# --- the rl-mpc agent: a residual on mpc-ff (baselines/residual.py, baselines/agents/ppo-mpc) -------
+
+
+def _mpc_env(reference: str = "lemniscate-2s", scenario: str = "realistic") -> Any:
+    from cspr_gym.baselines.registry import ENV_REQUIREMENTS
+    from cspr_gym.scenarios import make_env
+
+    return make_env(reference, scenario=scenario, **ENV_REQUIREMENTS["mpc-ff"])
+
+
+def test_mpc_residual_with_a_zero_action_is_mpc_ff() -> None:
+    """A path where mpc-ff's tensions reach its bounds (realistic: payload, friction, elastic cables)."""
+    from cspr_gym.baselines.registry import make_controller
+    from cspr_gym.baselines.residual import MPCResidualFeedback
+
+    env, plain = MPCResidualFeedback(_mpc_env()), _mpc_env()
+    u = plain.unwrapped
+    mpc = make_controller("mpc-ff", u.nominal_params, u.observation_structure)
+    obs_w, _ = env.reset(seed=2)
+    obs_p, _ = plain.reset(seed=2)
+    mpc.reset()
+    for _ in range(400):
+        obs_w, *_, info_w = env.step(np.zeros(3, dtype=np.float32))
+        obs_p, *_, info_p = plain.step(mpc.predict(obs_p)[0])
+        np.testing.assert_array_equal(info_w["commanded_torque"], info_p["commanded_torque"])
+        assert not np.any(info_w["residual_torque"])
+    np.testing.assert_array_equal(obs_w, obs_p)
+    obs_w, _ = env.reset(seed=2)  # the reset restarts the MPC: the same episode again
+    obs_p, _ = plain.reset(seed=2)
+    mpc.reset()
+    for _ in range(50):
+        obs_w, *_ = env.step(np.zeros(3, dtype=np.float32))
+        obs_p, *_ = plain.step(mpc.predict(obs_p)[0])
+    np.testing.assert_array_equal(obs_w, obs_p)
+
+
+def test_mpc_residual_correction_is_the_force_projected_onto_the_box() -> None:
+    from cspr_gym.baselines.residual import MPCResidual
+
+    env = _mpc_env("circle")
+    u = env.unwrapped
+    prm = u.nominal_params
+    res = MPCResidual(prm, u.observation_structure, limit=10.0, margin_low=0.3, margin_high=0.3, friction_margin=0.5)
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for k in range(60):
+        a = rng.uniform(-1.0, 1.0, 3) if k % 2 else np.zeros(3)
+        base, correction = res.torques(obs, a)
+        t_mpc, total = res.tensions(np.asarray(obs, dtype=np.float64), a)
+        low, high = res.bounds(np.asarray(obs, dtype=np.float64))
+        assert np.all((total >= np.minimum(low, t_mpc)) & (total <= np.maximum(high, t_mpc)))
+        if k % 2 == 0:
+            assert not np.any(correction)
+        obs, *_ = env.step((base + correction).astype(np.float32))
+    # inside the box the extra tensions exert the action's force on the mass: -V(p_ref)·ΔT = limit·a (Eq. 1)
+    a = np.array([0.1, -0.2, 0.05])
+    res.torques(obs, a)
+    t_mpc, total = res.tensions(np.asarray(obs, dtype=np.float64), a)
+    v_ref = physics.structure_matrix(np.asarray(obs[u.observation_structure["reference_position"]], float), prm)
+    np.testing.assert_allclose(-v_ref @ (total - t_mpc), 10.0 * a, atol=1e-9)
+    with pytest.raises(ValueError, match="base must be one of"):
+        MPCResidual(prm, u.observation_structure, base="pid")
+    with pytest.raises(ValueError, match="frame_skip=1"):
+        from cspr_gym.baselines.residual import MPCResidualFeedback
+
+        MPCResidualFeedback(_env(frame_skip=5, preview_steps=90))
+
+
+def test_zero_mean_policy_starts_at_a_zero_action() -> None:
+    from stable_baselines3 import PPO
+
+    from cspr_gym.baselines.residual import MPCResidualFeedback, ZeroMeanPolicy
+
+    env = MPCResidualFeedback(_mpc_env("circle"))
+    model = PPO(ZeroMeanPolicy, env, seed=0, n_steps=64, batch_size=32, n_epochs=1, device="cpu")
+    obs = np.random.default_rng(0).normal(size=(5, *model.observation_space.shape)).astype(np.float32)
+    action, _ = model.predict(obs, deterministic=True)
+    assert not np.any(action)
+    model.learn(64)  # and it learns: the first update moves the mean
+    assert np.any(model.predict(obs, deterministic=True)[0])
+
+
+def test_rl_mpc_controller_applies_the_training_transform() -> None:
+    """RLController on raw observations commands what the agent does in its wrapped training env."""
+    from cspr_gym.baselines.registry import ENV_REQUIREMENTS
+    from cspr_gym.baselines.rl import MPC_AGENT, load_agent
+
+    model, venv = load_agent(MPC_AGENT, reference="lemniscate-2s", scenario="realistic")
+    plain = _mpc_env()
+    u = plain.unwrapped
+    ctrl = RLController(u.nominal_params, u.observation_structure, MPC_AGENT)
+    assert ENV_REQUIREMENTS["rl-mpc"] == ENV_REQUIREMENTS["mpc-ff"]
+    obs_v = venv.reset()
+    obs_p, _ = plain.reset(seed=0)
+    ctrl.reset()
+    hold = ctrl.residual.hold  # control periods per decision: the action is held, the MPC acts at each
+    moved = 0.0
+    for _ in range(300 // hold):
+        action, _ = model.predict(obs_v, deterministic=True)
+        obs_v, _, _, infos = venv.step(action)
+        for _ in range(hold):
+            obs_p, *_, info_p = plain.step(ctrl.predict(obs_p)[0])
+        np.testing.assert_array_equal(infos[0]["commanded_torque"], info_p["commanded_torque"])
+        moved = max(moved, float(np.abs(action).max()))
+    assert moved > 0.0  # the trained agent does act on mpc-ff's command
+    twin = ctrl.clone()  # a twin has its own MPC: stepping it leaves the original's state alone
+    twin.predict(obs_p)
+    assert twin.residual.mpc is not ctrl.residual.mpc
+
+
+def test_rl_mpc_agent_files_are_present_and_loadable() -> None:
+    from cspr_gym.baselines.rl import MPC_AGENT
+
+    for name in ("model.zip", "vecnormalize.pkl", "config.yml", "command.txt", "versions.json", "training.json"):
+        assert (MPC_AGENT / name).is_file(), name
+    assert (MPC_AGENT / "learning_curve.png").is_file()
+    config = yaml.safe_load((MPC_AGENT / "config.yml").read_text())
+    assert config["args"]["seed"] == 13 and config["scenario"] == "randomized"
+    assert config["hyperparams"]["policy"] == "cspr_gym.baselines.residual:ZeroMeanPolicy"
+    names = [name for name, _ in wrapper_specs(config["env_wrapper"])]
+    assert names[:2] == ["cspr_gym.training_paths.TrainingPaths", "cspr_gym.baselines.residual.MPCResidualFeedback"]
+    assert json.loads((MPC_AGENT / "training.json").read_text())["cpu_time_s"] <= 45 * 60

@@ -58,6 +58,8 @@ from cspr_gym.training_paths import evaluation_wrappers
 ALGOS = ("ppo",)
 #: Selection sets of the evaluation callback: `--eval-paths`.
 EVAL_PATHS = ("training", "random")
+#: What the evaluation callback's return sums: `--eval-reward`.
+EVAL_REWARDS = ("env", "shaped")
 #: Kinds of training VecEnv: `--vec-env`.
 VEC_ENVS = ("dummy", "native")
 #: The shipped hyperparameter files (the repository's ``train/hyperparams``, installed as ``cspr_gym.train``).
@@ -97,6 +99,9 @@ class Args:
     """selection paths per evaluation"""
     eval_seed: int = DEFAULT_EVAL_SEED
     """first seed of the selection paths (path k drawn with seed eval_seed + k)"""
+    eval_reward: str = "env"
+    """what the selection return sums: env (the env's reward, as Monitor records it) or shaped (the
+    reward of the YAML's wrapper chain, the one the agent trains on; its training-only bonus included)"""
     eval_paths: str = "training"
     """selection paths: training (the training distribution, cspr_gym.training_paths.validation_paths)
     or random (held-out random splines random-<eval_seed + k>, as the ppo-residual agent was selected)"""
@@ -130,7 +135,12 @@ def _field_docs(cls: type) -> dict[str, str]:
 
 
 #: Fields of :class:`Args` whose value is one of a fixed set.
-CHOICES: dict[str, tuple[str, ...]] = {"algo": ALGOS, "vec_env": VEC_ENVS, "eval_paths": EVAL_PATHS}
+CHOICES: dict[str, tuple[str, ...]] = {
+    "algo": ALGOS,
+    "vec_env": VEC_ENVS,
+    "eval_paths": EVAL_PATHS,
+    "eval_reward": EVAL_REWARDS,
+}
 
 
 def _value_type(annotation: Any) -> type:
@@ -169,6 +179,8 @@ def args_from_namespace(ns: argparse.Namespace) -> Args:
         raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {args.vec_env!r}")
     if args.eval_paths not in EVAL_PATHS:
         raise ValueError(f"eval_paths must be one of {EVAL_PATHS}, got {args.eval_paths!r}")
+    if args.eval_reward not in EVAL_REWARDS:
+        raise ValueError(f"eval_reward must be one of {EVAL_REWARDS}, got {args.eval_reward!r}")
     for name in ("eval_freq", "eval_episodes", "checkpoint_freq", "threads"):
         if getattr(args, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(args, name)}")
@@ -228,6 +240,19 @@ def _algo_kwargs(hp: dict[str, Any]) -> dict[str, Any]:
     return kwargs
 
 
+def _policy(name: Any) -> Any:
+    """SB3's policy name (``MlpPolicy``) or a policy class named ``package.module:Class``."""
+    if not (isinstance(name, str) and ":" in name):
+        return name
+    import importlib
+
+    module_name, _, class_name = name.partition(":")
+    try:
+        return getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError, ValueError) as exc:
+        raise ValueError(f"cannot import the policy {name!r}: {exc}") from exc
+
+
 def make_envs(
     env_kwargs: dict[str, Any],
     wrappers: object,
@@ -236,6 +261,7 @@ def make_envs(
     monitor_dir: str | None,
     references: list[Any] | None,
     vec_env: str = "dummy",
+    monitored: bool = True,
 ) -> Any:
     """A ``DummyVecEnv`` of ``n_envs`` CSPR-v0 envs: Monitor then the ``env_wrapper`` chain
     (SB3's and rl-zoo's order), optionally cycling through fixed ``references`` (episode k
@@ -244,6 +270,7 @@ def make_envs(
     ``vec_env="native"``: the same robots as one batched simulation (``CSPRVecEnv``), then
     ``VecMonitor`` and the ``VecEnv`` forms of the wrappers (:mod:`cspr_gym.vec_wrappers`);
     robot i is seeded ``seed + i`` as env i of the ``DummyVecEnv`` (not with ``references``).
+    ``monitored=False``: no Monitor (an evaluation env whose return is the wrapper chain's reward).
     """
     import gymnasium as gym
     from stable_baselines3.common.env_util import make_vec_env
@@ -277,6 +304,10 @@ def make_envs(
         env = gym.make(ENV_ID, **kwargs)
         return FixedReferences(env, references, [seed + k for k in range(len(references))]) if references else env
 
+    if not monitored:  # SB3's evaluate_policy then sums the rewards of the wrapper chain, not Monitor's
+        unmonitored = DummyVecEnv([lambda: wrap(make(**env_kwargs)) for _ in range(n_envs)])
+        unmonitored.seed(seed)
+        return unmonitored
     return make_vec_env(
         make,
         n_envs=n_envs,
@@ -418,7 +449,15 @@ def train(args: Args, command: str) -> Path:
     )
 
     venv = make_envs(env_kwargs, wrappers, n_envs, args.seed, str(out / "monitor"), None, args.vec_env)
-    eval_env = make_envs(env_kwargs, evaluation_wrappers(wrappers), 1, args.eval_seed, None, eval_references)
+    eval_env = make_envs(
+        env_kwargs,
+        evaluation_wrappers(wrappers),
+        1,
+        args.eval_seed,
+        None,
+        eval_references,
+        monitored=args.eval_reward == "env",
+    )
     if args.resume:
         resume = Path(args.resume)
         if not resume.is_file():
@@ -439,7 +478,7 @@ def train(args: Args, command: str) -> Path:
         model = load_model(args.algo, args.resume, env=venv, device=args.device, tensorboard_log=str(out / "tb"))
     else:
         model = algo_cls(
-            hp.get("policy", "MlpPolicy"),
+            _policy(hp.get("policy", "MlpPolicy")),
             venv,
             seed=args.seed,
             device=args.device,
@@ -537,22 +576,23 @@ def agent_report(agent_dir: str | Path, seed: int = 0) -> dict[str, Any]:
     feed-forward, ``bounded-pd`` for a residual on the bounded PD law) on the paper's four paths in
     ``nominal`` and ``realistic`` (``cspr_gym.baselines.evaluate``); written to ``<agent_dir>/metrics.json``."""
     from cspr_gym.baselines.registry import evaluate
-    from cspr_gym.baselines.rl import RLController
+    from cspr_gym.baselines.rl import RLController, agent_env_requirements
     from cspr_gym.bounded_residual import BoundedFeedback
     from cspr_gym.references import PAPER_REFERENCES
     from cspr_gym.scenarios import make_env
 
     results: list[dict[str, Any]] = []
     for scenario in REPORT_SCENARIOS:
-        kwargs = scenario_env_kwargs(scenario)
+        kwargs = {**scenario_env_kwargs(scenario), **agent_env_requirements(agent_dir)}
         env = make_env(PAPER_REFERENCES[0], **kwargs)  # the agent sees the scenario's nominal robot, whatever the path
         nominal, structure = env.unwrapped.nominal_params, env.unwrapped.observation_structure  # type: ignore[attr-defined]
         env.close()
         agent = RLController(nominal, structure, agent_dir)
         base: Any = "feedforward"
-        if isinstance(agent.residual, BoundedFeedback):
+        base_name = "feedforward"
+        if isinstance(agent.residual, BoundedFeedback) or hasattr(agent.residual, "env_requirements"):
             base = RLController(nominal, structure, agent_dir, base_only=True)
-        base_name = "feedforward" if isinstance(base, str) else "bounded-pd"
+            base_name = str(getattr(agent.residual, "base", "bounded-pd"))  # mpc-ff for rl-mpc
         for reference in PAPER_REFERENCES:
             for name, controller in (("rl", agent), (base_name, base)):
                 episode, metrics = evaluate(controller, reference, seed=seed, **kwargs)
@@ -624,6 +664,7 @@ def compare_on_test_paths(
     ``first_seed + k`` (default :data:`cspr_gym.training_paths.TEST_SEED`), episode k seeded
     ``first_seed + k`` too; never trained or selected on. Rows: controller, path, family, metrics."""
     from cspr_gym.baselines.registry import evaluate
+    from cspr_gym.baselines.rl import agent_env_requirements
     from cspr_gym.training_paths import TEST_SEED, validation_paths
 
     seed0 = TEST_SEED if first_seed is None else int(first_seed)
@@ -632,8 +673,10 @@ def compare_on_test_paths(
     rows: list[dict[str, Any]] = []
     for spec in controllers:
         name, controller = _comparison_controller(spec)
+        folder = Path(spec.removeprefix("base:"))
+        extra = agent_env_requirements(folder) if (folder / "config.yml").is_file() else {}
         for k, reference in enumerate(paths):
-            episode, metrics = evaluate(controller, reference, seed=seed0 + k, **kwargs)
+            episode, metrics = evaluate(controller, reference, seed=seed0 + k, **kwargs, **extra)
             rows.append(
                 {
                     "controller": name,
