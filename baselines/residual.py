@@ -84,7 +84,7 @@ class MPCResidual:
     ) -> None:
         if base not in BASES:
             raise ValueError(f"base must be one of {BASES}, got {base!r}")
-        self.limit = check_positive("limit", limit, "N")
+        self.limit = check_non_negative("limit", limit, "N")
         self.tension_low = params.tension_min + check_non_negative("margin_low", margin_low, "N")
         self.tension_high = params.tension_max - check_non_negative("margin_high", margin_high, "N")
         self.friction_margin = check_non_negative("friction_margin", friction_margin, "N")
@@ -93,8 +93,13 @@ class MPCResidual:
             raise ValueError(f"hold must be an integer >= 1 (control periods per decision), got {hold!r}")
         #: Control periods per decision of the agent: the MPC acts at every one, the action is held.
         self.hold = hold
-        #: Action size: the force (3), then the offset of the MPC's reference (3) if ``offset_limit`` > 0.
-        self.action_size = 6 if self.offset_limit > 0.0 else 3
+        if self.limit == 0.0 and self.offset_limit == 0.0:
+            raise ValueError("limit (N) and offset_limit (m) are both 0: the agent would have no action")
+        #: Action size: the force (3) if ``limit`` > 0, then the offset of the MPC's reference (3) if
+        #: ``offset_limit`` > 0.
+        self.action_size = 3 * (self.limit > 0.0) + 3 * (self.offset_limit > 0.0)
+        self._force = slice(0, 3) if self.limit > 0.0 else slice(0, 0)
+        self._offset = slice(self.action_size - 3, self.action_size) if self.offset_limit > 0.0 else slice(0, 0)
         if self.tension_low + self.friction_margin >= self.tension_high - self.friction_margin:
             raise ValueError(
                 f"the margins leave no tensions: [{self.tension_low} + {self.friction_margin}, "
@@ -156,7 +161,8 @@ class MPCResidual:
         """(T_mpc, total) tensions (N) of the MPC's last step and of its correction by ``action``."""
         base = self.mpc.last_tensions
         assert base is not None, "call torques() first: the MPC has not stepped"
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:3], -1.0, 1.0)
+        a = np.zeros(3)
+        a[: self._force.stop] = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[self._force], -1.0, 1.0)
         matrix = physics.structure_matrix(obs[self.structure["reference_position"]], self.params)
         extra = np.linalg.solve(matrix, -self.limit * a)  # -V·ΔT = ΔF (Eq. 1)
         low, high = self.bounds(obs)
@@ -173,16 +179,16 @@ class MPCResidual:
         if not np.all(np.isfinite(obs)):
             return self._last.copy(), np.zeros(3)
         seen = obs
-        if self.action_size == 6 and np.any(a[3:]):
+        if np.any(a[self._offset]):
             # the MPC tracks a reference moved by the offset (its preview too): what a force cannot do
             # against the MPC's integrator, e.g. aim off the measured pose where the cables stretch
             seen = obs.copy()
-            offset = self.offset_limit * np.clip(a[3:], -1.0, 1.0)
+            offset = self.offset_limit * np.clip(a[self._offset], -1.0, 1.0)
             for block in self._targets:
                 seen[block] += np.tile(offset, (block.stop - block.start) // 3)
         base_torques = np.array(self.mpc.control_observation(seen), dtype=np.float64)  # a copy of the MPC's buffer
         self._last = base_torques
-        if not np.any(a[:3]):  # no force: the MPC's command (the box never moves the MPC's own tensions)
+        if not np.any(a[self._force]):  # no force: the MPC's command (the box never moves the MPC's own tensions)
             return base_torques.copy(), np.zeros(3)
         base, total = self.tensions(obs, a)
         if np.array_equal(base, total):

@@ -632,3 +632,40 @@ def test_rl_mpc_agent_files_are_present_and_loadable() -> None:
     names = [name for name, _ in wrapper_specs(config["env_wrapper"])]
     assert names[:2] == ["cspr_gym.training_paths.TrainingPaths", "cspr_gym.baselines.residual.MPCResidualFeedback"]
     assert json.loads((MPC_AGENT / "training.json").read_text())["cpu_time_s"] <= 45 * 60
+
+
+def test_mpc_residual_offset_hold_and_the_twin_of_the_base() -> None:
+    """The offset moves the MPC's reference; a decision is held for ``hold`` periods; with ``baseline``
+    the twin under mpc-ff alone makes the relative reward of a zero action exactly zero."""
+    from cspr_gym.baselines.residual import MPCResidual, MPCResidualFeedback
+    from cspr_gym.bounded_residual import LogTrackingReward, PlantBoundsCost
+
+    def chain(**options: Any) -> Any:
+        env = MPCResidualFeedback(_mpc_env("circle"), **options)
+        env = LogTrackingReward(env, weight=0.05, scale=1e-4, contour_weight=0.2, relative=True)
+        return PlantBoundsCost(env, relative=True)
+
+    env = chain(limit=0.0, offset_limit=1e-3, hold=4, baseline=True)
+    assert env.action_space.shape == (3,)
+    env.reset(seed=1)
+    for _ in range(30):
+        _, reward, *_, info = env.step(np.zeros(3, dtype=np.float32))
+        assert reward == 0.0 and info["baseline"]["contour_error"] == info["contour_error"]
+    assert info["time"] == pytest.approx(30 * 4 * 0.002)
+    env.reset()  # a reset without a seed seeds the twin alike
+    rewards = [env.step(np.array([0.0, 0.0, 0.3], np.float32))[1] for _ in range(30)]
+    assert any(r != 0.0 for r in rewards)
+    # the offset is what the MPC sees: the same as an MPC given the moved reference
+    u = _mpc_env("circle").unwrapped
+    res = MPCResidual(u.nominal_params, u.observation_structure, limit=0.0, offset_limit=2e-3)
+    twin = MPCResidual(u.nominal_params, u.observation_structure, limit=0.0, offset_limit=2e-3)
+    obs = np.asarray(_mpc_env("circle").reset(seed=0)[0], dtype=np.float64)
+    moved = obs.copy()
+    s = u.observation_structure
+    moved[s["reference_position"]] += [0.0, 0.0, 1e-3]
+    moved[s["preview"]] += np.tile([0.0, 0.0, 1e-3], 90)
+    np.testing.assert_array_equal(res.torques(obs, [0.0, 0.0, 0.5])[0], twin.torques(moved, [0.0, 0.0, 0.0])[0])
+    with pytest.raises(ValueError, match="both 0"):
+        MPCResidual(u.nominal_params, s, limit=0.0, offset_limit=0.0)
+    with pytest.raises(ValueError, match="hold must be"):
+        MPCResidual(u.nominal_params, s, hold=0)
