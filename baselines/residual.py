@@ -67,7 +67,8 @@ class MPCResidual:
 
     Call :meth:`torques` once per control period, in order: each call is one step of the base
     MPC. A non-finite observation (a reading forward kinematics could not resolve), on which the
-    MPC raises, holds the last command and adds no correction.
+    MPC raises, holds the last command and adds no correction; so does a non-finite command of
+    the MPC, which then restarts (``mpc-ff`` alone would end such an episode as failed).
     """
 
     def __init__(
@@ -187,6 +188,11 @@ class MPCResidual:
             for block in self._targets:
                 seen[block] += np.tile(offset, (block.stop - block.start) // 3)
         base_torques = np.array(self.mpc.control_observation(seen), dtype=np.float64)  # a copy of the MPC's buffer
+        if not np.all(np.isfinite(base_torques)):
+            # the MPC's state went non-finite (a pose where its model breaks down): it restarts, and
+            # the last command is held for this period rather than handing the env a NaN
+            self.mpc.reset()
+            return self._last.copy(), np.zeros(3)
         self._last = base_torques
         if not np.any(a[self._force]):  # no force: the MPC's command (the box never moves the MPC's own tensions)
             return base_torques.copy(), np.zeros(3)
