@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from cspr_gym import physics
-from cspr_gym.params import RobotParams, check_non_negative, check_positive
+from cspr_gym.params import RobotParams, check_non_negative
 
 from .base import FloatArray
 from .mpc import MPC

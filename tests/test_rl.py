@@ -602,6 +602,7 @@ def test_rl_mpc_controller_applies_the_training_transform() -> None:
     u = plain.unwrapped
     ctrl = RLController(u.nominal_params, u.observation_structure, MPC_AGENT)
     assert ENV_REQUIREMENTS["rl-mpc"] == ENV_REQUIREMENTS["mpc-ff"]
+    venv.seed(0)  # the episode both run: seed 0 (the envs' first reset, wherever it happened, drew theirs)
     obs_v = venv.reset()
     obs_p, _ = plain.reset(seed=0)
     ctrl.reset()
