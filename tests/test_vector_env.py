@@ -463,3 +463,19 @@ def test_one_call_step_gives_the_numbers_of_the_separate_kernels() -> None:
         np.testing.assert_array_equal(x.flags, y.flags)
         np.testing.assert_array_equal(fused.observe(), split.observe())
         np.testing.assert_array_equal(fused.observation_clipped, split.observation_clipped)
+
+
+def test_after_autoresets_only_the_reset_robots_are_observed_anew() -> None:
+    # a step's observation stands for the robots that did not reset; those that did are observed
+    # anew: the same bits as observing every robot again
+    env = CSPRVectorEnv(6, reference=SHORT, preview_steps=2)
+    env.reset(seed=3)
+    resets = 0
+    for a in _actions(80, 6, seed=5):
+        obs, _, _, _, infos = env.step(a)
+        resets += int(np.sum(infos.get("_reference_name", 0)))
+        clipped = env._sim.observation_clipped.copy()
+        env._sim._pending = None  # white box: observe all robots again
+        np.testing.assert_array_equal(obs, env._sim.observe())
+        np.testing.assert_array_equal(clipped, env._sim.observation_clipped)
+    assert resets >= 6

@@ -118,6 +118,7 @@ class Simulation:
         self._hooks = self._torque_line is not None or self.disturbance is not None or self.sensors is not None
         #: The observation the last one-call step computed and its flags, until ``observe`` returns it.
         self._pending: tuple[NDArray[np.float32], NDArray[np.bool_]] | None = None
+        self._stale: list[int] = []  # robots reset since the pending observation
         self._clipped: NDArray[np.bool_] | None = np.zeros(num_envs, dtype=np.bool_)
         self._clipped_flags = np.zeros((num_envs, N_FLAG_ROWS, 3), dtype=np.bool_)
         self._fused_args: tuple[Any, ...] = ()
@@ -191,7 +192,8 @@ class Simulation:
         disturbances, sensor noise); it is drawn from in that order, and not at all without them.
         """
         cfg = self.config
-        self._pending = None
+        if self._pending is not None:  # the step's observation stands for the others
+            self._stale.append(i)
         old = self.references[i]
         table = self._tables.acquire(reference, lambda: self._reference_table(reference))
         path = self._paths.acquire(reference.path, lambda: reference.path.packed)
@@ -258,7 +260,22 @@ class Simulation:
             obs, self._clipped_flags = self._pending
             self._clipped = None
             self._pending = None
+            if self._stale:  # robots reset since: only theirs anew (the same numbers as for all)
+                clipped = np.empty(self.num_envs, dtype=np.bool_)
+                flags = self._clipped_flags.reshape(self.num_envs, N_STEP_FLAGS)
+                for i in self._stale:
+                    self._observe_into(obs, clipped, i)
+                    flags[i, _CLIPPED] = clipped[i]
+                self._stale = []
             return obs
+        obs = np.empty((self.num_envs, self._obs_high.shape[0]), dtype=np.float32)
+        self._clipped = np.empty(self.num_envs, dtype=np.bool_)
+        self._observe_into(obs, self._clipped)
+        return obs
+
+    def _observe_into(self, obs: NDArray[np.float32], clipped: NDArray[np.bool_], robot: int | None = None) -> None:
+        """The observe kernel into ``obs`` and ``clipped``: for every robot (in the step's
+        threads), or for ``robot`` only."""
         cfg = self.config
         if self.sensors is None:
             angles = self.state[:, physics.S_ANGLE]
@@ -266,9 +283,7 @@ class Simulation:
         else:  # quantized, noisy, estimated, delayed readings
             angles = self.sensors.angles
             speeds = self.sensors.speeds
-        obs = np.empty((self.num_envs, self._obs_high.shape[0]), dtype=np.float32)
-        self._for_robots(
-            observe,
+        args = (
             angles,
             speeds,
             self.nominal_packed,
@@ -282,10 +297,13 @@ class Simulation:
             self._pose[1],
             self._work,
             obs,
-            clipped := np.empty(self.num_envs, dtype=np.bool_),
+            clipped,
         )
-        self._clipped = clipped
-        return obs
+        if robot is None:
+            self._for_robots(observe, *args)
+        else:
+            kernel: Callable[..., None] = observe
+            kernel(robot, robot + 1, 0, *args)
 
     @property
     def observation_clipped(self) -> NDArray[np.bool_]:
@@ -410,6 +428,7 @@ class Simulation:
         self._pending = None
         obs = self.observe()
         flags[:, _CLIPPED] = self.observation_clipped
+        self._stale = []
         self._pending = (obs, flags)
         return StepResult(out, flags)
 
@@ -417,6 +436,7 @@ class Simulation:
         """The whole agent step (and the observation after it) in one kernel call (no per-period hooks)."""
         n = self.num_envs
         results, marks, obs = self._fused_step(actions)
+        self._stale = []
         self._pending = (obs, marks)
         return StepResult(results.reshape(n, N_STEP_FLOATS), marks.reshape(n, N_STEP_FLAGS))
 
