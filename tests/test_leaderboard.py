@@ -386,7 +386,7 @@ def test_a_worker_that_dies_is_a_failed_row_not_a_lost_run() -> None:
 
 
 def test_the_docs_page_shows_the_generated_tables() -> None:
-    """Every table row docs/leaderboard.md quotes from the leaderboard is in the generated file."""
+    """Every table row docs/leaderboard.md and the README quote from the leaderboard is in the generated file."""
     from pathlib import Path
 
     docs = Path(__file__).resolve().parents[1] / "docs"
@@ -395,3 +395,6 @@ def test_the_docs_page_shows_the_generated_tables() -> None:
     quoted = [ln for ln in (docs / "leaderboard.md").read_text().splitlines() if re.match(r"^\| \d+ \| ", ln)]
     assert len(quoted) >= 4 * len(run["controllers"])
     assert [ln for ln in quoted if ln not in generated] == []
+    readme = [ln for ln in (docs.parent / "README.md").read_text().splitlines() if re.match(r"^\| \d+ \| ", ln)]
+    assert len(readme) >= len(run["controllers"]), "the README quotes the realistic standings"
+    assert [ln for ln in readme if ln not in generated] == []
