@@ -73,20 +73,24 @@ MPC_FF_CEILING_DEPTH = 0.25
 MPC_FF_CEILING_WIDTH = 0.05
 
 
+def mpc_ff_options(params: RobotParams) -> dict[str, Any]:
+    """The :class:`~cspr_gym.baselines.mpc.MPC` options that make ``mpc-ff`` (for the robot
+    ``params``): one definition for the registry and for anyone who varies one of them."""
+    return {
+        "feedforward": True,
+        "preview": True,
+        "tension_guarantee": True,
+        "tension_margin": MPC_FF_TENSION_MARGIN,
+        "friction_margin": MPC_FF_FRICTION_MARGIN,
+        "lift_schedule": MPC_LIFT_SCHEDULE,
+        "reference_ceiling": (params.workspace_z_max - MPC_FF_CEILING_DEPTH, MPC_FF_CEILING_WIDTH),
+    }
+
+
 def _mpc_ff(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .mpc import MPC
 
-    return MPC(
-        params,
-        structure,
-        feedforward=True,
-        preview=True,
-        tension_guarantee=True,
-        tension_margin=MPC_FF_TENSION_MARGIN,
-        friction_margin=MPC_FF_FRICTION_MARGIN,
-        lift_schedule=MPC_LIFT_SCHEDULE,
-        reference_ceiling=(params.workspace_z_max - MPC_FF_CEILING_DEPTH, MPC_FF_CEILING_WIDTH),
-    )
+    return MPC(params, structure, **mpc_ff_options(params))
 
 
 def _pid(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:

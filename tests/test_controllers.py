@@ -19,12 +19,10 @@ from cspr_gym.baselines.mpc import MPC, _ceiling_map
 from cspr_gym.baselines.pid import BoundedPID
 from cspr_gym.baselines.registry import (
     MPC_FF_CEILING_DEPTH,
-    MPC_FF_FRICTION_MARGIN,
-    MPC_FF_TENSION_MARGIN,
-    MPC_LIFT_SCHEDULE,
     controller_env_kwargs,
     evaluate,
     make_controller,
+    mpc_ff_options,
 )
 from cspr_gym.config import SimulationConfig
 from cspr_gym.metrics import Episode, contour_error
@@ -233,15 +231,7 @@ def test_lift_schedule_keeps_the_mpc_stable_where_the_cables_flatten() -> None:
     hold = Hold((0.0, 0.0, -0.40), 1.0)
 
     def constant_weight(params: RobotParams, structure: dict[str, slice]) -> MPC:
-        return MPC(
-            params,
-            structure,
-            feedforward=True,
-            preview=True,
-            tension_guarantee=True,
-            tension_margin=MPC_FF_TENSION_MARGIN,
-            friction_margin=MPC_FF_FRICTION_MARGIN,
-        )
+        return MPC(params, structure, **{**mpc_ff_options(params), "lift_schedule": None, "reference_ceiling": None})
 
     unstable, _ = evaluate(constant_weight, hold, seed=0, scenario="realistic", **MPC.env_requirements(90))
     assert unstable.termination_reason == "left_workspace"
@@ -272,16 +262,7 @@ def test_mpc_ff_governs_a_reference_above_what_it_can_hold() -> None:
     (registered) it finishes, stays below the ceiling and keeps its plant inside the bounds."""
 
     def ungoverned(params: RobotParams, structure: dict[str, slice]) -> MPC:
-        return MPC(
-            params,
-            structure,
-            feedforward=True,
-            preview=True,
-            tension_guarantee=True,
-            tension_margin=MPC_FF_TENSION_MARGIN,
-            friction_margin=MPC_FF_FRICTION_MARGIN,
-            lift_schedule=MPC_LIFT_SCHEDULE,
-        )
+        return MPC(params, structure, **{**mpc_ff_options(params), "reference_ceiling": None})
 
     left, _ = evaluate(ungoverned, "top-dwell", seed=0, scenario="realistic", **MPC.env_requirements(90))
     assert left.termination_reason == "left_workspace"
