@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import struct
 from collections.abc import Callable
 from types import ModuleType
 from typing import Any, TypeVar
@@ -45,9 +46,56 @@ try:
         hand-off of work to its threads is much cheaper than a Python thread pool's)."""
         return _njit(**_NOALLOC, parallel=True)(fn)  # type: ignore[no-any-return]
 
+    from llvmlite import ir as _ir
+    from numba.core import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _bits_of(typingctx: Any, x: Any) -> Any:
+        if x != _types.float64:
+            return None
+
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            return builder.bitcast(args[0], _ir.IntType(64))
+
+        return _types.uint64(_types.float64), codegen
+
+    @_intrinsic
+    def _float_of(typingctx: Any, bits: Any) -> Any:
+        if bits != _types.uint64:
+            return None
+
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            return builder.bitcast(args[0], _ir.DoubleType())
+
+        return _types.float64(_types.uint64), codegen
+
+    @_njit(**_NOALLOC)
+    def float_bits(x: float) -> int:
+        """The 64 bits of float ``x`` read as an unsigned integer (nothing converted).
+
+        For floats >= +0.0 the integers sort as the floats do, and a NaN of either sign reads
+        larger than +inf: an integer minimum over such bits is the float minimum ignoring NaN,
+        and unlike a float minimum (whose NaN rules LLVM must keep without fastmath) it
+        compiles to SIMD instructions."""
+        return _bits_of(x)  # type: ignore[call-arg, no-any-return]
+
+    @_njit(**_NOALLOC)
+    def bits_float(bits: int) -> float:
+        """The float whose 64 bits are ``bits`` (the inverse of :func:`float_bits`)."""
+        return _float_of(bits)  # type: ignore[call-arg, no-any-return]
+
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
     prange = range  # type: ignore[misc]
+
+    def float_bits(x: float) -> int:
+        """The 64 bits of float ``x`` read as an unsigned integer (see the numba form)."""
+        return int(struct.unpack("<Q", struct.pack("<d", x))[0])
+
+    def bits_float(bits: int) -> float:
+        """The float whose 64 bits are ``bits`` (the inverse of :func:`float_bits`)."""
+        return float(struct.unpack("<d", struct.pack("<Q", bits))[0])
 
     def njit(fn: F) -> F:
         """Compile with numba (cached), or return the function unchanged without numba."""
@@ -84,4 +132,13 @@ def njit_noalloc_using(*modules: ModuleType, parallel: bool = False, inline: boo
     return wrap
 
 
-__all__ = ["HAVE_NUMBA", "njit", "njit_noalloc", "njit_noalloc_using", "njit_parallel_noalloc", "prange"]
+__all__ = [
+    "HAVE_NUMBA",
+    "bits_float",
+    "float_bits",
+    "njit",
+    "njit_noalloc",
+    "njit_noalloc_using",
+    "njit_parallel_noalloc",
+    "prange",
+]

@@ -234,10 +234,12 @@ def _lcp3(w: FloatArray, o: int, cand_mask: int, x: FloatArray, xr: int) -> None
 
 
 @njit_noalloc
-def _taut_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -> int:
+def _taut_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int, geometry: bool = False) -> int:
     """Rigid cables that are taut and not separating at state ``x[xr]``, as a bit mask: those
-    the LCP may put tension on. Scratch rows ``w[o:o + 4]``."""
-    _geometry(x, xr, prm, w, o)
+    the LCP may put tension on. Scratch rows ``w[o:o + 4]`` (the geometry of this position is
+    left there; ``geometry``: it is there already)."""
+    if not geometry:
+        _geometry(x, xr, prm, w, o)
     mask = 0
     for i in range(3):
         gap = _gap(x, xr, prm, i, w[o, i])
@@ -249,10 +251,11 @@ def _taut_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -
 
 
 @njit_noalloc
-def _candidate_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) -> int:
-    """Cables that may carry tension during a step: the taut set (rigid), all (elastic)."""
+def _candidate_mask(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int, geometry: bool = False) -> int:
+    """Cables that may carry tension during a step: the taut set (rigid; the geometry is left in
+    ``w``, see :func:`_taut_mask`), all (elastic)."""
     if prm[P_CABLE_MODEL] < 0.5:
-        return _taut_mask(x, xr, prm, w, o)
+        return _taut_mask(x, xr, prm, w, o, geometry)
     return ALL_CABLES
 
 
@@ -272,13 +275,17 @@ def _derivative_rows(
     cand_mask: int,
     w: FloatArray,
     o: int,
+    geometry: bool = False,
 ) -> None:
     """State derivative ``x[dr]`` at state ``x[xr]`` for motor torques ``torque`` (N·m) and an
     external force ``force`` on the mass (N); the cables in ``cand_mask`` may pull.
 
     Scratch rows ``w[o:o + DERIV_ROWS]``; the cable tensions (N) are left in ``w[o + 4]``.
+    ``geometry``: the cables' geometry at this position is in ``w[o:o + 4]`` already (the same
+    numbers, not computed again).
     """
-    _geometry(x, xr, prm, w, o)  # lengths w[o], u_i w[o + 1 + i]
+    if not geometry:
+        _geometry(x, xr, prm, w, o)  # lengths w[o], u_i w[o + 1 + i]
     t_row = o + DERIV_TENSIONS
     tau_row = o + 5  # net motor torque before the cable: C_m - friction
     mass = prm[P_MASS]
@@ -307,16 +314,19 @@ def _derivative_rows(
             ug = w[u, 0] * gx + w[u, 1] * gy + w[u, 2] * gz
             centripetal = (v2 - uv * uv) / w[o, i]  # l̈ = u·p̈ + (|ṗ|² - (u·ṗ)²)/l
             w[kr + 3, i] = r * w[tau_row, i] / j_m + ug + centripetal
-            for c in range(3):
+            for c in range(i):  # K is symmetric: u_i·u_c is u_c·u_i to the bit (products commute)
+                w[kr + i, c] = w[kr + c, i]
+            for c in range(i, 3):
                 uc = o + 1 + c
                 dot = w[u, 0] * w[uc, 0] + w[u, 1] * w[uc, 1] + w[u, 2] * w[uc, 2]
                 w[kr + i, c] = dot / mass
             w[kr + i, i] += r * r / j_m
         _lcp3(w, kr, cand_mask, w, t_row)
     # Eq. 1: m·p̈ = m·g - Σ T_i·u_i (+ external force)
+    g = (gx, gy, gz)
     for a in range(3):
         x[dr, a] = x[xr, 3 + a]
-        acc = prm[P_GRAVITY_X + a] + force[a] / mass
+        acc = g[a]
         for i in range(3):
             acc -= w[t_row, i] * w[o + 1 + i, a] / mass
         x[dr, 3 + a] = acc
@@ -360,7 +370,9 @@ def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray
         uv = w[u, 0] * x[xr, 3] + w[u, 1] * x[xr, 4] + w[u, 2] * x[xr, 5]
         rate = -r * x[xr, 9 + i] - uv  # d(gap)/dt
         w[kr + 3, i] = -rate
-        for c in range(3):
+        for c in range(i):  # symmetric, as in _derivative_rows
+            w[kr + i, c] = w[kr + c, i]
+        for c in range(i, 3):
             uc = o + 1 + c
             dot = w[u, 0] * w[uc, 0] + w[u, 1] * w[uc, 1] + w[u, 2] * w[uc, 2]
             w[kr + i, c] = dot / mass
@@ -395,13 +407,16 @@ def _rk4(
     h: float,
     w: FloatArray,
     known: int,
+    geometry: bool = False,
 ) -> None:
     """One classical RK4 step of length h (s) of the state ``s[ST_STATE]``, in place; the taut
     set is fixed for the step. ``s``: (N_STAGES, N_STATE) stages; ``w``: (WORK_ROWS, 3) scratch.
 
     ``known`` >= 0: the first stage is already computed for this state, torque and force (by
     :func:`_outputs_rows`, which returned this candidate mask): ``s[ST_K1]`` and the tensions in
-    ``w`` are reused instead of computed again (the same numbers). -1: compute it."""
+    ``w`` are reused instead of computed again (the same numbers). -1: compute it.
+    ``geometry``: the cables' geometry at this state is in ``w`` (left by the cable enforcement
+    of the step before)."""
     x = ST_STATE
     carried = w[0]  # tension impulse of each cable over the step (RK4 weights), N·s
     o = 1
@@ -409,8 +424,9 @@ def _rk4(
     if known >= 0:
         candidate = known
     else:
-        candidate = _candidate_mask(s, x, prm, w, o)
-        _derivative_rows(s, x, ST_K1, torque, force, prm, candidate, w, o)
+        candidate = _candidate_mask(s, x, prm, w, o, geometry)
+        rigid = prm[P_CABLE_MODEL] < 0.5  # then the candidate mask left the geometry
+        _derivative_rows(s, x, ST_K1, torque, force, prm, candidate, w, o, geometry or rigid)
     for i in range(3):
         carried[i] = h / 6.0 * w[t_row, i]
     for j in range(N_STATE):
@@ -454,12 +470,16 @@ def _outputs(
 
 
 @njit_noalloc
-def _outputs_rows(s: FloatArray, torque: FloatArray, force: FloatArray, prm: FloatArray, w: FloatArray) -> int:
+def _outputs_rows(
+    s: FloatArray, torque: FloatArray, force: FloatArray, prm: FloatArray, w: FloatArray, geometry: bool = False
+) -> int:
     """Instantaneous tensions of the robot at ``s[ST_STATE]``, left in ``w[1 + DERIV_TENSIONS]`` (N),
     with the state derivative in ``s[ST_K1]``: the first RK4 stage from this state under the same
-    torque and force (see :func:`_rk4`'s ``known``). Returns the candidate mask it used."""
-    candidate = _candidate_mask(s, ST_STATE, prm, w, 1)
-    _derivative_rows(s, ST_STATE, ST_K1, torque, force, prm, candidate, w, 1)
+    torque and force (see :func:`_rk4`'s ``known``). Returns the candidate mask it used.
+    ``geometry``: the cables' geometry at this position is in ``w`` already."""
+    candidate = _candidate_mask(s, ST_STATE, prm, w, 1, geometry)
+    rigid = prm[P_CABLE_MODEL] < 0.5  # then the candidate mask left the geometry
+    _derivative_rows(s, ST_STATE, ST_K1, torque, force, prm, candidate, w, 1, geometry or rigid)
     return candidate
 
 
@@ -490,9 +510,12 @@ def step_robot(
     for j in range(N_STATE):
         s[ST_STATE, j] = states[n, j]
     h = dt / substeps
+    # the cable enforcement that ends each RK4 step of rigid cables leaves the geometry of the
+    # new position in w (it moves the motors and velocities, not the mass)
+    rigid = prm[P_CABLE_MODEL] < 0.5
     for k in range(substeps):
-        _rk4(s, torque, force, prm, h, w, known if k == 0 else -1)
-    mask = _outputs_rows(s, torque, force, prm, w)
+        _rk4(s, torque, force, prm, h, w, known if k == 0 else -1, k > 0 and rigid)
+    mask = _outputs_rows(s, torque, force, prm, w, rigid)
     for j in range(N_STATE):
         states[n, j] = s[ST_STATE, j]
     for i in range(3):

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cspr_gym._numba import njit_noalloc
+from cspr_gym._numba import bits_float, float_bits, njit_noalloc
 from cspr_gym.params import RobotParams, Workspace
 from cspr_gym.physics import inverse_dynamics_tensions
 
@@ -38,13 +38,32 @@ _CHUNK = 16
 _FAN = 8
 #: The pruning keeps this much slack (m), so rounding can never prune the nearest segment.
 _PRUNE_SLACK = 1e-12
+#: A node's capsule is 8 floats (see :func:`_capsule_bound`); the capsules of 8 sibling nodes
+#: (a group) are stored field by field, 8 of each, so that one group is tested in SIMD lanes.
+_FIELDS = 8
+_AX, _AY, _AZ, _BX, _BY, _BZ, _INV, _RADIUS = (_FAN * f for f in range(_FIELDS))
+#: Rows of 4 floats per group of capsules.
+_GROUP_ROWS = _FAN * _FIELDS // 4
+#: A chunk's 17 vertices are stored coordinate by coordinate (x of all, then y, then z; one
+#: float of padding), so that its 16 segments are computed in SIMD lanes from plain loads.
+_SPAN = _CHUNK + 1
+_CHUNK_ROWS = (3 * _SPAN + 3) // 4
 
 
 @njit_noalloc
-def _segment_distance2(px: float, py: float, pz: float, data: FloatArray, row: int) -> float:
-    """Squared distance (m²) from point p to the segment between vertices ``data[row]`` and ``data[row + 1]``."""
-    ax, ay, az = data[row, 0], data[row, 1], data[row, 2]
-    bx, by, bz = data[row + 1, 0] - ax, data[row + 1, 1] - ay, data[row + 1, 2] - az
+def _tree_sizes(n_vertices: int) -> tuple[int, int, int]:
+    """Numbers of chunks, middle nodes and top nodes of the capsule tree of a polyline."""
+    n_chunks = (max(n_vertices - 1, 1) + _CHUNK - 1) // _CHUNK
+    n_mids = (n_chunks + _FAN - 1) // _FAN
+    return n_chunks, n_mids, (n_mids + _FAN - 1) // _FAN
+
+
+@njit_noalloc
+def _segment_distance2(px: float, py: float, pz: float, chunk: FloatArray, j: int) -> float:
+    """Squared distance (m²) from point p to segment j of a chunk (``chunk``: its vertices,
+    coordinate by coordinate, see :data:`_SPAN`)."""
+    ax, ay, az = chunk[j], chunk[_SPAN + j], chunk[2 * _SPAN + j]
+    bx, by, bz = chunk[j + 1] - ax, chunk[_SPAN + j + 1] - ay, chunk[2 * _SPAN + j + 1] - az
     wx, wy, wz = px - ax, py - ay, pz - az
     bb = bx * bx + by * by + bz * bz
     tt = (wx * bx + wy * by + wz * bz) / bb if bb > 0.0 else 0.0
@@ -54,52 +73,57 @@ def _segment_distance2(px: float, py: float, pz: float, data: FloatArray, row: i
 
 
 @njit_noalloc
-def _capsule_bound(px: float, py: float, pz: float, data: FloatArray, row: int) -> float:
+def _capsule_bound(px: float, py: float, pz: float, v: FloatArray, group: int, k: int) -> float:
     """Lower bound (m) of the distance from p to a piece of the polyline, from its capsule.
 
-    The capsule is the chord from the piece's first to its last vertex, ``a = data[row, :3]``,
-    ``b = a + data[row + 1, :3]``, and the largest distance ``data[row, 3]`` of the piece's
-    vertices from it (hence of the whole piece: the distance to a segment is convex); ``data[row
-    + 1, 3]`` is 1/|b - a|² (0 for a point).
+    The capsule is node ``k`` of the group of capsules at ``v[group]`` (``v`` flat): the chord
+    from the piece's first vertex ``a`` to its last, ``a + b``, 1/|b|² (0 for a point) and the
+    radius, the largest distance of the piece's vertices from the chord (hence of the whole
+    piece: the distance to a segment is convex).
     """
-    ax, ay, az = data[row, 0], data[row, 1], data[row, 2]
-    bx, by, bz = data[row + 1, 0], data[row + 1, 1], data[row + 1, 2]
-    wx, wy, wz = px - ax, py - ay, pz - az
-    tt = min(max((wx * bx + wy * by + wz * bz) * data[row + 1, 3], 0.0), 1.0)
+    g = group + k
+    wx, wy, wz = px - v[g + _AX], py - v[g + _AY], pz - v[g + _AZ]
+    bx, by, bz = v[g + _BX], v[g + _BY], v[g + _BZ]
+    tt = min(max((wx * bx + wy * by + wz * bz) * v[g + _INV], 0.0), 1.0)
     ex, ey, ez = wx - tt * bx, wy - tt * by, wz - tt * bz
-    return math.sqrt(ex * ex + ey * ey + ez * ez) - data[row, 3] - _PRUNE_SLACK
+    return math.sqrt(ex * ex + ey * ey + ez * ez) - v[g + _RADIUS] - _PRUNE_SLACK
 
 
 @njit_noalloc
-def _capsule_outside(px: float, py: float, pz: float, data: FloatArray, row: int, best: float) -> bool:
-    """True if the capsule at ``data[row]`` (see :func:`_capsule_bound`) lies at ``best`` (m) or
-    farther from p: the same test as ``_capsule_bound(...) >= best``, without a square root."""
-    ax, ay, az = data[row, 0], data[row, 1], data[row, 2]
-    bx, by, bz = data[row + 1, 0], data[row + 1, 1], data[row + 1, 2]
-    wx, wy, wz = px - ax, py - ay, pz - az
-    tt = min(max((wx * bx + wy * by + wz * bz) * data[row + 1, 3], 0.0), 1.0)
-    ex, ey, ez = wx - tt * bx, wy - tt * by, wz - tt * bz
-    reach = best + data[row, 3] + _PRUNE_SLACK
-    return ex * ex + ey * ey + ez * ez >= reach * reach
+def _near_capsules(px: float, py: float, pz: float, v: FloatArray, group: int, count: int, best: float) -> int:
+    """Bit mask of the first ``count`` capsules of the group at ``v[group]`` that lie nearer to
+    p than ``best`` (m): those not pruned. The test of :func:`_capsule_bound` ``< best`` without
+    a square root, for the 8 capsules at once (SIMD lanes: no branch per capsule)."""
+    g = v[group : group + _FAN * _FIELDS]  # indices from 0 up: no wrap-around of negative ones
+    mask = 0
+    for k in range(count):  # not a constant count: LLVM would unroll the loop instead of vectorizing it
+        wx, wy, wz = px - g[k + _AX], py - g[k + _AY], pz - g[k + _AZ]
+        bx, by, bz = g[k + _BX], g[k + _BY], g[k + _BZ]
+        tt = min(max((wx * bx + wy * by + wz * bz) * g[k + _INV], 0.0), 1.0)
+        ex, ey, ez = wx - tt * bx, wy - tt * by, wz - tt * bz
+        reach = best + g[k + _RADIUS] + _PRUNE_SLACK
+        mask |= (1 if ex * ex + ey * ey + ez * ez < reach * reach else 0) << k
+    return mask
 
 
 @njit_noalloc
-def _chunk_distance2(px: float, py: float, pz: float, data: FloatArray, start: int, n_seg: int, c: int) -> float:
-    """Squared distance (m²) from p to the segments of chunk c."""
-    best = math.inf
-    for s in range(c * _CHUNK, min((c + 1) * _CHUNK, n_seg)):
-        d = _segment_distance2(px, py, pz, data, start + s)
-        if d < best:
-            best = d
-    return best
+def _chunk_bits(px: float, py: float, pz: float, v: FloatArray, start: int, n_seg: int, c: int) -> int:
+    """The smallest squared distance (m²) from p to the segments of chunk c, as its bits
+    (:func:`~cspr_gym._numba.float_bits`: the integer minimum runs in SIMD lanes)."""
+    first = start + 4 * _CHUNK_ROWS * c
+    chunk = v[first : first + 4 * _CHUNK_ROWS]  # indices from 0 up: no wrap-around of negative ones
+    smallest = float_bits(math.inf)
+    for j in range(min(_CHUNK, n_seg - c * _CHUNK)):
+        smallest = min(smallest, float_bits(_segment_distance2(px, py, pz, chunk, j)))
+    return smallest
 
 
 @njit_noalloc
-def _lowest_bound(px: float, py: float, pz: float, data: FloatArray, base: int, first: int, stop: int) -> int:
-    """Index (from ``first`` to ``stop - 1``) of the capsule at ``data[base + 2·index]`` with the smallest bound."""
-    best, lowest = first, math.inf
-    for k in range(first, stop):
-        lb = _capsule_bound(px, py, pz, data, base + 2 * k)
+def _lowest_bound(px: float, py: float, pz: float, v: FloatArray, groups: int, count: int) -> int:
+    """Which of the ``count`` capsules stored in groups from ``v[groups]`` on has the smallest bound."""
+    best, lowest = 0, math.inf
+    for k in range(count):
+        lb = _capsule_bound(px, py, pz, v, groups + 4 * _GROUP_ROWS * (k // _FAN), k % _FAN)
         if lb < lowest:
             best, lowest = k, lb
     return best
@@ -113,44 +137,53 @@ def polyline_distance(
     :class:`Polyline`), and the chunk that holds its nearest segment.
 
     Branch and bound over three levels of bounding capsules: a seed chunk gives a first distance,
-    then every node whose bound is not below it is skipped. The seed is ``hint`` if it is a valid
-    chunk (e.g. the nearest chunk of the previous step: it only saves work), else the chunk
-    reached by always descending into the node with the smallest bound. The answer is the brute
-    force's over all segments (the bounds keep a slack of 1e-12 m; the square root of the
-    smallest squared distance is exactly the smallest distance).
+    then every node whose bound is not below it is skipped (8 siblings tested at once). The seed
+    is ``hint`` if it is a valid chunk (e.g. the nearest chunk of the previous step: it only
+    saves work), else the chunk reached by always descending into the node with the smallest
+    bound. The answer is the brute force's over all segments (the bounds keep a slack of 1e-12
+    m; the square root of the smallest squared distance is exactly the smallest distance).
     """
     n_seg = n_vertices - 1
+    v = data.reshape(data.size)
+    base = 4 * start
     if n_seg == 0:
-        dx, dy, dz = px - data[start, 0], py - data[start, 1], pz - data[start, 2]
+        dx, dy, dz = px - v[base], py - v[base + _SPAN], pz - v[base + 2 * _SPAN]
         return math.sqrt(dx * dx + dy * dy + dz * dz), 0
-    n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
-    n_mids = (n_chunks + _FAN - 1) // _FAN
-    n_tops = (n_mids + _FAN - 1) // _FAN
-    chunks = start + n_vertices
-    mids = chunks + 2 * n_chunks
-    tops = mids + 2 * n_mids
+    n_chunks, n_mids, n_tops = _tree_sizes(n_vertices)
+    # the groups of chunks (one per middle node), of middle nodes (one per top node), of top nodes
+    chunks = base + 4 * _CHUNK_ROWS * n_chunks
+    mids = chunks + 4 * _GROUP_ROWS * n_mids
+    tops = mids + 4 * _GROUP_ROWS * n_tops
+    size = 4 * _GROUP_ROWS
     c_seed = hint
     if not 0 <= hint < n_chunks:
-        t = _lowest_bound(px, py, pz, data, tops, 0, n_tops)
-        m = _lowest_bound(px, py, pz, data, mids, t * _FAN, min((t + 1) * _FAN, n_mids))
-        c_seed = _lowest_bound(px, py, pz, data, chunks, m * _FAN, min((m + 1) * _FAN, n_chunks))
-    best2 = _chunk_distance2(px, py, pz, data, start, n_seg, c_seed)
-    best = math.sqrt(best2)
+        t = _lowest_bound(px, py, pz, v, tops, n_tops)
+        m = _FAN * t + _lowest_bound(px, py, pz, v, mids + size * t, min(n_mids - _FAN * t, _FAN))
+        c_seed = _FAN * m + _lowest_bound(px, py, pz, v, chunks + size * m, min(n_chunks - _FAN * m, _FAN))
+    best_bits = _chunk_bits(px, py, pz, v, base, n_seg, c_seed)
+    best = math.sqrt(bits_float(best_bits))
     nearest = c_seed
-    for t in range(n_tops):
-        if _capsule_outside(px, py, pz, data, tops + 2 * t, best):
-            continue
-        for m in range(t * _FAN, min((t + 1) * _FAN, n_mids)):
-            if _capsule_outside(px, py, pz, data, mids + 2 * m, best):
+    for tg in range((n_tops + _FAN - 1) // _FAN):
+        near_tops = _near_capsules(px, py, pz, v, tops + size * tg, min(n_tops - _FAN * tg, _FAN), best)
+        for kt in range(_FAN):
+            if not (near_tops >> kt) & 1:
                 continue
-            for c in range(m * _FAN, min((m + 1) * _FAN, n_chunks)):
-                if c == c_seed or _capsule_outside(px, py, pz, data, chunks + 2 * c, best):
+            t = _FAN * tg + kt
+            near_mids = _near_capsules(px, py, pz, v, mids + size * t, min(n_mids - _FAN * t, _FAN), best)
+            for km in range(_FAN):
+                if not (near_mids >> km) & 1:
                     continue
-                d2 = _chunk_distance2(px, py, pz, data, start, n_seg, c)
-                if d2 < best2:
-                    best2 = d2
-                    best = math.sqrt(best2)
-                    nearest = c
+                m = _FAN * t + km
+                near = _near_capsules(px, py, pz, v, chunks + size * m, min(n_chunks - _FAN * m, _FAN), best)
+                for kc in range(_FAN):
+                    c = _FAN * m + kc
+                    if not (near >> kc) & 1 or c == c_seed:
+                        continue
+                    bits = _chunk_bits(px, py, pz, v, base, n_seg, c)
+                    if bits < best_bits:
+                        best_bits = bits
+                        best = math.sqrt(bits_float(best_bits))
+                        nearest = c
     return best, nearest
 
 
@@ -162,49 +195,57 @@ def _polyline_distances(points: FloatArray, data: FloatArray, n_vertices: int, o
 
 
 @njit_noalloc
-def _write_capsule(v: FloatArray, first: int, last: int, packed: FloatArray, row: int) -> None:
-    """The two packed rows (see :func:`_capsule_bound`) of the capsule of vertices ``v[first]``
-    to ``v[last]`` into ``packed[row]`` and ``packed[row + 1]``: the chord from the first to the
-    last vertex, 1/|chord|² (0 for a point), and the largest distance of the vertices from it."""
+def _write_capsule(v: FloatArray, first: int, last: int, tree: FloatArray, group: int, k: int) -> None:
+    """The capsule (see :func:`_capsule_bound`) of vertices ``v[first]`` to ``v[last]`` as node
+    ``k`` of the group at ``tree[group]`` (flat): the chord from the first to the last vertex,
+    1/|chord|² (0 for a point), and the largest distance of the vertices from it."""
     ax, ay, az = v[first, 0], v[first, 1], v[first, 2]
     cx, cy, cz = v[last, 0] - ax, v[last, 1] - ay, v[last, 2] - az
     bb = cx * cx + cy * cy + cz * cz
     inv = 1.0 / bb if bb > 0.0 else 0.0
     radius = 0.0
-    for k in range(first, last + 1):
-        wx, wy, wz = v[k, 0] - ax, v[k, 1] - ay, v[k, 2] - az
+    for j in range(first, last + 1):
+        wx, wy, wz = v[j, 0] - ax, v[j, 1] - ay, v[j, 2] - az
         t = min(max((wx * cx + wy * cy + wz * cz) * inv, 0.0), 1.0)
         ex, ey, ez = wx - t * cx, wy - t * cy, wz - t * cz
         radius = max(radius, math.sqrt(ex * ex + ey * ey + ez * ez))
-    packed[row, 0], packed[row, 1], packed[row, 2], packed[row, 3] = ax, ay, az, radius
-    packed[row + 1, 0], packed[row + 1, 1], packed[row + 1, 2], packed[row + 1, 3] = cx, cy, cz, inv
+    g = group + k
+    tree[g + _AX], tree[g + _AY], tree[g + _AZ] = ax, ay, az
+    tree[g + _BX], tree[g + _BY], tree[g + _BZ] = cx, cy, cz
+    tree[g + _INV], tree[g + _RADIUS] = inv, radius
 
 
 @njit_noalloc
 def _pack_polyline(v: FloatArray, packed: FloatArray) -> None:
-    """The vertices and the three levels of capsules of :class:`Polyline` into ``packed``."""
+    """The chunks' vertices and the three levels of capsules of :class:`Polyline` into
+    ``packed`` (zeros beforehand: the unused places of the last chunk and group stay zero)."""
     n_vertices = v.shape[0]
     n_seg = n_vertices - 1
-    for k in range(n_vertices):
-        for a in range(3):
-            packed[k, a] = v[k, a]
-        packed[k, 3] = 0.0
-    row = n_vertices
+    flat = packed.reshape(packed.size)
+    n_chunks = _tree_sizes(n_vertices)[0]
+    for c in range(n_chunks):
+        for j in range(min(_SPAN, n_vertices - c * _CHUNK)):
+            for a in range(3):
+                flat[4 * _CHUNK_ROWS * c + a * _SPAN + j] = v[c * _CHUNK + j, a]
+    group = 4 * _CHUNK_ROWS * n_chunks
     size = _CHUNK
     for _ in range(3):  # chunks, middle nodes, top nodes
         count = (n_seg + size - 1) // size
         for k in range(count):
-            _write_capsule(v, k * size, min((k + 1) * size, n_seg), packed, row)
-            row += 2
+            _write_capsule(
+                v, k * size, min((k + 1) * size, n_seg), flat, group + 4 * _GROUP_ROWS * (k // _FAN), k % _FAN
+            )
+        group += 4 * _GROUP_ROWS * ((count + _FAN - 1) // _FAN)
         size *= _FAN
 
 
 class Polyline:
     """A geometric path as a fine polyline, with the exact point-to-path distance.
 
-    ``packed`` holds it for the compiled kernels, in rows of 4 floats: the M vertices
-    (x, y, z, 0), then two rows per node of the capsule tree (see :func:`_capsule_bound`): the
-    chunks of 16 segments, the middle nodes of 8 chunks, the top nodes of 8 middle nodes;
+    ``packed`` holds it for the compiled kernels, in rows of 4 floats: the vertices of each
+    chunk of 16 segments (its 17 vertices, coordinate by coordinate, in 13 rows), then the
+    capsule tree (see :func:`_capsule_bound`) in groups of 8 sibling nodes, 16 rows each: the
+    chunks, the middle nodes of 8 chunks, the top nodes of 8 middle nodes;
     :func:`polyline_distance` reads it. It is built when first needed.
     """
 
@@ -220,11 +261,9 @@ class Polyline:
         """The vertices and the capsule tree in rows of 4 floats (see the class)."""
         if self._packed is None:
             v = self.vertices
-            n_seg = v.shape[0] - 1
-            n_chunks = (n_seg + _CHUNK - 1) // _CHUNK
-            n_mids = (n_chunks + _FAN - 1) // _FAN
-            n_tops = (n_mids + _FAN - 1) // _FAN
-            packed = np.empty((v.shape[0] + 2 * (n_chunks + n_mids + n_tops), 4))
+            sizes = _tree_sizes(v.shape[0])
+            groups = sum((n + _FAN - 1) // _FAN for n in sizes)
+            packed = np.zeros((_CHUNK_ROWS * sizes[0] + _GROUP_ROWS * groups, 4))
             _pack_polyline(v, packed)
             self._packed = packed
         return self._packed

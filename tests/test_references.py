@@ -325,6 +325,50 @@ def test_polyline_distance_equals_brute_force(seed: int) -> None:
     np.testing.assert_allclose(poly.distance(vertices[::50]), 0.0, atol=1e-15)
 
 
+def _scalar_distance(point: np.ndarray, vertices: np.ndarray) -> float:
+    """The smallest distance to the segments, each computed with the search's arithmetic in
+    Python floats (IEEE doubles, as the compiled search without fastmath): the same bits."""
+    px, py, pz = (float(x) for x in point)
+    best = math.inf
+    for (ax, ay, az), (cx, cy, cz) in zip(vertices[:-1].tolist(), vertices[1:].tolist(), strict=True):
+        bx, by, bz = cx - ax, cy - ay, cz - az
+        wx, wy, wz = px - ax, py - ay, pz - az
+        bb = bx * bx + by * by + bz * bz
+        tt = (wx * bx + wy * by + wz * bz) / bb if bb > 0.0 else 0.0
+        tt = min(max(tt, 0.0), 1.0)
+        ex, ey, ez = wx - tt * bx, wy - tt * by, wz - tt * bz
+        best = min(best, ex * ex + ey * ey + ez * ez)
+    if len(vertices) == 1:
+        best = sum((p - v) ** 2 for p, v in zip((px, py, pz), vertices[0].tolist(), strict=True))
+    return math.sqrt(best)
+
+
+# vertex counts around the search's groups: 16 segments a chunk, 8 chunks a middle node, 8
+# middle nodes a top node, 8 capsules tested at once (9,001: two groups of top nodes)
+@pytest.mark.parametrize("n_vertices", [1, 2, 16, 17, 18, 130, 1025, 1042, 9001])
+def test_polyline_distance_is_the_brute_force_bit_for_bit(n_vertices: int) -> None:
+    rng = np.random.default_rng(n_vertices)
+    turn = np.linspace(0.0, 3.0 * np.pi, n_vertices)
+    vertices = np.stack([0.4 * np.cos(turn), 0.4 * np.sin(turn), -0.5 + 0.01 * turn], axis=1)
+    vertices[n_vertices // 2 :: 5] += 1e-4 * rng.normal(size=vertices[n_vertices // 2 :: 5].shape)
+    if n_vertices > 2:
+        vertices[2] = vertices[1]  # a segment of zero length
+    near = vertices[rng.integers(0, n_vertices, 12)] + 1e-3 * rng.normal(size=(12, 3))
+    points = np.concatenate([near, rng.uniform(-1.0, 1.0, (12, 3)) + [0.0, 0.0, -1.0], [[0.0, 0.0, -0.45]]])
+    poly = R.Polyline(vertices)
+    expected = np.array([_scalar_distance(p, vertices) for p in points])
+    np.testing.assert_array_equal(poly.distance(points), expected)
+    # any seed chunk (the env's hint from the previous step, or none) gives the same bits
+    packed, n_chunks = poly.packed, -(-max(n_vertices - 1, 1) // 16)
+    for k, p in enumerate(points):
+        for hint in (-1, 0, n_chunks - 1, int(rng.integers(0, n_chunks)), n_chunks):
+            d, nearest = R.polyline_distance(p[0], p[1], p[2], packed, 0, n_vertices, hint)
+            assert d == expected[k] and 0 <= nearest < n_chunks
+    # a polyline packed after others (as the env's shared rows hold them) reads the same
+    rows = np.concatenate([np.full((7, 4), 9.0), packed])
+    assert R.polyline_distance(*points[0], rows, 7, n_vertices, -1)[0] == expected[0]
+
+
 def test_contour_distance_of_the_circle_is_radial() -> None:
     ref = R.make_reference("circle")
     rng = np.random.default_rng(3)

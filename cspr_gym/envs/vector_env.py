@@ -124,6 +124,12 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._obs: NDArray[np.float32] | None = None
+        # info entries that are the same at every step: built once, read-only
+        self._tension_bounds = (
+            _read_only(np.full(self.num_envs, self.params.tension_min)),
+            _read_only(np.full(self.num_envs, self.params.tension_max)),
+        )
+        self._no_reasons = _read_only(np.full(self.num_envs, None, dtype=object))
 
     @property
     def references(self) -> list[Reference | None]:
@@ -237,13 +243,17 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         out, flags = result.out, result.flags
         n = self.num_envs
         ended = flags[:, _ENDED[0]] | flags[:, _ENDED[1]]
-        reasons = np.full(n, None, dtype=object)
-        for i in np.flatnonzero(ended) if ended.any() else _NONE:
-            reasons[i] = termination_reason(result, int(i))
+        reasons = self._no_reasons
+        if ended.any():
+            reasons = np.full(n, None, dtype=object)
+            for i in np.flatnonzero(ended):
+                reasons[i] = termination_reason(result, int(i))
         infos: dict[str, Any] = {name: out[:, column] for name, column in _FLOAT_COLUMNS}
         infos.update({name: flags[:, sl] for name, sl in INFO_FLAG_VECTORS})
-        infos["tension_min"] = np.full(n, self.params.tension_min)
-        infos["tension_max"] = np.full(n, self.params.tension_max)
+        if separate_masks:  # the resets' infos write their tension bounds into these
+            infos["tension_min"], infos["tension_max"] = (bound.copy() for bound in self._tension_bounds)
+        else:
+            infos["tension_min"], infos["tension_max"] = self._tension_bounds
         infos["termination_reason"] = reasons
         if separate_masks:  # resets will add to some masks
             infos.update({f"_{name}": stepped.copy() for name in list(infos)})
@@ -254,3 +264,9 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
 
     def __repr__(self) -> str:
         return f"CSPRVectorEnv(num_envs={self.num_envs})"
+
+
+def _read_only(arr: NDArray[Any]) -> NDArray[Any]:
+    """``arr``, no longer writeable (an info entry shared by every step)."""
+    arr.flags.writeable = False
+    return arr
