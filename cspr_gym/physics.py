@@ -50,7 +50,11 @@ P_LENGTH0_1 = 26
 P_CABLE_MODEL = 29
 P_STIFFNESS = 30
 P_DAMPING = 31
-N_PARAMS = 32
+# Derived from the above by pack_params (the same numbers the kernels would compute at every
+# step): r_i²/J_i of each motor, and the anchors' trilateration frame of the forward kinematics.
+P_REFLECTED_1 = 32
+P_FRAME = 35  # e_x (3), e_y (3), e_z (3), then d, i, j (see _forward_kinematics)
+N_PARAMS = 47
 P_GRAVITY = slice(P_GRAVITY_X, P_GRAVITY_X + 3)
 P_ANCHORS = slice(P_ANCHOR_1, P_ANCHOR_1 + 9)
 P_INERTIA = slice(P_INERTIA_1, P_INERTIA_1 + 3)
@@ -89,7 +93,36 @@ def pack_params(params: RobotParams) -> FloatArray:
     out[P_CABLE_MODEL] = 1.0 if params.cable_model == "elastic" else 0.0
     out[P_STIFFNESS] = params.cable_stiffness
     out[P_DAMPING] = params.cable_damping
+    _derive_params(out)
     return out
+
+
+@njit_noalloc
+def _derive_params(prm: FloatArray) -> None:
+    """The derived entries of packed parameters: r_i²/J_i from ``P_REFLECTED_1`` on, and the
+    frame of the anchors from ``P_FRAME`` on (unit vectors e_x from A1 to A2, e_y towards A3 in
+    their plane, e_z = e_x × e_y; d = |A2 - A1|, i and j the coordinates of A3 along e_x, e_y)."""
+    for i in range(3):
+        r = prm[P_RADIUS_1 + i]
+        prm[P_REFLECTED_1 + i] = r * r / prm[P_INERTIA_1 + i]
+    a1, a2, a3 = P_ANCHOR_1, P_ANCHOR_1 + 3, P_ANCHOR_1 + 6  # first index of each anchor
+    ex0, ex1, ex2 = prm[a2] - prm[a1], prm[a2 + 1] - prm[a1 + 1], prm[a2 + 2] - prm[a1 + 2]
+    d = math.sqrt(ex0**2 + ex1**2 + ex2**2)
+    ex0, ex1, ex2 = ex0 / d, ex1 / d, ex2 / d
+    w0, w1, w2 = prm[a3] - prm[a1], prm[a3 + 1] - prm[a1 + 1], prm[a3 + 2] - prm[a1 + 2]
+    i_ = ex0 * w0 + ex1 * w1 + ex2 * w2
+    ey0, ey1, ey2 = w0 - i_ * ex0, w1 - i_ * ex1, w2 - i_ * ex2
+    ny = math.sqrt(ey0**2 + ey1**2 + ey2**2)
+    ey0, ey1, ey2 = ey0 / ny, ey1 / ny, ey2 / ny
+    j_ = ey0 * w0 + ey1 * w1 + ey2 * w2
+    ez0 = ex1 * ey2 - ex2 * ey1
+    ez1 = ex2 * ey0 - ex0 * ey2
+    ez2 = ex0 * ey1 - ex1 * ey0
+    f = P_FRAME
+    prm[f], prm[f + 1], prm[f + 2] = ex0, ex1, ex2
+    prm[f + 3], prm[f + 4], prm[f + 5] = ey0, ey1, ey2
+    prm[f + 6], prm[f + 7], prm[f + 8] = ez0, ez1, ez2
+    prm[f + 9], prm[f + 10], prm[f + 11] = d, i_, j_
 
 
 # =========================================================================================
@@ -320,7 +353,7 @@ def _derivative_rows(
                 uc = o + 1 + c
                 dot = w[u, 0] * w[uc, 0] + w[u, 1] * w[uc, 1] + w[u, 2] * w[uc, 2]
                 w[kr + i, c] = dot / mass
-            w[kr + i, i] += r * r / j_m
+            w[kr + i, i] += prm[P_REFLECTED_1 + i]  # r²/J
         _lcp3(w, kr, cand_mask, w, t_row)
     # Eq. 1: m·p̈ = m·g - Σ T_i·u_i (+ external force)
     g = (gx, gy, gz)
@@ -376,7 +409,7 @@ def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray
             uc = o + 1 + c
             dot = w[u, 0] * w[uc, 0] + w[u, 1] * w[uc, 1] + w[u, 2] * w[uc, 2]
             w[kr + i, c] = dot / mass
-        w[kr + i, i] += r * r / prm[P_INERTIA_1 + i]
+        w[kr + i, i] += prm[P_REFLECTED_1 + i]  # r²/J
     # LCP in Q: v = K·(Q - carried) + rate >= 0, Q >= 0, Q·v = 0
     for i in range(3):
         for c in range(3):
@@ -570,20 +603,12 @@ def _forward_kinematics(angles: FloatArray, prm: FloatArray, out: FloatArray) ->
     l0 = prm[P_LENGTH0_1] - prm[P_RADIUS_1] * angles[0]
     l1 = prm[P_LENGTH0_1 + 1] - prm[P_RADIUS_1 + 1] * angles[1]
     l2 = prm[P_LENGTH0_1 + 2] - prm[P_RADIUS_1 + 2] * angles[2]
-    a1, a2, a3 = P_ANCHOR_1, P_ANCHOR_1 + 3, P_ANCHOR_1 + 6  # first index of each anchor
-    # frame ex, ey, ez on anchor A1
-    ex0, ex1, ex2 = prm[a2] - prm[a1], prm[a2 + 1] - prm[a1 + 1], prm[a2 + 2] - prm[a1 + 2]
-    d = math.sqrt(ex0**2 + ex1**2 + ex2**2)
-    ex0, ex1, ex2 = ex0 / d, ex1 / d, ex2 / d
-    w0, w1, w2 = prm[a3] - prm[a1], prm[a3 + 1] - prm[a1 + 1], prm[a3 + 2] - prm[a1 + 2]
-    i_ = ex0 * w0 + ex1 * w1 + ex2 * w2
-    ey0, ey1, ey2 = w0 - i_ * ex0, w1 - i_ * ex1, w2 - i_ * ex2
-    ny = math.sqrt(ey0**2 + ey1**2 + ey2**2)
-    ey0, ey1, ey2 = ey0 / ny, ey1 / ny, ey2 / ny
-    j_ = ey0 * w0 + ey1 * w1 + ey2 * w2
-    ez0 = ex1 * ey2 - ex2 * ey1
-    ez1 = ex2 * ey0 - ex0 * ey2
-    ez2 = ex0 * ey1 - ex1 * ey0
+    a1 = P_ANCHOR_1
+    f = P_FRAME  # the frame e_x, e_y, e_z on anchor A1 (see _derive_params)
+    ex0, ex1, ex2 = prm[f], prm[f + 1], prm[f + 2]
+    ey0, ey1, ey2 = prm[f + 3], prm[f + 4], prm[f + 5]
+    ez0, ez1, ez2 = prm[f + 6], prm[f + 7], prm[f + 8]
+    d, i_, j_ = prm[f + 9], prm[f + 10], prm[f + 11]
     x = (l0**2 - l1**2 + d * d) / (2.0 * d)
     y = (l0**2 - l2**2 + i_ * i_ + j_ * j_) / (2.0 * j_) - (i_ / j_) * x
     z2 = l0**2 - x * x - y * y

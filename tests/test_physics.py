@@ -311,6 +311,19 @@ def test_forward_kinematics_inverts_inverse_kinematics() -> None:
     np.testing.assert_allclose(physics.forward_kinematics(np.zeros(3), PARAMS), PARAMS.home_position, atol=1e-14)
 
 
+def test_forward_kinematics_with_tilted_anchors() -> None:
+    """The anchors' frame packed once (pack_params) serves any anchor layout, not only the paper's."""
+    params = RobotParams(anchors=((-0.9, 0.8, 0.1), (0.85, 0.9, -0.05), (0.1, -0.8, 0.02)))
+    rng = np.random.default_rng(6)
+    zeros = np.zeros(3)
+    for p in rng.uniform([-0.4, -0.4, -1.5], [0.4, 0.4, -0.3], size=(100, 3)):
+        theta = physics.inverse_kinematics(p, zeros, zeros, params)[0]
+        np.testing.assert_allclose(physics.forward_kinematics(theta, params), p, atol=1e-12)
+    packed = physics.pack_params(params)
+    r, inertia = np.asarray(params.drum_radius), np.asarray(params.motor_inertia)
+    np.testing.assert_array_equal(packed[physics.P_REFLECTED_1 : physics.P_REFLECTED_1 + 3], r * r / inertia)
+
+
 def test_encoder_pose_matches_the_true_pose() -> None:
     rng = np.random.default_rng(5)
     n = 50

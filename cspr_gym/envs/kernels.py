@@ -337,7 +337,7 @@ def packed_sizes(num_envs: int) -> tuple[int, int]:
     return N_SHARED_FLOATS + num_envs * sum(_FLOAT_WIDTHS), N_SHARED_INTS + num_envs * len(INT_BLOCKS)
 
 
-@njit_noalloc
+@njit_noalloc_using(physics)  # the widths come from physics (N_STATE, N_PARAMS): compiled anew when it changes
 def float_block_start(n: int, k: int) -> int:
     """Where the block of entry k of :data:`FLOAT_BLOCKS` starts in a ``floats`` buffer of n robots."""
     start = N_SHARED_FLOATS
