@@ -465,6 +465,30 @@ def test_one_call_step_gives_the_numbers_of_the_separate_kernels() -> None:
         np.testing.assert_array_equal(fused.observation_clipped, split.observation_clipped)
 
 
+def test_one_call_step_writes_every_result_entry() -> None:
+    # the one-call step's result arrays are allocated uninitialized: whatever they held before,
+    # it writes the same numbers (padding 0), here from arrays full of NaN and True
+    from cspr_gym.envs import kernels
+    from cspr_gym.envs.layout import N_FLAG_ROWS, N_FLOAT_ROWS
+
+    sim = Simulation(CSPRVectorEnv(1, preview_steps=1).config, 3)
+    for i in range(3):
+        sim.reset_robot(i, make_reference("circle"))
+    before = sim._floats.copy(), sim._ints.copy()
+    runs = []
+    for fill in (0, 1):
+        sim._floats[:], sim._ints[:] = before
+        results = np.full((3, N_FLOAT_ROWS, 3), np.nan if fill else 0.0)
+        marks = np.full((3, N_FLAG_ROWS, 3), bool(fill))
+        obs = np.full((3, sim._obs_high.shape[0]), np.nan if fill else 0.0, dtype=np.float32)
+        assert kernels.step_robots(
+            0, 3, 0, _actions(1, 3, seed=7)[0].reshape(-1), *sim._fused_args, results, marks, obs
+        )
+        runs.append((results, marks, obs))
+    for x, y in zip(*runs, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_after_autoresets_only_the_reset_robots_are_observed_anew() -> None:
     # a step's observation stands for the robots that did not reset; those that did are observed
     # anew: the same bits as observing every robot again

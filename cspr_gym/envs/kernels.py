@@ -52,6 +52,9 @@ _TRUNCATED = STEP_FLAGS["truncated"].start
 _LEFT = STEP_FLAGS["left_workspace"].start
 _NON_FINITE = STEP_FLAGS["non_finite"].start
 _CLIPPED = STEP_FLAGS["observation_clipped"].start
+# The padding after the last result and flag (rows of 3): written as 0 by the one-call step.
+_FLOAT_PAD = max(sl.stop for sl in STEP_FLOATS.values())
+_FLAG_PAD = max(sl.stop for sl in STEP_FLAGS.values())
 
 
 @njit_noalloc
@@ -383,9 +386,10 @@ def step_robots(
     as the separate calls do (the observation's clipped flags go to the ``observation_clipped``
     column of the flags). The results and flags are ``results`` (N, N_STEP_FLOATS / 3, 3) and
     ``marks`` (N, N_STEP_FLAGS / 3, 3): the (N, N_STEP_FLOATS) and (N, N_STEP_FLAGS) arrays of
-    :mod:`~cspr_gym.envs.layout` in rows of 3 (so that each vector result is one row); ``obs``
-    is (N, D). For one robot they may also be (N_STEP_FLOATS / 3, 3), (N_STEP_FLAGS / 3, 3) and
-    (D,), the arrays the single env returns.
+    :mod:`~cspr_gym.envs.layout` in rows of 3 (so that each vector result is one row), every
+    entry written (they need not be initialized; the padding is 0); ``obs`` is (N, D). For one
+    robot they may also be (N_STEP_FLOATS / 3, 3), (N_STEP_FLAGS / 3, 3) and (D,), the arrays
+    the single env returns.
     ``actions`` are the robots' (N, 3) torques flattened (robot n's at ``3n`` to ``3n + 2``).
     False, before anything moves, if an action is not finite.
     ``floats`` and ``ints`` are the packed buffers of all the robots (see :data:`FLOAT_BLOCKS`)."""
@@ -431,6 +435,12 @@ def step_robots(
             previous[n, i] = torque[n, i]
             torque[n, i] = c
             flags[n, _SATURATED + i] = c != a
+            out[n, _VIOLATION + i] = 0.0  # advance accumulates the worst over the periods
+            flags[n, _SLACK + i] = False
+        for c in range(_FLOAT_PAD, layout.N_STEP_FLOATS):
+            out[n, c] = 0.0
+        for c in range(_FLAG_PAD, layout.N_STEP_FLAGS):
+            flags[n, c] = False
     _advance(
         lo,
         hi,

@@ -444,8 +444,8 @@ class Simulation:
         """:func:`~cspr_gym.envs.kernels.step_robots` on new result arrays: results and flags in
         rows of 3 (see the kernel), the observation."""
         n = self.num_envs
-        results = np.zeros((n, N_FLOAT_ROWS, 3))
-        marks = np.zeros((n, N_FLAG_ROWS, 3), dtype=np.bool_)
+        results = np.empty((n, N_FLOAT_ROWS, 3))  # the kernel writes every entry
+        marks = np.empty((n, N_FLAG_ROWS, 3), dtype=np.bool_)
         obs = np.empty((n, self._obs_high.shape[0]), dtype=np.float32)
         flat = actions if actions.ndim == 1 else actions.reshape(-1)
         threads = self.threads
@@ -470,8 +470,8 @@ class Simulation:
             kernel = self._entries.get(action.dtype)  # only float dtypes are ever added
         flat: FloatArray = action if kernel is not None else self._shaped_actions(action).reshape(-1)  # type: ignore[assignment]
         self.threads.steps += 1  # one robot: one thread, nothing to measure
-        results = np.zeros((N_FLOAT_ROWS, 3))  # one robot's: the arrays it returns
-        marks = np.zeros((N_FLAG_ROWS, 3), dtype=np.bool_)
+        results = np.empty((N_FLOAT_ROWS, 3))  # one robot's: the arrays it returns (the kernel writes every entry)
+        marks = np.empty((N_FLAG_ROWS, 3), dtype=np.bool_)
         obs = np.empty(self._obs_high.shape[0], dtype=np.float32)
         if kernel is not None:  # the types of the arguments are those of the first call, by construction
             done = kernel(0, 1, 0, flat, *self._fused_args, results, marks, obs)
