@@ -103,36 +103,81 @@ class BoundedFeedback(Residual):
         LAPACK solve of Eq. 1 for the PD law's force and the agent's, with numpy's arithmetic,
         operation for operation (tests/test_vec_wrappers.py compares it with the numpy expressions)."""
         obs = np.asarray(observation, dtype=np.float64)
+        base, correction, _ = self._evaluate(obs, action)
+        shape = obs.shape[:-1] + (3,)
+        return base.reshape(shape), correction.reshape(shape)
+
+    def command(self, observation: NDArray[Any], action: NDArray[Any]) -> tuple[NDArray[np.float32], FloatArray]:
+        """The commanded torques as the wrappers send them, ``float32(base + correction)`` (N·m),
+        and the correction (see :meth:`torques`), computed together."""
+        obs = np.asarray(observation, dtype=np.float64)
+        _, correction, command = self._evaluate(obs, action)
+        shape = obs.shape[:-1] + (3,)
+        return command.reshape(shape), correction.reshape(shape)
+
+    def _work(self, k: int) -> tuple[FloatArray, ...]:
+        """Scratch arrays of :meth:`_evaluate` for k rows, allocated once per k (nothing returned
+        lives in them)."""
+        work = self.__dict__.setdefault("_scratch", {})
+        if k not in work:
+            shapes = ((k, 3, 3), (k, 3), (2, k, 3), (k, 3), (k, 3), (k, 3), (8, 3), (2, k, 3))
+            work[k] = tuple(np.empty(shape) for shape in shapes)
+        return work[k]  # type: ignore[no-any-return]
+
+    def _evaluate(self, obs: FloatArray, action: NDArray[Any]) -> tuple[FloatArray, FloatArray, NDArray[np.float32]]:
+        """(base, correction, float32 command) torques (N·m) as (k, 3) rows for the observation rows."""
         rows = np.ascontiguousarray(obs.reshape(-1, obs.shape[-1]))
         k = rows.shape[0]
         actions = np.ascontiguousarray(np.asarray(action, dtype=np.float64).reshape(k, 3))
-        units, feedforward, forces = np.empty((k, 3, 3)), np.empty((k, 3)), np.empty((2, k, 3))
-        pose, speed, accel = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3))
-        outputs = (units, feedforward, forces, pose, speed, accel, np.empty((8, 3)))
-        _feedback_rows(rows, actions, self._columns, self._gains, self._packed, *outputs)
-        if not np.all(np.isfinite(feedforward)):
+        units, feedforward, forces, pose, speed, accel, scratch, tensions = self._work(k)
+        outputs = (units, feedforward, forces, pose, speed, accel, scratch)
+        if not _feedback_rows(rows, actions, self._columns, self._gains, self._packed, *outputs):
             raise np.linalg.LinAlgError("Singular matrix: the structure matrix V(p) is singular")
         # V's columns are the unit vectors, as physics.structure_matrix lays them out (numpy's
         # matmul below rounds differently for another memory layout)
         matrix = np.swapaxes(units, -1, -2)
-        extra = np.asarray(np.linalg.solve(matrix, forces[..., None])[..., 0], dtype=np.float64)  # V·ΔT = -F (Eq. 1)
-        tensions = np.empty((2, k, 3))
-        _projected_rows(feedforward, extra, self.tension_low, self.tension_high, self.projection == "clip", tensions)
+        extra = _solve(matrix, forces)  # V·ΔT = -F (Eq. 1)
+        base, correction, command = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3), dtype=np.float32)
+        clip = self.projection == "clip"
+        if self.motor_motion == "reference":  # Eq. 15 with the reference's motor motion
+            status = _reference_torques_rows(
+                feedforward, extra, self.tension_low, self.tension_high, clip, rows, self._columns, accel,
+                self._packed, tensions, base, correction, command, pose, speed, scratch,
+            )  # fmt: skip
+            if not status:
+                raise ValueError(f"tensions must be finite, got {tensions!r}")
+            return base, correction, command
+        _projected_rows(feedforward, extra, self.tension_low, self.tension_high, clip, tensions)
         if not np.all(np.isfinite(tensions)):  # e.g. an infinite speed reading: as physics.motion_torques says
             raise ValueError(f"tensions must be finite, got {tensions!r}")
-        if self.motor_motion == "reference":  # Eq. 15 with the reference's motor motion
-            pose, speed = (rows[:, c : c + 3] for c in self._columns[2:4])
-            accel = np.concatenate([accel, accel])
-        else:  # Eq. 15 with the acceleration these tensions give at p: m·p̈ = m·g - V·T (Eq. 1)
-            accel = np.concatenate(
-                [accel - (matrix @ (t - feedforward)[..., None])[..., 0] / self.params.mass for t in tensions]
-            )
-        pose, speed = np.concatenate([pose, pose]), np.concatenate([speed, speed])
+        # Eq. 15 with the acceleration these tensions give at p: m·p̈ = m·g - V·T (Eq. 1)
+        accel2 = np.concatenate(
+            [accel - (matrix @ (t - feedforward)[..., None])[..., 0] / self.params.mass for t in tensions]
+        )
+        pose2, speed2 = np.concatenate([pose, pose]), np.concatenate([speed, speed])
         out = np.empty((2 * k, 3))
-        physics.motion_torques_rows(tensions.reshape(2 * k, 3), pose, speed, accel, self._packed, out, np.empty((4, 3)))
-        shape = obs.shape[:-1] + (3,)
-        base, commanded = out[:k].reshape(shape), out[k:].reshape(shape)
-        return base, commanded - base
+        physics.motion_torques_rows(tensions.reshape(2 * k, 3), pose2, speed2, accel2, self._packed, out, scratch[:4])
+        base[:], correction[:] = out[:k], out[k:] - out[:k]
+        command[:] = base + correction
+        return base, correction, command
+
+
+def _solve(matrix: FloatArray, forces: FloatArray) -> FloatArray:
+    """``numpy.linalg.solve(matrix, forces[..., None])[..., 0]``: numpy's LAPACK solve of each
+    stacked system under numpy's error handling (LinAlgError where LAPACK flags a singular
+    system), without numpy's Python checks (the shapes and the dtype are right by construction)."""
+    if _SOLVE is None:
+        return np.asarray(np.linalg.solve(matrix, forces[..., None])[..., 0], dtype=np.float64)
+    with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
+        return _SOLVE(matrix, forces[..., None], signature="dd->d")[..., 0]  # type: ignore[no-any-return]
+
+
+def _singular(err: str, flag: int) -> None:
+    raise np.linalg.LinAlgError("Singular matrix")
+
+
+#: numpy's gufunc behind ``numpy.linalg.solve`` (a private module: None if it moved).
+_SOLVE = getattr(getattr(np.linalg, "_umath_linalg", None), "solve", None)
 
 
 @njit_noalloc_using(physics, wrappers)
@@ -149,13 +194,14 @@ def _feedback_rows(
     velocity: FloatArray,
     accel: FloatArray,
     scratch: FloatArray,
-) -> None:
+) -> bool:
     """Per row n of raw observations: the negated forces (N) of the PD law alone (``forces[0,
     n]``) and with the agent's action (``forces[1, n]``), the unit vectors ``units[n, i]`` from
     anchor i to the mass (the columns of the structure matrix V) and
     the feed-forward tensions (Eq. 1, N) at the measured pose (the reference's for a reading
     that is not finite), that pose and velocity in ``pose[n]``, ``velocity[n]``, and the
-    reference acceleration in ``accel[n]``; ``scratch``: 8 rows.
+    reference acceleration in ``accel[n]``; ``scratch``: 8 rows. False if a feed-forward tension
+    is not finite (V(p) singular).
 
     ``columns``: where position, velocity, reference position, velocity and acceleration start
     in a row; ``gains``: K_p, K_d, the error limit (m), the force of a full action (N).
@@ -186,6 +232,11 @@ def _feedback_rows(
             length = math.sqrt((dx * dx + dy * dy) + dz * dz)
             units[n, i, 0], units[n, i, 1], units[n, i, 2] = dx / length, dy / length, dz / length
     physics._inverse_dynamics_rows(pose, accel, prm, feedforward, scratch)  # Eq. 1
+    for n in range(obs.shape[0]):
+        for i in range(3):
+            if not math.isfinite(feedforward[n, i]):
+                return False
+    return True
 
 
 @njit_noalloc_using(wrappers)
@@ -210,6 +261,57 @@ def _projected_rows(
             for i in range(3):
                 start = _clip(feedforward[n, i], low, high)
                 tensions[j, n, i] = _clip(start + scale * extra[j, n, i], low, high)
+
+
+@njit_noalloc_using(physics, wrappers)
+def _reference_torques_rows(
+    feedforward: FloatArray,
+    extra: FloatArray,
+    low: float,
+    high: float,
+    clip: bool,
+    obs: FloatArray,
+    columns: NDArray[np.int64],
+    accel: FloatArray,
+    prm: FloatArray,
+    tensions: FloatArray,
+    base: FloatArray,
+    correction: FloatArray,
+    command: NDArray[np.float32],
+    pose: FloatArray,
+    velocity: FloatArray,
+    scratch: FloatArray,
+) -> bool:
+    """Row n: the projected tensions (:func:`_projected_rows`) of the PD law alone and with the
+    agent's force into ``tensions[0, n]``, ``tensions[1, n]``, then Eq. 15 with the reference's
+    motor motion (the reference position and velocity of observation row n, the acceleration
+    ``accel[n]``): the PD law's torques ``base[n]`` (N·m), the agent's ``correction[n]`` (the
+    difference) and their sum as float32, ``command[n]``; the reference's pose and velocity are
+    copied to ``pose[n]``, ``velocity[n]``; ``scratch``: 4 rows. False, with
+    nothing after the tensions written, if a tension is not finite (an infinite speed reading).
+
+    The arithmetic of :func:`cspr_gym.physics.motion_torques_rows` on both sets of tensions, and
+    of numpy's subtraction, sum and float32 cast: the same bits."""
+    _projected_rows(feedforward, extra, low, high, clip, tensions)
+    k = obs.shape[0]
+    for j in range(2):
+        for n in range(k):
+            for i in range(3):
+                if not math.isfinite(tensions[j, n, i]):
+                    return False
+    crp, crv = columns[2], columns[3]
+    for n in range(k):
+        for i in range(3):
+            pose[n, i] = obs[n, crp + i]
+            velocity[n, i] = obs[n, crv + i]
+        physics._geometry(pose, n, prm, scratch, 0)
+        for i in range(3):
+            _, speed, acceleration = physics._motor_motion(velocity, accel, n, prm, scratch, i)
+            torque = physics._motor_torque(i, tensions[0, n, i], speed, acceleration, prm)
+            extra_torque = physics._motor_torque(i, tensions[1, n, i], speed, acceleration, prm) - torque
+            base[n, i], correction[n, i] = torque, extra_torque
+            command[n, i] = torque + extra_torque
+    return True
 
 
 class BoundedResidualFeedback(ResidualFeedForward):

@@ -55,6 +55,22 @@ def check_non_negative(name: str, value: float, unit: str | None = None) -> floa
     return v
 
 
+def check_at_most(name: str, value: float, limit: float, unit: str | None = None, hint: str = "") -> float:
+    """``value`` as a float; ValueError naming ``name`` (and its SI ``unit``) unless finite, > 0 and
+    <= ``limit``; ``hint`` (e.g. what to use instead) ends the message."""
+    v = check_positive(name, value, unit)
+    if v > limit:
+        raise ValueError(f"{name} must be <= {limit:g}{_in_unit(unit)}{hint}, got {value!r}")
+    return v
+
+
+#: The stiffest elastic cable (N/m): a 1 m steel cable of 5 mm² is 1e6 N/m; stiffer than this is
+#: an inextensible cable, ``cable_model="rigid"``, and far beyond what the elastic model's explicit
+#: sub-steps integrate (at the paper's drums, 20 RK4 sub-steps of the 2 ms period are stable up to
+#: about 1.5e7 N/m). A huge stiffness would otherwise overflow the tensions inside a step.
+MAX_CABLE_STIFFNESS = 1e9
+
+
 def _per_motor(name: str, value: tuple[float, ...]) -> None:
     if not isinstance(value, (tuple, list, np.ndarray)) or len(value) != 3:
         shown = len(value) if isinstance(value, (tuple, list, np.ndarray)) else repr(value)
@@ -132,7 +148,7 @@ class RobotParams:
     home_position: Vec3 = (0.0, 0.0, -0.5)
     #: Cable model: ``"rigid"`` (paper's assumption) or ``"elastic"`` (spring-damper that only pulls).
     cable_model: Literal["rigid", "elastic"] = "rigid"
-    #: Elastic cables only: axial stiffness of each cable (N/m).
+    #: Elastic cables only: axial stiffness of each cable (N/m), at most :data:`MAX_CABLE_STIFFNESS`.
     cable_stiffness: float = 5e4
     #: Elastic cables only: axial damping of each cable (N·s/m).
     cable_damping: float = 50.0
@@ -141,13 +157,16 @@ class RobotParams:
     #: Highest z of the workspace box (m), below the anchors' plane.
     workspace_z_max: float = -0.05
     _anchor_array: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    _workspace: Workspace = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         check_positive("mass", self.mass)
         check_positive("gravity", self.gravity)
         check_positive("control_period", self.control_period)
         check_positive("coulomb_velocity_scale", self.coulomb_velocity_scale)
-        check_positive("cable_stiffness", self.cable_stiffness)
+        check_at_most(
+            "cable_stiffness", self.cable_stiffness, MAX_CABLE_STIFFNESS, "N/m", "; stiffer: cable_model='rigid'"
+        )
         check_non_negative("cable_damping", self.cable_damping)
         for name in ("motor_inertia", "drum_radius"):
             _per_motor(name, getattr(self, name))
@@ -186,7 +205,15 @@ class RobotParams:
             raise ValueError("workspace_z_max must lie below the anchors (a suspended robot)")
         object.__setattr__(self, "_anchor_array", anchors)
         # Workspace's own validation (z_min < z_max) runs here, at construction.
-        ws = self.workspace
+        ws = Workspace(
+            x_min=float(anchors[:, 0].min()),
+            x_max=float(anchors[:, 0].max()),
+            y_min=float(anchors[:, 1].min()),
+            y_max=float(anchors[:, 1].max()),
+            z_min=self.workspace_z_min,
+            z_max=self.workspace_z_max,
+        )
+        object.__setattr__(self, "_workspace", ws)
         if not ws.contains(home):
             raise ValueError(f"home_position {self.home_position} lies outside the workspace {ws}")
 
@@ -215,16 +242,9 @@ class RobotParams:
 
     @property
     def workspace(self) -> Workspace:
-        """Workspace."""
-        a = self._anchor_array
-        return Workspace(
-            x_min=float(a[:, 0].min()),
-            x_max=float(a[:, 0].max()),
-            y_min=float(a[:, 1].min()),
-            y_max=float(a[:, 1].max()),
-            z_min=self.workspace_z_min,
-            z_max=self.workspace_z_max,
-        )
+        """The box the mass must stay in (m): x and y span the anchors, z from ``workspace_z_min`` to
+        ``workspace_z_max``. Built once (a frozen value)."""
+        return self._workspace
 
     def replace(self, **changes: object) -> RobotParams:
         """A copy with ``changes`` applied (validated again); unknown names are a TypeError."""

@@ -286,10 +286,19 @@ def quintic_timing(tau: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]
     Rest to rest: s' and s'' vanish at both ends.
     """
     t = np.clip(tau, 0.0, 1.0)
-    s = t**3 * (10.0 - 15.0 * t + 6.0 * t**2)
+    s = _quintic(t)
     ds = 30.0 * t**2 * (1.0 - t) ** 2
     dds = 60.0 * t * (1.0 - t) * (1.0 - 2.0 * t)
     return s, ds, dds
+
+
+def quintic_position(tau: FloatArray) -> FloatArray:
+    """s(τ) of :func:`quintic_timing` alone (the same numbers)."""
+    return _quintic(np.clip(tau, 0.0, 1.0))
+
+
+def _quintic(t: FloatArray) -> FloatArray:
+    return t**3 * (10.0 - 15.0 * t + 6.0 * t**2)  # type: ignore[no-any-return]
 
 
 # --- references ---------------------------------------------------------------------------
@@ -338,14 +347,18 @@ class Reference(ABC):
         """
         if self._inside_of == workspace:
             return
-        times = np.linspace(0.0, self.duration, max(int(self.duration / 1e-3), 2))
         low, high = workspace.low, workspace.high
-        for pts in (self.positions(times), self.path.vertices, self.initial_position[None]):
+        timed = None
+        if not self._positions_inside(low, high):  # not sure: the positions every millisecond or so decide
+            timed = self.positions(np.linspace(0.0, self.duration, max(int(self.duration / 1e-3), 2)))
+        for pts in (timed, self.path.vertices, self.initial_position[None]):
+            if pts is None:
+                continue
+            k = _first_outside(np.ascontiguousarray(pts, dtype=np.float64), low, high)
+            if k < 0:  # all inside, so all finite
+                continue
             if not np.all(np.isfinite(pts)):
                 raise ValueError(f"reference {self.name!r} is not finite (NaN or inf) at some time or path point")
-            k = _first_outside(np.ascontiguousarray(pts, dtype=np.float64), low, high)
-            if k < 0:
-                continue
             bad = pts[k]
             raise ValueError(
                 f"reference {self.name!r} leaves the workspace at {np.round(bad, 4).tolist()} m; "
@@ -357,18 +370,42 @@ class Reference(ABC):
         except AttributeError:  # a subclass with __slots__: checked every time
             pass
 
+    def _positions_inside(self, low: FloatArray, high: FloatArray) -> bool:
+        """True if the reference's positions at every time are surely inside the box [low, high]
+        (m), known without evaluating them (e.g. from a box that holds the whole curve, at least
+        :data:`CHECK_MARGIN` inside); False: not known, so :meth:`check_inside` evaluates the
+        positions every millisecond or so. The base class knows nothing; subclasses that can, do."""
+        return False
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, duration={self.duration})"
+
+
+#: How far inside the workspace (m) a box that holds a reference's whole path must be for the
+#: workspace check to pass its positions without evaluating them (Reference._positions_inside).
+#: The positions numpy computes are points of the path up to rounding (a few 1e-16 m here), far
+#: below it: a path whose box is that far inside passes the check evaluated point by point too,
+#: so the check decides as it did (the paths of the same seed are the same).
+CHECK_MARGIN = 1e-9
+
+
+def box_inside(lo: ArrayLike, hi: ArrayLike, low: ArrayLike, high: ArrayLike) -> bool:
+    """True if the box [lo, hi] lies :data:`CHECK_MARGIN` inside the box [low, high] (m) (False
+    for NaN)."""
+    values = (np.ravel(lo).tolist(), np.ravel(hi).tolist(), np.ravel(low).tolist(), np.ravel(high).tolist())
+    corners = zip(*values, strict=True)
+    return all(a >= la + CHECK_MARGIN and b <= hb - CHECK_MARGIN for a, b, la, hb in corners)
 
 
 @njit_noalloc
 def _first_outside(points: FloatArray, low: FloatArray, high: FloatArray) -> int:
     """Index of the first point (row) outside the box [low, high] (bounds included; NaN is
     outside), or -1: :meth:`Workspace.contains` for a check that stops at the first one."""
+    x0, y0, z0, x1, y1, z1 = low[0], low[1], low[2], high[0], high[1], high[2]
     for k in range(points.shape[0]):
-        for a in range(3):
-            if not (points[k, a] >= low[a] and points[k, a] <= high[a]):
-                return k
+        x, y, z = points[k, 0], points[k, 1], points[k, 2]
+        if not (x >= x0 and x <= x1 and y >= y0 and y <= y1 and z >= z0 and z <= z1):
+            return k
     return -1
 
 
@@ -408,6 +445,9 @@ class Hold(Reference):
         shape = np.shape(t) + (3,)
         return np.broadcast_to(self.point, shape).copy(), np.zeros(shape), np.zeros(shape)
 
+    def _positions_inside(self, low: FloatArray, high: FloatArray) -> bool:
+        return bool(np.all((self.point >= low) & (self.point <= high)))  # the one position, exactly
+
 
 class Step(Reference):
     """Position step: the mass rests at ``start``; at t = 0 the reference jumps to ``target``.
@@ -439,6 +479,10 @@ class Step(Reference):
         assert self.step_to is not None
         shape = np.shape(t) + (3,)
         return np.broadcast_to(self.step_to, shape).copy(), np.zeros(shape), np.zeros(shape)
+
+    def _positions_inside(self, low: FloatArray, high: FloatArray) -> bool:
+        point = np.asarray(self.step_to)  # the one position, compared exactly
+        return bool(np.all((point >= low) & (point <= high)))
 
 
 CurveFn = Callable[[FloatArray], tuple[FloatArray, FloatArray, FloatArray]]
@@ -506,7 +550,15 @@ class TimedPath(Reference):
     def positions(self, t: ArrayLike) -> FloatArray:
         """Position at time(s) t, ``(..., 3)`` (the curve's positions only)."""
         tau = (np.asarray(t, dtype=float) - self.rest_before) / self.motion_time
-        return self._curve_positions(quintic_timing(tau)[0])
+        return self._curve_positions(quintic_position(tau))
+
+    def _positions_inside(self, low: FloatArray, high: FloatArray) -> bool:
+        # the positions are points of the curve: inside if a box that holds the curve is
+        bounds = getattr(self.curve, "bounds", None)
+        if not callable(bounds):
+            return False
+        lo, hi = bounds()
+        return box_inside(lo, hi, low, high)
 
 
 @dataclass(frozen=True)
@@ -533,6 +585,17 @@ class CircleCurve:
         ddp = -self.radius * span**2 * np.stack([cos, sin, zero], axis=-1)
         return p, dp, ddp
 
+    def position(self, s: FloatArray) -> FloatArray:
+        """c(s) alone (the same numbers as the first of :meth:`__call__`)."""
+        phi = self.start_angle + 2.0 * math.pi * self.turns * np.asarray(s, dtype=float)
+        circle = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=-1)
+        return np.asarray(self.centre) + self.radius * circle  # type: ignore[no-any-return]
+
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Low and high corner of a box that holds the curve (m): the whole circle's."""
+        centre, reach = np.asarray(self.centre, dtype=float), np.array([self.radius, self.radius, 0.0])
+        return centre - reach, centre + reach
+
 
 @dataclass(frozen=True)
 class GeronoCurve:
@@ -558,6 +621,17 @@ class GeronoCurve:
         ddp = a * span**2 * np.stack([-cos, -2.0 * sin2, zero], axis=-1)
         return p, dp, ddp
 
+    def position(self, s: FloatArray) -> FloatArray:
+        """c(s) alone (the same numbers as the first of :meth:`__call__`)."""
+        phi = self.start_angle + 2.0 * math.pi * np.asarray(s, dtype=float)
+        loop = np.stack([np.cos(phi), 0.5 * np.sin(2 * phi), np.zeros_like(phi)], axis=-1)
+        return np.asarray(self.centre) + self.alpha * loop  # type: ignore[no-any-return]
+
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Low and high corner of a box that holds the curve (m): |x - x_c| <= α, |y - y_c| <= α/2."""
+        centre, reach = np.asarray(self.centre, dtype=float), np.array([self.alpha, 0.5 * self.alpha, 0.0])
+        return centre - reach, centre + reach
+
 
 @dataclass(frozen=True)
 class LineCurve:
@@ -577,6 +651,11 @@ class LineCurve:
         s3 = np.asarray(s, dtype=float)[..., None]
         shape = s3.shape[:-1] + (3,)
         return a + s3 * (b - a), np.broadcast_to(b - a, shape).copy(), np.zeros(shape)
+
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Low and high corner of a box that holds the segment (m)."""
+        ends = np.array([self.start, self.end], dtype=float)
+        return ends.min(axis=0), ends.max(axis=0)
 
 
 class SplineCurve:
@@ -604,12 +683,34 @@ class SplineCurve:
         """c(s) at s ∈ [0, 1] alone."""
         return self._evaluate(s, 0)
 
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Low and high corner of a box that holds the curve (m): each cubic piece lies in the convex
+        hull of its four Bézier control points (:func:`_spline_box`)."""
+        box = np.empty((2, 3))
+        _spline_box(self._coefficients[0], self._breaks, box)
+        return box[0], box[1]
+
     def _evaluate(self, s: FloatArray, derivative: int) -> FloatArray:
         arr = np.asarray(s, dtype=np.float64)
         flat = np.ascontiguousarray(arr.ravel())
         values = np.empty((flat.shape[0], 3))
         _piecewise_polynomial(self._coefficients[derivative], self._breaks, flat, values)
         return values.reshape(arr.shape + (3,))
+
+
+@njit_noalloc
+def _spline_box(c: FloatArray, breaks: FloatArray, box: FloatArray) -> None:
+    """``box[0]``, ``box[1]``: the low and high corner of the Bézier control points of the cubic
+    pieces ``c`` (scipy's ``PPoly`` layout) between ``breaks``: a box that holds the curve."""
+    for a in range(3):
+        box[0, a], box[1, a] = math.inf, -math.inf
+    for i in range(c.shape[1]):
+        h = breaks[i + 1] - breaks[i]
+        for a in range(3):  # the piece e + c·d + b·d² + a·d³, d = h·u, in Bernstein form
+            e, lin, quad = c[3, i, a], c[2, i, a] * h, c[1, i, a] * h * h
+            for point in (e, e + lin / 3.0, e + 2.0 * lin / 3.0 + quad / 3.0, e + lin + quad + c[0, i, a] * h * h * h):
+                box[0, a] = min(box[0, a], point)
+                box[1, a] = max(box[1, a], point)
 
 
 @njit_noalloc

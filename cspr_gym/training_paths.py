@@ -43,7 +43,9 @@ from cspr_gym.references import (
     SplineCurve,
     Step,
     TimedPath,
+    box_inside,
     is_feasible,
+    quintic_position,
     quintic_timing,
 )
 from cspr_gym.wrappers import wrapper_specs
@@ -110,6 +112,19 @@ class MoveSequence(Reference):
         a = np.where(before, 0.0, (dds / duration**2)[..., None] * delta)
         return p, v, a
 
+    def positions(self, t: ArrayLike) -> FloatArray:
+        """Position at time(s) t, ``(..., 3)``: the first of :meth:`sample` alone (the same numbers)."""
+        tt = np.asarray(t, dtype=float)
+        k = np.clip(np.searchsorted(self.starts, tt, side="right") - 1, 0, len(self.move_times) - 1)
+        s = quintic_position((tt - self.starts[k]) / self.move_times[k])
+        delta = self.waypoints[k + 1] - self.waypoints[k]
+        before = (tt < self.starts[0])[..., None]
+        return np.where(before, self.waypoints[0], self.waypoints[k] + s[..., None] * delta)
+
+    def _positions_inside(self, low: FloatArray, high: FloatArray) -> bool:
+        # every position is on a segment between two waypoints: inside if their box is
+        return box_inside(self.waypoints.min(axis=0), self.waypoints.max(axis=0), low, high)
+
 
 @dataclass(frozen=True)
 class TrainingPathConfig:
@@ -154,24 +169,30 @@ class TrainingPathConfig:
 
 def _spline(
     rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams, times: tuple[float, float]
-) -> Reference:
+) -> TimedPath:
+    """A random spline path, its workspace not checked yet."""
     lo, hi = cfg.box()
     k = int(rng.integers(3, 6))
     waypoints = rng.uniform(lo, hi, size=(k, 3))
     if np.any(np.linalg.norm(np.diff(waypoints, axis=0), axis=1) < 0.05):
         raise ValueError("waypoints too close")
-    return TimedPath(SplineCurve(waypoints), float(rng.uniform(*times)), 1.0, 1.0, prm.workspace, "training-spline")
+    curve = SplineCurve(waypoints)
+    return TimedPath(curve, float(rng.uniform(*times)), 1.0, 1.0, name="training-spline", check_workspace=False)
 
 
 def _smooth(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
     ref = _spline(rng, cfg, prm, (2.0, 6.0))
+    # the feasibility first: it rejects most draws, and costs less than the workspace check
     if not is_feasible(ref, prm, RandomPathConfig().tension_margin):
         raise ValueError("not feasible")
+    ref.check_inside(prm.workspace)
     return ref
 
 
 def _fast(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
-    return _spline(rng, cfg, prm, (1.5, 4.0))
+    ref = _spline(rng, cfg, prm, (1.5, 4.0))
+    ref.check_inside(prm.workspace)
+    return ref
 
 
 def _curves(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:

@@ -79,8 +79,8 @@ class VecResidualFeedForward(VecEnvWrapper):
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != (self.num_envs, 3) or not np.all(np.isfinite(a)):
             raise ValueError(f"actions must be finite numbers in [-1, 1] of shape ({self.num_envs}, 3), got {a!r}")
-        feedforward, self._correction = self.residual.torques(self._last_obs, a)
-        self.venv.step_async((feedforward + self._correction).astype(np.float32))
+        command, self._correction = self.residual.command(self._last_obs, a)
+        self.venv.step_async(command)
 
     def step_wait(self) -> VecEnvStepReturn:
         """Step; the observations (reset ones for robots that ended) base the next actions."""
@@ -187,17 +187,17 @@ class VecAliveBonus(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step and add the bonus or the penalty."""
         obs, rewards, dones, infos = self.venv.step_wait()
-        terminated = np.array(
-            [bool(d) and not info.get("TimeLimit.truncated", False) for d, info in zip(dones, infos, strict=True)]
-        )
-        extra = np.where(terminated, -self.termination_penalty, self.bonus)
+        extra = np.full(len(infos), self.bonus)
+        for i in np.flatnonzero(dones):
+            if not infos[i].get("TimeLimit.truncated", False):  # terminated, not truncated
+                extra[i] = -self.termination_penalty
         return obs, np.asarray(rewards) + extra, dones, infos
 
 
-def _info_column(infos: list[dict[str, Any]], key: str) -> NDArray[Any]:
-    """Each robot's ``info[key]`` as one array; ValueError if the base env left it out."""
+def _info_column(infos: list[dict[str, Any]], key: str) -> list[Any]:
+    """Each robot's ``info[key]``; ValueError if the base env left it out."""
     try:
-        return np.array([info[key] for info in infos])
+        return [info[key] for info in infos]
     except KeyError:
         raise ValueError(
             f"the wrapped VecEnv gives no info[{key!r}]: build CSPRVecEnv with info_keys including it "
@@ -223,10 +223,11 @@ class VecLogTrackingReward(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step; swap each robot's tracking term (math.log1p, as the single wrapper: the same bits)."""
         obs, rewards, dones, infos = self.venv.step_wait()
-        errors = _info_column(infos, "tracking_error").tolist()
-        tracking = _info_column(infos, "reward_tracking").tolist()
+        errors = np.array(_info_column(infos, "tracking_error"), dtype=np.float64).tolist()
+        tracking = np.array(_info_column(infos, "reward_tracking"), dtype=np.float64).tolist()
+        weight, scale = self.weight, self.scale
         shaped = [
-            r - t - self.weight * math.log1p(e / self.scale) if math.isfinite(e) else r
+            r - t - weight * math.log1p(e / scale) if math.isfinite(e) else r
             for r, t, e in zip(np.asarray(rewards, dtype=np.float64).tolist(), tracking, errors, strict=True)
         ]
         return obs, np.array(shaped), dones, infos
@@ -250,8 +251,8 @@ class VecPlantBoundsCost(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step and charge each robot's plant bound violation and slack."""
         obs, rewards, dones, infos = self.venv.step_wait()
-        cost = _info_column(infos, "cost").astype(np.float64)
-        slack = np.any(_info_column(infos, "slack").reshape(len(infos), -1), axis=-1).astype(np.float64)
+        cost = np.array(_info_column(infos, "cost"), dtype=np.float64)
+        slack = np.array(_info_column(infos, "slack")).reshape(len(infos), -1).any(axis=-1).astype(np.float64)
         charge = self.weight * cost + self.slack_penalty * slack
         return obs, np.asarray(rewards, dtype=np.float64) - charge, dones, infos
 

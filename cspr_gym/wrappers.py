@@ -115,6 +115,12 @@ class Residual:
             extra_tensions = np.clip(extra_tensions, self.params.tension_min - t_ff, self.params.tension_max - t_ff)
         return torque, self.radius * extra_tensions  # r·ΔT (Eq. 15)
 
+    def command(self, observation: NDArray[Any], action: NDArray[Any]) -> tuple[NDArray[np.float32], FloatArray]:
+        """The commanded torques as the wrappers send them, ``float32(feed-forward + correction)``
+        (N·m), and the correction (see :meth:`torques`)."""
+        feedforward, correction = self.torques(observation, action)
+        return (feedforward + correction).astype(np.float32), correction
+
 
 class ResidualFeedForward(gym.Wrapper[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], Any]):
     """The agent corrects the nominal inverse-dynamics feed-forward instead of commanding raw torques.
@@ -158,8 +164,8 @@ class ResidualFeedForward(gym.Wrapper[NDArray[np.float32], NDArray[np.float32], 
         a = np.asarray(action, dtype=np.float64)
         if a.size != 3 or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be 3 finite numbers in [-1, 1], got {a.tolist()}")
-        feedforward, correction = self.residual.torques(self._last_obs, a)
-        obs, reward, terminated, truncated, info = self.env.step((feedforward + correction).astype(np.float32))
+        command, correction = self.residual.command(self._last_obs, a)
+        obs, reward, terminated, truncated, info = self.env.step(command)
         info["residual_torque"] = correction
         self._last_obs = obs
         return obs, reward, terminated, truncated, info
@@ -283,9 +289,15 @@ class TrackingFeatures:
         parts: FloatArray = np.empty((k, self._parts))
         kept = np.empty((k, self.size - self._parts))
         _feature_rows(raw, self._columns, self._limits, self.integral, state, which, self._kept, parts, kept)
-        if self.resolution is not None:  # symlog, with numpy's log1p (a compiled one rounds differently)
-            parts = np.sign(parts) * np.log1p(np.abs(parts) / self._scales)
-        return np.concatenate([parts, kept], axis=-1).astype(np.float32).reshape(obs.shape[:-1] + (self.size,))
+        features = np.empty((k, self.size), dtype=np.float32)
+        if self.resolution is None:
+            _float32_rows(parts, kept, features)
+        else:  # symlog, with numpy's log1p (a compiled one rounds differently)
+            logs = np.abs(parts)
+            np.divide(logs, self._scales, out=logs)
+            np.log1p(logs, out=logs)
+            _symlog_rows(parts, logs, kept, features)
+        return features.reshape(obs.shape[:-1] + (self.size,))
 
 
 @njit_noalloc
@@ -322,6 +334,31 @@ def _feature_rows(
                 parts[n, 6 + a] = state[r, a]
         for j in range(kept_columns.shape[0]):
             kept[n, j] = _clip(_finite(obs[n, kept_columns[j]]), -_KEEP_LIMIT, _KEEP_LIMIT)
+
+
+@njit_noalloc
+def _float32_rows(parts: FloatArray, kept: FloatArray, features: NDArray[np.float32]) -> None:
+    """``features[n]``: row n of ``parts`` then of ``kept``, as float32 (numpy's rounding)."""
+    width = parts.shape[1]
+    for n in range(parts.shape[0]):
+        for j in range(width):
+            features[n, j] = parts[n, j]
+        for j in range(kept.shape[1]):
+            features[n, width + j] = kept[n, j]
+
+
+@njit_noalloc
+def _symlog_rows(parts: FloatArray, logs: FloatArray, kept: FloatArray, features: NDArray[np.float32]) -> None:
+    """``features[n]``: ``numpy.sign(parts[n])·logs[n]`` (logs = log1p(|parts|/r)), then ``kept[n]``,
+    as float32: the arithmetic of numpy's sign, product and cast."""
+    width = parts.shape[1]
+    for n in range(parts.shape[0]):
+        for j in range(width):
+            x = parts[n, j]
+            sign = 1.0 if x > 0.0 else (-1.0 if x < 0.0 else (0.0 if x == 0.0 else x))
+            features[n, j] = sign * logs[n, j]
+        for j in range(kept.shape[1]):
+            features[n, width + j] = kept[n, j]
 
 
 #: numpy.nan_to_num's value for an infinite float64.

@@ -92,6 +92,8 @@ INF = float("inf")
         ({"torque_limit": NAN}, r"^torque_limit must be a finite number"),
         ({"cable_model": "rubber"}, r"^cable_model must be 'rigid' or 'elastic', got 'rubber'"),
         ({"cable_stiffness": 0.0}, r"^cable_stiffness must be > 0"),
+        # a huge stiffness overflowed the tensions inside a step (a reward of -inf, a non-finite state)
+        ({"cable_stiffness": 1e300}, r"^cable_stiffness must be <= 1e\+09 \(N/m\); stiffer: cable_model='rigid'"),
         ({"cable_damping": -1.0}, r"^cable_damping must be >= 0"),
         ({"anchors": ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0))}, r"^anchors must be three 3-D points, shape \(3, 3\)"),
         ({"anchors": ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0))}, r"^anchors must be three 3-D points, shape \(3, 3\)"),

@@ -189,6 +189,55 @@ def test_path_outside_workspace_raises_at_construction(build: object, message: s
         build()  # type: ignore[operator]
 
 
+def _curves() -> list[object]:
+    rng = np.random.default_rng(5)
+    splines = [R.SplineCurve(rng.uniform([-0.35, -0.25, -1.3], [0.35, 0.45, -0.4], (k, 3))) for k in (2, 3, 4, 5, 5)]
+    return [
+        *splines,
+        R.CircleCurve((0.1, 0.0, -0.8), 0.3, 1.0, turns=1.3),
+        R.GeronoCurve((0.0, 0.1, -0.9), 0.4, 2.0),
+        R.LineCurve((0.2, -0.1, -0.5), (-0.3, 0.2, -1.4)),
+    ]
+
+
+@pytest.mark.parametrize("curve", _curves())
+def test_curve_bounds_hold_the_curve(curve: object) -> None:
+    lo, hi = curve.bounds()  # type: ignore[attr-defined]
+    points = (
+        curve.position(np.linspace(0.0, 1.0, 20001))
+        if hasattr(curve, "position")
+        else curve(np.linspace(0, 1, 20001))[0]
+    )  # type: ignore[operator, attr-defined]
+    assert np.all(points >= lo - 1e-12) and np.all(points <= hi + 1e-12)
+    assert np.all(lo > points.min(axis=0) - 0.3) and np.all(hi < points.max(axis=0) + 0.3)  # and not far off
+
+
+def test_workspace_check_skips_the_positions_only_where_the_box_is_inside(monkeypatch: pytest.MonkeyPatch) -> None:
+    def evaluated(self: R.TimedPath, t: object) -> object:
+        raise AssertionError("the positions were evaluated")
+
+    monkeypatch.setattr(R.TimedPath, "positions", evaluated)
+    for curve in _curves():  # boxes well inside the workspace: nothing to evaluate
+        R.TimedPath(curve, 2.0, name="inside")  # type: ignore[arg-type]
+    # this quarter circle stays inside, the whole circle's box does not: its positions decide
+    quarter = R.CircleCurve((0.7, 0.0, -0.8), 0.3, 0.75 * math.pi, turns=0.25)
+    with pytest.raises(AssertionError, match="the positions were evaluated"):
+        R.TimedPath(quarter, 2.0, name="quarter")
+    monkeypatch.undo()
+    R.TimedPath(quarter, 2.0, name="quarter")  # inside, as its positions say
+    ws = PARAMS.workspace
+    for offset in (-1e-6, -1e-9, -2e-16, 0.0, 2e-16, 1e-9, 1e-6):  # circles at the wall x_max = 0.89 m
+        ref = R.TimedPath(R.CircleCurve((0.59 + offset, 0.0, -0.8), 0.3, 0.0), 2.0, name="wall", check_workspace=False)
+        points = ref.positions(np.linspace(0.0, ref.duration, int(ref.duration / 1e-3)))
+        inside = bool(np.all(ws.contains(points)) and np.all(ws.contains(ref.path.vertices)))
+        try:
+            ref.check_inside(ws)
+            passed = True
+        except ValueError:
+            passed = False
+        assert passed == inside, offset
+
+
 def test_make_reference_checks_the_robot_workspace() -> None:
     low = RobotParams(home_position=(0.0, 0.0, -1.0), workspace_z_max=-0.6)
     with pytest.raises(ValueError, match=r"reference 'circle' leaves the workspace"):

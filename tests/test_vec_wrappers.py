@@ -248,6 +248,10 @@ def test_compiled_bounded_feedback_is_numpys_arithmetic(projection: str, motor_m
         law.torques(observations, actions), _bounded_feedback_in_numpy(law, observations, actions), strict=True
     ):
         np.testing.assert_array_equal(got, want)
+    base, correction = law.torques(observations, actions)
+    command, also = law.command(observations, actions)  # what the wrappers send, computed together
+    np.testing.assert_array_equal(command, (base + correction).astype(np.float32))
+    np.testing.assert_array_equal(also, correction)
     for k in range(0, 300, 7):  # one observation at a time, as the single-env wrapper and RLController call it
         for got, want in zip(
             law.torques(observations[k], actions[k]),

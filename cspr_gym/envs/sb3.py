@@ -87,16 +87,18 @@ class CSPRVecEnv(VecEnv):
         self._actions = None
         obs = np.array(obs)
         dones = np.logical_or(terminated, truncated)
+        # SB3's TimeLimit.truncated (False where the episode goes on), then the terminal observation
+        limits = np.logical_and(truncated, np.logical_not(terminated)).tolist()
         info_list = _info_list(infos, self.num_envs, self.info_keys)
-        for i in np.flatnonzero(dones):
-            info_list[i]["terminal_observation"] = obs[i].copy()
-            info_list[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-        for i in np.flatnonzero(~dones):
-            info_list[i]["TimeLimit.truncated"] = False
+        for info, limit in zip(info_list, limits, strict=True):
+            info["TimeLimit.truncated"] = limit
         if dones.any():
+            ended = np.flatnonzero(dones)
+            for i in ended:
+                info_list[i]["terminal_observation"] = obs[i].copy()
             reset_obs, reset_infos = self.venv.reset(options={"reset_mask": dones})
             obs[dones] = np.asarray(reset_obs)[dones]
-            for i, info in zip(np.flatnonzero(dones), _info_list(reset_infos, self.num_envs, None, dones), strict=True):
+            for i, info in zip(ended, _info_list(reset_infos, self.num_envs, None, dones), strict=True):
                 self.reset_infos[i] = info
         return obs, np.asarray(rewards, dtype=self.reward_dtype), dones, info_list
 
@@ -141,6 +143,9 @@ def _info_list(
     ``keys``: the entries to keep (None: all); ``rows``: only these robots (default: all).
     """
     names = [k for k in infos if not k.startswith("_") and (keys is None or k in keys)]
-    columns = {k: (infos[k].tolist() if infos[k].ndim == 1 else list(infos[k]), infos[f"_{k}"]) for k in names}
-    selected = range(num_envs) if rows is None else np.flatnonzero(rows)
-    return [{k: values[i] for k, (values, mask) in columns.items() if mask[i]} for i in selected]
+    selected = range(num_envs) if rows is None else np.flatnonzero(rows).tolist()
+    columns = [infos[k].tolist() if infos[k].ndim == 1 else list(infos[k]) for k in names]
+    masks = [infos[f"_{k}"] for k in names]
+    if all(mask.all() for mask in {id(mask): mask for mask in masks}.values()):  # every robot has every entry
+        return [dict(zip(names, [values[i] for values in columns], strict=True)) for i in selected]
+    return [{k: values[i] for k, values, mask in zip(names, columns, masks, strict=True) if mask[i]} for i in selected]
