@@ -223,8 +223,8 @@ class VecLogTrackingReward(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step; swap each robot's tracking term (math.log1p, as the single wrapper: the same bits)."""
         obs, rewards, dones, infos = self.venv.step_wait()
-        errors = np.array(_info_column(infos, "tracking_error"), dtype=np.float64).tolist()
-        tracking = np.array(_info_column(infos, "reward_tracking"), dtype=np.float64).tolist()
+        errors = [float(e) for e in _info_column(infos, "tracking_error")]
+        tracking = [float(t) for t in _info_column(infos, "reward_tracking")]
         weight, scale = self.weight, self.scale
         shaped = [
             r - t - weight * math.log1p(e / scale) if math.isfinite(e) else r

@@ -142,10 +142,16 @@ def _info_list(
 
     ``keys``: the entries to keep (None: all); ``rows``: only these robots (default: all).
     """
-    names = [k for k in infos if not k.startswith("_") and (keys is None or k in keys)]
-    selected = range(num_envs) if rows is None else np.flatnonzero(rows).tolist()
+    if keys is None:
+        names = [k for k in infos if not k.startswith("_")]
+    else:
+        names = [k for k in keys if k in infos]
     columns = [infos[k].tolist() if infos[k].ndim == 1 else list(infos[k]) for k in names]
     masks = [infos[f"_{k}"] for k in names]
-    if all(mask.all() for mask in {id(mask): mask for mask in masks}.values()):  # every robot has every entry
-        return [dict(zip(names, [values[i] for values in columns], strict=True)) for i in selected]
+    if all(all(mask.tolist()) for mask in {id(mask): mask for mask in masks}.values()):  # every robot, every entry
+        rows_of_values = list(zip(*columns, strict=True)) if names else [()] * num_envs
+        if rows is not None:
+            rows_of_values = [rows_of_values[i] for i in np.flatnonzero(rows).tolist()]
+        return [dict(zip(names, values, strict=False)) for values in rows_of_values]  # of one length
+    selected = range(num_envs) if rows is None else np.flatnonzero(rows).tolist()
     return [{k: values[i] for k, values, mask in zip(names, columns, masks, strict=True) if mask[i]} for i in selected]
