@@ -30,7 +30,9 @@ room to find.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -52,43 +54,76 @@ PROJECTIONS = ("clip", "scale")
 MOTOR_MOTIONS = ("reference", "measured")
 
 
+@dataclass(frozen=True)
+class BoundedFeedbackOptions:
+    """The options of :class:`BoundedFeedback` and of its wrappers (:class:`BoundedResidualFeedback`,
+    ``cspr_gym.vec_wrappers.VecBoundedResidualFeedback``), with their defaults;
+    :class:`BoundedFeedback` checks their values."""
+
+    #: The force of a full action (N, per axis).
+    limit: float = 20.0
+    #: Bandwidth ω of the PD law (rad/s): ``K_p = 3mω²``, ``K_d = 3mω``.
+    bandwidth: float = 10.0
+    #: The commanded tensions stay this far above T_min (N).
+    margin_low: float = 1.0
+    #: The commanded tensions stay this far below T_max (N).
+    margin_high: float = 5.0
+    #: How the tensions are kept feasible, one of :data:`PROJECTIONS`.
+    projection: str = "clip"
+    #: The motor motion of Eq. 15, one of :data:`MOTOR_MOTIONS`.
+    motor_motion: str = "reference"
+    #: The longest position error the PD law acts on (m).
+    error_limit: float = 0.2
+
+    @classmethod
+    def of(cls, options: BoundedFeedbackOptions | None = None, **changes: Any) -> BoundedFeedbackOptions:
+        """``options`` (default: the defaults) with ``changes`` by field name (a wrapper's keyword
+        arguments, e.g. from a hyperparameter file); ValueError for a name that is not an option."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(changes) - set(names))
+        if unknown:
+            raise ValueError(f"unknown bounded-feedback option(s) {unknown}; expected some of {names}")
+        if options is not None and not isinstance(options, cls):
+            raise ValueError(f"options must be a BoundedFeedbackOptions, got {type(options).__name__}")
+        return dataclasses.replace(options or cls(), **changes)
+
+
 class BoundedFeedback(Residual):
     """Action in [-1, 1]³ → motor torques (N·m): bounded PD law plus the agent's force (see the module).
 
-    Arguments: the nominal robot, the env's ``observation_structure``, ``limit`` (N, the force of
-    a full action), ``bandwidth`` ω (rad/s) of the PD law, ``K_p = 3mω²``, ``K_d = 3mω`` (the
-    PID's pole-placement gains without the integral, which the agent supplies from its observed
-    integral of the error), the tension margins (N) of the projection, ``projection`` (one of
-    :data:`PROJECTIONS`), ``motor_motion`` (one of :data:`MOTOR_MOTIONS`) and ``error_limit`` (m),
-    the longest position error the PD law acts on.
+    Arguments: the nominal robot, the env's ``observation_structure``, and the
+    :class:`BoundedFeedbackOptions` (``options``, and/or its fields by name): ``limit`` (N, the
+    force of a full action), ``bandwidth`` ω (rad/s) of the PD law, ``K_p = 3mω²``, ``K_d = 3mω``
+    (the PID's pole-placement gains without the integral, which the agent supplies from its
+    observed integral of the error), the tension margins (N) of the projection, ``projection``
+    (one of :data:`PROJECTIONS`), ``motor_motion`` (one of :data:`MOTOR_MOTIONS`) and
+    ``error_limit`` (m), the longest position error the PD law acts on.
     """
 
     def __init__(
         self,
         params: RobotParams,
         observation_structure: dict[str, slice],
-        limit: float = 20.0,
-        bandwidth: float = 10.0,
-        margin_low: float = 1.0,
-        margin_high: float = 5.0,
-        projection: str = "clip",
-        motor_motion: str = "reference",
-        error_limit: float = 0.2,
+        options: BoundedFeedbackOptions | None = None,
+        **changes: Any,
     ) -> None:
-        super().__init__(params, observation_structure, mode="force", limit=limit, bound_tensions=True)
-        self.error_limit = check_positive("error_limit", error_limit, "m")
-        w = check_positive("bandwidth", bandwidth, "rad/s")
+        opts = BoundedFeedbackOptions.of(options, **changes)
+        #: The options (checked).
+        self.options = opts
+        super().__init__(params, observation_structure, mode="force", limit=opts.limit, bound_tensions=True)
+        self.error_limit = check_positive("error_limit", opts.error_limit, "m")
+        w = check_positive("bandwidth", opts.bandwidth, "rad/s")
         self.kp, self.kd = 3.0 * params.mass * w**2, 3.0 * params.mass * w
-        self.tension_low = params.tension_min + check_non_negative("margin_low", margin_low, "N")
-        self.tension_high = params.tension_max - check_non_negative("margin_high", margin_high, "N")
+        self.tension_low = params.tension_min + check_non_negative("margin_low", opts.margin_low, "N")
+        self.tension_high = params.tension_max - check_non_negative("margin_high", opts.margin_high, "N")
         if self.tension_low >= self.tension_high:
             raise ValueError(f"the margins leave no tensions: [{self.tension_low}, {self.tension_high}] N is empty")
-        if projection not in PROJECTIONS:
-            raise ValueError(f"projection must be one of {PROJECTIONS}, got {projection!r}")
-        if motor_motion not in MOTOR_MOTIONS:
-            raise ValueError(f"motor_motion must be one of {MOTOR_MOTIONS}, got {motor_motion!r}")
-        self.projection = projection
-        self.motor_motion = motor_motion
+        if opts.projection not in PROJECTIONS:
+            raise ValueError(f"projection must be one of {PROJECTIONS}, got {opts.projection!r}")
+        if opts.motor_motion not in MOTOR_MOTIONS:
+            raise ValueError(f"motor_motion must be one of {MOTOR_MOTIONS}, got {opts.motor_motion!r}")
+        self.projection = opts.projection
+        self.motor_motion = opts.motor_motion
         s = observation_structure
         names = ("position", "velocity", "reference_position", "reference_velocity", "reference_acceleration")
         self._columns = np.array([s[name].start for name in names], dtype=np.int64)
@@ -320,32 +355,20 @@ class BoundedResidualFeedback(ResidualFeedForward):
     Action: `Box(-1, 1, (3,), float32)`, a force of up to ``limit`` N per axis; the commanded
     tensions stay in [T_min + margin_low, T_max - margin_high]. Observations, rewards and
     ``info`` pass through; ``info["residual_torque"]`` is the agent's part of the torques (N·m).
-    Wrap it directly around the env (it needs the raw observation).
+    Wrap it directly around the env (it needs the raw observation). Arguments: the
+    :class:`BoundedFeedbackOptions` (``options``, and/or its fields by name, as a hyperparameter
+    file's ``env_wrapper`` gives them).
     """
 
     def __init__(
         self,
         env: gym.Env[NDArray[np.float32], NDArray[np.float32]],
-        limit: float = 20.0,
-        bandwidth: float = 10.0,
-        margin_low: float = 1.0,
-        margin_high: float = 5.0,
-        projection: str = "clip",
-        motor_motion: str = "reference",
-        error_limit: float = 0.2,
+        options: BoundedFeedbackOptions | None = None,
+        **changes: Any,
     ) -> None:
-        super().__init__(env, mode="force", limit=limit)
-        self.residual = BoundedFeedback(
-            _nominal_of(env),
-            _structure_of(env),
-            limit,
-            bandwidth,
-            margin_low,
-            margin_high,
-            projection,
-            motor_motion,
-            error_limit,
-        )
+        opts = BoundedFeedbackOptions.of(options, **changes)
+        super().__init__(env, mode="force", limit=opts.limit)
+        self.residual = BoundedFeedback(_nominal_of(env), _structure_of(env), opts)
 
 
 class PlantBoundsCost(gym.Wrapper[Any, Any, Any, Any]):

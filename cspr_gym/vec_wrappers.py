@@ -34,7 +34,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from cspr_gym.bounded_residual import BoundedFeedback
+from cspr_gym.bounded_residual import BoundedFeedback, BoundedFeedbackOptions
 from cspr_gym.params import RobotParams, check_non_negative, check_positive
 from cspr_gym.training_paths import VectorTrainingPaths
 from cspr_gym.wrappers import Residual, TrackingFeatures, check_alive_bonus, wrapper_specs
@@ -95,32 +95,14 @@ class VecResidualFeedForward(VecEnvWrapper):
 class VecBoundedResidualFeedback(VecResidualFeedForward):
     """:class:`cspr_gym.bounded_residual.BoundedResidualFeedback` for every robot of a ``VecEnv``:
     each row of the action corrects that robot's bounded PD law (:class:`~cspr_gym.bounded_residual.BoundedFeedback`,
-    the same arguments). Wrap it directly around the CSPR VecEnv (it needs the raw observations)."""
+    the same :class:`~cspr_gym.bounded_residual.BoundedFeedbackOptions`, as ``options`` and/or by
+    name). Wrap it directly around the CSPR VecEnv (it needs the raw observations)."""
 
-    def __init__(
-        self,
-        venv: VecEnv,
-        limit: float = 20.0,
-        bandwidth: float = 10.0,
-        margin_low: float = 1.0,
-        margin_high: float = 5.0,
-        projection: str = "clip",
-        motor_motion: str = "reference",
-        error_limit: float = 0.2,
-    ) -> None:
-        super().__init__(venv, mode="force", limit=limit)
+    def __init__(self, venv: VecEnv, options: BoundedFeedbackOptions | None = None, **changes: Any) -> None:
+        opts = BoundedFeedbackOptions.of(options, **changes)
+        super().__init__(venv, mode="force", limit=opts.limit)
         structure = _attr(venv, "observation_structure", dict)
-        self.residual = BoundedFeedback(
-            _attr(venv, "nominal_params", RobotParams),
-            structure,
-            limit,
-            bandwidth,
-            margin_low,
-            margin_high,
-            projection,
-            motor_motion,
-            error_limit,
-        )
+        self.residual = BoundedFeedback(_attr(venv, "nominal_params", RobotParams), structure, opts)
 
 
 class VecTrackingErrorObservation(VecEnvWrapper):

@@ -10,7 +10,13 @@ import pytest
 
 import cspr_gym  # noqa: F401
 from cspr_gym import physics
-from cspr_gym.bounded_residual import BoundedFeedback, BoundedResidualFeedback, LogTrackingReward, PlantBoundsCost
+from cspr_gym.bounded_residual import (
+    BoundedFeedback,
+    BoundedFeedbackOptions,
+    BoundedResidualFeedback,
+    LogTrackingReward,
+    PlantBoundsCost,
+)
 from cspr_gym.params import RobotParams
 from cspr_gym.references import Step, TimedPath, is_feasible
 from cspr_gym.training_paths import (
@@ -147,7 +153,8 @@ def test_bounded_feedback_keeps_the_commanded_tensions_in_the_box(projection: st
     env = _env(reference="step")
     u = env.unwrapped
     obs, _ = env.reset(seed=0)
-    fb = BoundedFeedback(u.nominal_params, u.observation_structure, 20.0, 10.0, 0.4, 5.0, projection, motor_motion)
+    options = BoundedFeedbackOptions(20.0, 10.0, 0.4, 5.0, projection, motor_motion)
+    fb = BoundedFeedback(u.nominal_params, u.observation_structure, options)
     rng = np.random.default_rng(0)
     s = u.observation_structure
     rows = np.repeat(obs[None].astype(float), 64, axis=0)
@@ -174,6 +181,20 @@ def test_bounded_feedback_keeps_the_commanded_tensions_in_the_box(projection: st
         BoundedFeedback(u.nominal_params, u.observation_structure, margin_low=100.0, margin_high=100.0)
     with pytest.raises(ValueError, match="error_limit"):
         BoundedFeedback(u.nominal_params, u.observation_structure, error_limit=0.0)
+
+
+def test_bounded_feedback_options_by_object_or_by_name() -> None:
+    env = _env(reference="lemniscate", frame_skip=5)
+    options = BoundedFeedbackOptions(margin_low=0.4, projection="scale")
+    by_name = BoundedResidualFeedback(env, margin_low=0.4, projection="scale")  # as a hyperparameter file gives them
+    assert BoundedResidualFeedback(env, options).residual.options == by_name.residual.options == options
+    assert BoundedFeedbackOptions.of(options, limit=10.0) == BoundedFeedbackOptions(10.0, 10.0, 0.4, 5.0, "scale")
+    with pytest.raises(
+        ValueError, match=r"unknown bounded-feedback option\(s\) \['gain'\]; expected some of \['limit'"
+    ):
+        BoundedResidualFeedback(env, gain=1.0)
+    with pytest.raises(ValueError, match="options must be a BoundedFeedbackOptions, got dict"):
+        BoundedResidualFeedback(env, {"limit": 1.0})  # type: ignore[arg-type]
 
 
 def test_error_limit_bounds_the_feedback_of_a_far_target() -> None:

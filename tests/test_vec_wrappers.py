@@ -226,13 +226,14 @@ def _bounded_feedback_expressions(law: Any, obs: Any, action: Any) -> tuple[Any,
 def test_compiled_bounded_feedback_is_numpys_arithmetic(projection: str, motor_motion: str) -> None:
     import gymnasium as gym
 
-    from cspr_gym.bounded_residual import BoundedFeedback
+    from cspr_gym.bounded_residual import BoundedFeedback, BoundedFeedbackOptions
 
     env = gym.make("CSPR-v0", reference="circle")
     u: Any = env.unwrapped
     obs, _ = env.reset(seed=0)
     s = u.observation_structure
-    law = BoundedFeedback(u.nominal_params, s, 20.0, 10.0, 0.4, 5.0, projection, motor_motion, 0.2)
+    options = BoundedFeedbackOptions(20.0, 10.0, 0.4, 5.0, projection, motor_motion, 0.2)
+    law = BoundedFeedback(u.nominal_params, s, options)
     rng = np.random.default_rng(3)
     rows = np.tile(obs, (300, 1)).astype(np.float64)
     rows[:, s["position"]] = rng.uniform([-0.4, -0.3, -1.3], [0.4, 0.5, -0.3], (300, 3))
