@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cspr_gym import physics
 from cspr_gym._numba import bits_float, float_bits, njit_noalloc
 from cspr_gym.params import RobotParams, Workspace
 from cspr_gym.physics import inverse_dynamics_tensions
@@ -552,6 +553,19 @@ class TimedPath(Reference):
         tau = (np.asarray(t, dtype=float) - self.rest_before) / self.motion_time
         return self._curve_positions(quintic_position(tau))
 
+    def motion_rows(self, times: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+        """Position and acceleration (m, m/s², (K, 3)) at the (K,) ``times`` (s), evaluated
+        compiled (:func:`_spline_motion`; rounding as compiled code does, not as :meth:`sample`),
+        for a spline; None for other curves."""
+        curve = self.curve
+        if type(curve) is not SplineCurve:
+            return None
+        t = np.ascontiguousarray(times, dtype=np.float64)
+        p, a = np.empty((t.shape[0], 3)), np.empty((t.shape[0], 3))
+        timing = np.array([self.rest_before, self.motion_time])
+        _spline_motion(*curve._coefficients, curve._breaks, timing, t, p, a)
+        return p, a
+
     def _positions_inside(self, low: FloatArray, high: FloatArray) -> bool:
         # the positions are points of the curve: inside if a box that holds the curve is
         bounds = getattr(self.curve, "bounds", None)
@@ -696,6 +710,32 @@ class SplineCurve:
         values = np.empty((flat.shape[0], 3))
         _piecewise_polynomial(self._coefficients[derivative], self._breaks, flat, values)
         return values.reshape(arr.shape + (3,))
+
+
+@njit_noalloc
+def _spline_motion(
+    c: FloatArray, d1: FloatArray, d2: FloatArray, breaks: FloatArray, timing: FloatArray, times: FloatArray,
+    p: FloatArray, a: FloatArray,
+) -> None:  # fmt: skip
+    """Row k: the position ``p[k]`` (m) and acceleration ``a[k]`` (m/s²) at ``times[k]`` (s) of a
+    :class:`TimedPath` on a spline (the cubic pieces ``c`` of c(s), ``d1`` of c', ``d2`` of c''
+    between ``breaks``; ``timing``: rest before, motion time (s)), with the 5th-degree law of
+    :func:`quintic_timing`: p = c(s), p̈ = c''·ṡ² + c'·s̈, the pieces by Horner's rule."""
+    rest, motion = timing[0], timing[1]
+    last = breaks.shape[0] - 2
+    for k in range(times.shape[0]):
+        tau = min(max((times[k] - rest) / motion, 0.0), 1.0)
+        s = tau * tau * tau * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+        sdot = 30.0 * tau * tau * (1.0 - tau) * (1.0 - tau) / motion
+        sddot = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / (motion * motion)
+        i = 0
+        while i < last and s >= breaks[i + 1]:
+            i += 1
+        d = s - breaks[i]
+        for axis in range(3):
+            p[k, axis] = ((c[0, i, axis] * d + c[1, i, axis]) * d + c[2, i, axis]) * d + c[3, i, axis]
+            slope = (d1[0, i, axis] * d + d1[1, i, axis]) * d + d1[2, i, axis]
+            a[k, axis] = (d2[0, i, axis] * d + d2[1, i, axis]) * sdot * sdot + slope * sddot
 
 
 @njit_noalloc
@@ -902,9 +942,26 @@ class RandomPathConfig:
     max_attempts: int = 200
 
 
+#: How far (N) the tensions of a compiled evaluation of a path's motion must lie inside, or
+#: outside, the bounds for :func:`is_feasible` to decide without numpy's. The two evaluations
+#: differ by rounding only (below 1e-9 N on these paths, tests/test_references.py), so such a
+#: decision is numpy's: the paths of the same seed stay the same.
+FEASIBILITY_MARGIN = 1e-6
+
+
 def is_feasible(reference: Reference, params: RobotParams, margin: float = 0.0, dt: float = 5e-3) -> bool:
     """True if the inverse-dynamics tensions of the reference stay within the bounds (± margin)."""
     times = np.arange(0.0, reference.duration + dt, dt)
+    low, high = params.tension_min + margin, params.tension_max - margin
+    motion = reference.motion_rows(times) if isinstance(reference, TimedPath) else None
+    if motion is not None:  # decided by the compiled motion where its tensions are clearly in or out
+        tensions = np.empty_like(motion[0])
+        physics._inverse_dynamics_rows(*motion, physics._packed(params), tensions, np.empty((8, 3)))
+        least, most = float(tensions.min()), float(tensions.max())
+        if least >= low + FEASIBILITY_MARGIN and most <= high - FEASIBILITY_MARGIN:
+            return True
+        if least < low - FEASIBILITY_MARGIN or most > high + FEASIBILITY_MARGIN:
+            return False
     p, _, a = reference.sample(times)
     try:
         t = inverse_dynamics_tensions(p, a, params)

@@ -238,6 +238,28 @@ def test_workspace_check_skips_the_positions_only_where_the_box_is_inside(monkey
         assert passed == inside, offset
 
 
+def test_feasibility_decides_as_numpys_tensions() -> None:
+    rng = np.random.default_rng(8)
+    for k in range(40):  # the compiled motion is numpy's up to rounding
+        waypoints = rng.uniform([-0.35, -0.25, -1.3], [0.35, 0.45, -0.4], (2 + k % 4, 3))
+        ref = R.TimedPath(R.SplineCurve(waypoints), float(rng.uniform(1.5, 6.0)), name="s", check_workspace=False)
+        times = np.arange(0.0, ref.duration + 5e-3, 5e-3)
+        p, _, a = ref.sample(times)
+        motion = ref.motion_rows(times)
+        assert motion is not None
+        np.testing.assert_allclose(motion[0], p, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(motion[1], a, rtol=0.0, atol=1e-10)
+        tensions = inverse_dynamics_tensions(*motion, PARAMS)
+        np.testing.assert_allclose(tensions, inverse_dynamics_tensions(p, a, PARAMS), rtol=0.0, atol=1e-9)
+    # at the bound itself the compiled motion cannot tell: numpy's tensions decide, as they always did
+    least = float(inverse_dynamics_tensions(p, a, PARAMS).min())
+    assert R.is_feasible(ref, PARAMS, least - PARAMS.tension_min)
+    assert not R.is_feasible(ref, PARAMS, least - PARAMS.tension_min + 1e-12)
+    assert R.is_feasible(ref, PARAMS, least - PARAMS.tension_min - 1e-3)  # clearly inside, compiled
+    assert not R.is_feasible(ref, PARAMS, least - PARAMS.tension_min + 1e-3)  # clearly outside, compiled
+    assert R.TimedPath(R.CircleCurve((0.0, 0.0, -0.8), 0.3, 0.0), 3.0).motion_rows(times) is None  # numpy's only
+
+
 def test_make_reference_checks_the_robot_workspace() -> None:
     low = RobotParams(home_position=(0.0, 0.0, -1.0), workspace_z_max=-0.6)
     with pytest.raises(ValueError, match=r"reference 'circle' leaves the workspace"):
