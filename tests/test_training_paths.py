@@ -242,3 +242,19 @@ def test_log_tracking_reward_swaps_the_tracking_term() -> None:
         assert r == pytest.approx(expected)
     with pytest.raises(ValueError, match="scale must be"):
         LogTrackingReward(_env(), scale=0.0)
+
+
+def test_bench_times_a_training_path_on_reset() -> None:
+    from cspr_gym.commands import bench
+
+    draw, reset = bench.training_path_us(3, 1, seed=0)
+    assert draw > 0 and reset > 0
+    record = {
+        "machine": {"cpu_count": 2, "load_average_before": [1.0], "load_average_after": [1.0]},
+        **{"env_steps_per_s": 1e5, "env_step_us": 10.0, "pendulum_steps_per_s": 1e5, "pendulum_step_us": 10.0},
+        **{"env_vs_pendulum": 1.0, "vector_steps_per_s": {}, "vector_threads": {}, "controllers_skipped": {}},
+        **{"train_path_draw_us": 300.0, "train_path_reset_us": 450.0, "train_path_vs_env_step": 75.0},
+    }
+    assert "random training path             300 µs to draw, 450 µs to reset a robot on it (= 75 CSPR-v0 steps)" in (
+        bench.format_report(record)
+    )

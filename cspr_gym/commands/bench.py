@@ -15,7 +15,8 @@ Measures, on this machine and in this run:
   bounds cost) on CSPR-v0 as ``cspr train --vec-env native`` builds it, and the same PPO
   (n_envs, n_steps, batch, epochs, network, VecNormalize) on ``Pendulum-v1`` in a
   ``DummyVecEnv``: env-steps/s of ``learn``, their ratio, and the share of the learn time spent
-  in the envs;
+  in the envs; and what a random training path costs on reset (drawn, then a robot reset on it),
+  in µs and in CSPR-v0 steps;
 * the controllers' control step over one closed-loop episode on the circle: median and p99 of
   the time of ``predict`` (µs), and how many times they fit in the 2 ms control period.
 
@@ -262,6 +263,40 @@ def train_steps_per_s(
     return best_rate, share
 
 
+def training_path_us(count: int, repeats: int, seed: int) -> tuple[float, float]:
+    """Wall time (µs) per random training path of the shipped agent's file (the family weights of
+    its ``TrainingPaths``): drawing it (:func:`cspr_gym.training_paths.sample_training_path`) and
+    resetting one robot of the native vector env on it; best of ``repeats`` over the ``count``
+    paths of ``default_rng(seed)``."""
+    from cspr_gym.commands.train import HYPERPARAMS_DIR, load_hyperparams
+    from cspr_gym.envs import CSPRVectorEnv
+    from cspr_gym.training_paths import TrainingPathConfig, sample_training_path
+    from cspr_gym.wrappers import wrapper_specs
+
+    hp = load_hyperparams(HYPERPARAMS_DIR / TRAIN_HYPERPARAMS)
+    weights = dict(wrapper_specs(hp.get("env_wrapper"))).get("cspr_gym.training_paths.TrainingPaths", {})
+    config = TrainingPathConfig(**weights)
+    env = CSPRVectorEnv(2, **{"reference": "random", **dict(hp.get("env_kwargs") or {})})
+    env.reset(seed=seed)
+    params = env.nominal_params
+    one = np.array([True, False])
+    env.reset(
+        options={"reference": sample_training_path(np.random.default_rng(seed), params, config)[1], "reset_mask": one}
+    )
+    draw, reset = float("inf"), float("inf")
+    for _ in range(repeats):
+        rng = np.random.default_rng(seed)
+        t0 = time.perf_counter()
+        paths = [sample_training_path(rng, params, config)[1] for _ in range(count)]
+        draw = min(draw, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for path in paths:
+            env.reset(options={"reference": path, "reset_mask": one})
+        reset = min(reset, time.perf_counter() - t0)
+    env.close()
+    return 1e6 * draw / count, 1e6 * reset / count
+
+
 def controller_step_times(name: str, reference: str, max_steps: int | None, seed: int) -> np.ndarray:
     """Wall time (s) of each ``predict`` call of controller ``name`` over one closed-loop episode."""
     from cspr_gym.baselines.registry import controller_env_kwargs, make_controller
@@ -352,7 +387,11 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             rate, env_share = max((rate, env_share), one)
             one = train_steps_per_s("Pendulum-v1", train_timesteps, 1, args.seed)
             pendulum, pendulum_share = max((pendulum, pendulum_share), one)
+        draw, reset = training_path_us(100, repeats, args.seed)
         record.update(
+            train_path_draw_us=draw,
+            train_path_reset_us=reset,
+            train_path_vs_env_step=(draw + reset) / record["env_step_us"],
             train_steps_per_s=rate,
             pendulum_train_steps_per_s=pendulum,
             train_vs_pendulum=rate / pendulum,
@@ -429,6 +468,12 @@ def format_report(record: dict[str, Any]) -> str:
             f"CSPR-v0 / Pendulum-v1   {record['train_vs_pendulum']:>12.2f}"
             + _target("train_vs_pendulum", record["train_vs_pendulum"]),
         ]
+    if "train_path_draw_us" in record:
+        lines.append(
+            f"random training path    {record['train_path_draw_us']:>12,.0f} µs to draw, "
+            f"{record['train_path_reset_us']:,.0f} µs to reset a robot on it "
+            f"(= {record['train_path_vs_env_step']:.0f} CSPR-v0 steps)"
+        )
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")
     for key in [k[: -len("_step_median_us")] for k in record if k.endswith("_step_median_us")]:
