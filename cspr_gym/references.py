@@ -496,7 +496,10 @@ class TimedPath(Reference):
     ``position(s)`` method, that gives c(s) alone). Then p = c(s), ṗ = c'·ṡ,
     p̈ = c''·ṡ² + c'·s̈ with s = s(τ), τ = (t - rest_before)/motion_time. The geometric path is
     built when first needed. ``check_workspace=False`` skips the workspace check (the caller
-    then calls :meth:`check_inside` itself, e.g. after cheaper tests).
+    then calls :meth:`check_inside` itself, e.g. after cheaper tests). A curve with a
+    ``bounds()`` method (the low and high corner of a box that holds c(s) for every s in [0, 1])
+    passes the check's positions without their evaluation where that box lies
+    :data:`CHECK_MARGIN` inside the workspace.
     """
 
     def __init__(
