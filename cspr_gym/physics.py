@@ -303,15 +303,16 @@ def _derivative_rows(
     xr: int,
     dr: int,
     torque: FloatArray,
-    force: FloatArray,
+    load: tuple[float, float, float],
     prm: FloatArray,
     cand_mask: int,
     w: FloatArray,
     o: int,
     geometry: bool = False,
 ) -> None:
-    """State derivative ``x[dr]`` at state ``x[xr]`` for motor torques ``torque`` (N·m) and an
-    external force ``force`` on the mass (N); the cables in ``cand_mask`` may pull.
+    """State derivative ``x[dr]`` at state ``x[xr]`` for motor torques ``torque`` (N·m) and the
+    load per unit mass ``load`` (m/s², :func:`_specific_load`: gravity plus the external force
+    on the mass); the cables in ``cand_mask`` may pull.
 
     Scratch rows ``w[o:o + DERIV_ROWS]``; the cable tensions (N) are left in ``w[o + 4]``.
     ``geometry``: the cables' geometry at this position is in ``w[o:o + 4]`` already (the same
@@ -322,9 +323,7 @@ def _derivative_rows(
     t_row = o + DERIV_TENSIONS
     tau_row = o + 5  # net motor torque before the cable: C_m - friction
     mass = prm[P_MASS]
-    gx = prm[P_GRAVITY_X] + force[0] / mass  # gravity plus external force per unit mass
-    gy = prm[P_GRAVITY_X + 1] + force[1] / mass
-    gz = prm[P_GRAVITY_X + 2] + force[2] / mass
+    gx, gy, gz = load
     vx, vy, vz = x[xr, 3], x[xr, 4], x[xr, 5]
     for i in range(3):
         w[tau_row, i] = torque[i] - _friction(i, x[xr, 9 + i], prm)
@@ -367,6 +366,18 @@ def _derivative_rows(
     for i in range(3):
         x[dr, 6 + i] = x[xr, 9 + i]
         x[dr, 9 + i] = (w[tau_row, i] - prm[P_RADIUS_1 + i] * w[t_row, i]) / prm[P_INERTIA_1 + i]
+
+
+@njit_noalloc
+def _specific_load(force: FloatArray, prm: FloatArray) -> tuple[float, float, float]:
+    """Gravity plus the external force ``force`` (N) per unit mass (m/s²): constant over a
+    control period, so computed once for its RK4 stages (the same numbers at every stage)."""
+    mass = prm[P_MASS]
+    return (
+        prm[P_GRAVITY_X] + force[0] / mass,
+        prm[P_GRAVITY_X + 1] + force[1] / mass,
+        prm[P_GRAVITY_X + 2] + force[2] / mass,
+    )
 
 
 #: Rows of the RK4 stage scratch: k1..k4, the probe state, the state being integrated.
@@ -435,17 +446,18 @@ WORK_ROWS = 1 + max(DERIV_ROWS, 5 + LCP_ROWS)
 def _rk4(
     s: FloatArray,
     torque: FloatArray,
-    force: FloatArray,
+    load: tuple[float, float, float],
     prm: FloatArray,
     h: float,
     w: FloatArray,
     known: int,
     geometry: bool = False,
 ) -> None:
-    """One classical RK4 step of length h (s) of the state ``s[ST_STATE]``, in place; the taut
-    set is fixed for the step. ``s``: (N_STAGES, N_STATE) stages; ``w``: (WORK_ROWS, 3) scratch.
+    """One classical RK4 step of length h (s) of the state ``s[ST_STATE]``, in place, under
+    ``torque`` (N·m) and ``load`` (:func:`_specific_load`); the taut set is fixed for the step.
+    ``s``: (N_STAGES, N_STATE) stages; ``w``: (WORK_ROWS, 3) scratch.
 
-    ``known`` >= 0: the first stage is already computed for this state, torque and force (by
+    ``known`` >= 0: the first stage is already computed for this state, torque and load (by
     :func:`_outputs_rows`, which returned this candidate mask): ``s[ST_K1]`` and the tensions in
     ``w`` are reused instead of computed again (the same numbers). -1: compute it.
     ``geometry``: the cables' geometry at this state is in ``w`` (left by the cable enforcement
@@ -459,22 +471,22 @@ def _rk4(
     else:
         candidate = _candidate_mask(s, x, prm, w, o, geometry)
         rigid = prm[P_CABLE_MODEL] < 0.5  # then the candidate mask left the geometry
-        _derivative_rows(s, x, ST_K1, torque, force, prm, candidate, w, o, geometry or rigid)
+        _derivative_rows(s, x, ST_K1, torque, load, prm, candidate, w, o, geometry or rigid)
     for i in range(3):
         carried[i] = h / 6.0 * w[t_row, i]
     for j in range(N_STATE):
         s[ST_PROBE, j] = s[x, j] + 0.5 * h * s[ST_K1, j]
-    _derivative_rows(s, ST_PROBE, ST_K2, torque, force, prm, candidate, w, o)
+    _derivative_rows(s, ST_PROBE, ST_K2, torque, load, prm, candidate, w, o)
     for i in range(3):
         carried[i] += h / 3.0 * w[t_row, i]
     for j in range(N_STATE):
         s[ST_PROBE, j] = s[x, j] + 0.5 * h * s[ST_K2, j]
-    _derivative_rows(s, ST_PROBE, ST_K3, torque, force, prm, candidate, w, o)
+    _derivative_rows(s, ST_PROBE, ST_K3, torque, load, prm, candidate, w, o)
     for i in range(3):
         carried[i] += h / 3.0 * w[t_row, i]
     for j in range(N_STATE):
         s[ST_PROBE, j] = s[x, j] + h * s[ST_K3, j]
-    _derivative_rows(s, ST_PROBE, ST_K4, torque, force, prm, candidate, w, o)
+    _derivative_rows(s, ST_PROBE, ST_K4, torque, load, prm, candidate, w, o)
     for i in range(3):
         carried[i] += h / 6.0 * w[t_row, i]
     for j in range(N_STATE):
@@ -496,7 +508,7 @@ def _outputs(
     s = np.empty((N_STAGES, N_STATE))
     w = np.empty((WORK_ROWS, 3))
     s[ST_STATE] = state
-    _outputs_rows(s, torque, force, prm, w)
+    _outputs_rows(s, torque, _specific_load(force, prm), prm, w)
     for i in range(3):
         tensions[i] = w[1 + DERIV_TENSIONS, i]
         slack[i] = tensions[i] <= 0.0
@@ -504,15 +516,20 @@ def _outputs(
 
 @njit_noalloc
 def _outputs_rows(
-    s: FloatArray, torque: FloatArray, force: FloatArray, prm: FloatArray, w: FloatArray, geometry: bool = False
+    s: FloatArray,
+    torque: FloatArray,
+    load: tuple[float, float, float],
+    prm: FloatArray,
+    w: FloatArray,
+    geometry: bool = False,
 ) -> int:
     """Instantaneous tensions of the robot at ``s[ST_STATE]``, left in ``w[1 + DERIV_TENSIONS]`` (N),
     with the state derivative in ``s[ST_K1]``: the first RK4 stage from this state under the same
-    torque and force (see :func:`_rk4`'s ``known``). Returns the candidate mask it used.
+    torque and load (see :func:`_rk4`'s ``known``). Returns the candidate mask it used.
     ``geometry``: the cables' geometry at this position is in ``w`` already."""
     candidate = _candidate_mask(s, ST_STATE, prm, w, 1, geometry)
     rigid = prm[P_CABLE_MODEL] < 0.5  # then the candidate mask left the geometry
-    _derivative_rows(s, ST_STATE, ST_K1, torque, force, prm, candidate, w, 1, geometry or rigid)
+    _derivative_rows(s, ST_STATE, ST_K1, torque, load, prm, candidate, w, 1, geometry or rigid)
     return candidate
 
 
@@ -546,9 +563,10 @@ def step_robot(
     # the cable enforcement that ends each RK4 step of rigid cables leaves the geometry of the
     # new position in w (it moves the motors and velocities, not the mass)
     rigid = prm[P_CABLE_MODEL] < 0.5
+    load = _specific_load(force, prm)
     for k in range(substeps):
-        _rk4(s, torque, force, prm, h, w, known if k == 0 else -1, k > 0 and rigid)
-    mask = _outputs_rows(s, torque, force, prm, w, rigid)
+        _rk4(s, torque, load, prm, h, w, known if k == 0 else -1, k > 0 and rigid)
+    mask = _outputs_rows(s, torque, load, prm, w, rigid)
     for j in range(N_STATE):
         states[n, j] = s[ST_STATE, j]
     for i in range(3):
@@ -590,7 +608,7 @@ def _derivative_free(
     x = np.empty((2, N_STATE))
     w = np.empty((DERIV_ROWS, 3))
     x[0] = state
-    _derivative_rows(x, 0, 1, torque, force, prm, _candidate_mask(x, 0, prm, w, 0), w, 0)
+    _derivative_rows(x, 0, 1, torque, _specific_load(force, prm), prm, _candidate_mask(x, 0, prm, w, 0), w, 0)
     deriv[:] = x[1]
 
 
