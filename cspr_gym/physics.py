@@ -984,3 +984,318 @@ def mechanical_energy(state: ArrayLike, params: RobotParams) -> float:
     kinetic += 0.5 * float(np.asarray(params.motor_inertia) @ (s[S_SPEED] ** 2))
     potential = -params.mass * float(params.gravity_vector @ s[S_POS])
     return kinetic + potential
+
+
+# =========================================================================================
+# The same robot step over a block of robots in SIMD lanes
+#
+# ``z`` holds one row per quantity and one column (lane) per robot of the block, so that each
+# operation of the scalar kernels above runs for all the block's robots in one loop, which the
+# compiler turns into packed instructions. Every lane's arithmetic is the scalar kernels'
+# operation for operation (numba without fastmath neither reorders nor contracts them), so a
+# block gives the bits of step_robot; the LCP, which branches per robot, stays scalar per lane.
+# =========================================================================================
+
+#: Robots of one block (lanes of ``z``).
+BLOCK = 32
+Z_X, Z_K1, Z_K2, Z_K3, Z_K4, Z_PROBE = 0, 12, 24, 36, 48, 60  # states and RK4 stages (12 rows each)
+Z_LENGTH, Z_UNIT, Z_TAU, Z_TENSION = 72, 75, 84, 87  # l_i, u_i (row Z_UNIT + 3i + a), C_m - friction, T_i
+Z_K, Z_B, Z_CARRIED, Z_LOAD, Z_TORQUE = 90, 99, 102, 105, 108  # K (row Z_K + 3i + c), b, carried impulse
+Z_ANCHOR, Z_LENGTH0, Z_RADIUS, Z_INERTIA, Z_REFLECTED = 111, 120, 123, 126, 129  # parameters, gathered
+Z_MASS, Z_STIFFNESS, Z_DAMPING, Z_CANDIDATE, Z_RIGID, Z_VISCOUS = 132, 133, 134, 135, 136, 137
+#: Rows of a block's scratch ``z`` (BLOCK_ROWS, BLOCK).
+BLOCK_ROWS = 140
+
+
+@njit_noalloc
+def load_block(
+    z: FloatArray,
+    states: FloatArray,
+    torques: FloatArray,
+    forces: FloatArray,
+    packed: FloatArray,
+    lo: int,
+    nb: int,
+) -> tuple[bool, bool]:
+    """Robots ``lo`` to ``lo + nb - 1`` into the lanes of ``z``: state, torque (N·m), load
+    (:func:`_specific_load`) and parameters. Returns whether any of them has rigid cables, and
+    whether any has Coulomb friction."""
+    rigid = False
+    coulomb = False
+    for b in range(nb):
+        n = lo + b
+        prm = packed[n]
+        for j in range(N_STATE):
+            z[Z_X + j, b] = states[n, j]
+        load = _specific_load(forces[n], prm)
+        for i in range(3):
+            z[Z_TORQUE + i, b] = torques[n, i]
+            z[Z_LOAD + i, b] = load[i]
+            z[Z_LENGTH0 + i, b] = prm[P_LENGTH0_1 + i]
+            z[Z_RADIUS + i, b] = prm[P_RADIUS_1 + i]
+            z[Z_INERTIA + i, b] = prm[P_INERTIA_1 + i]
+            z[Z_REFLECTED + i, b] = prm[P_REFLECTED_1 + i]
+            z[Z_VISCOUS + i, b] = prm[P_VISCOUS_1 + i]
+            coulomb = coulomb or prm[P_COULOMB_1 + i] != 0.0
+        for k in range(9):
+            z[Z_ANCHOR + k, b] = prm[P_ANCHOR_1 + k]
+        z[Z_MASS, b] = prm[P_MASS]
+        z[Z_STIFFNESS, b] = prm[P_STIFFNESS]
+        z[Z_DAMPING, b] = prm[P_DAMPING]
+        z[Z_RIGID, b] = 1.0 if prm[P_CABLE_MODEL] < 0.5 else 0.0
+        rigid = rigid or prm[P_CABLE_MODEL] < 0.5
+    return rigid, coulomb
+
+
+@njit_noalloc
+def _copy_row(z: FloatArray, source: int, target: int, nb: int) -> None:
+    """Row ``source`` of the lanes into row ``target``."""
+    src, dst = z[source], z[target]
+    for b in range(nb):
+        dst[b] = src[b]
+
+
+@njit_noalloc
+def _geometry_block(z: FloatArray, xr: int, nb: int) -> None:
+    """:func:`_geometry` of every lane at the positions of rows ``xr .. xr + 2``."""
+    px, py, pz = z[xr], z[xr + 1], z[xr + 2]
+    for i in range(3):
+        ax, ay, az = z[Z_ANCHOR + 3 * i], z[Z_ANCHOR + 3 * i + 1], z[Z_ANCHOR + 3 * i + 2]
+        length, ux, uy, uz = z[Z_LENGTH + i], z[Z_UNIT + 3 * i], z[Z_UNIT + 3 * i + 1], z[Z_UNIT + 3 * i + 2]
+        for b in range(nb):
+            dx = px[b] - ax[b]
+            dy = py[b] - ay[b]
+            dz = pz[b] - az[b]
+            li = math.sqrt(dx * dx + dy * dy + dz * dz)
+            length[b] = li
+            ux[b] = dx / li
+            uy[b] = dy / li
+            uz[b] = dz / li
+
+
+@njit_noalloc
+def _candidates_block(z: FloatArray, nb: int) -> None:
+    """:func:`_candidate_mask` of every lane at state ``Z_X`` (its geometry in ``z``), into row
+    ``Z_CANDIDATE`` (the bits as a float)."""
+    mask, rigid = z[Z_CANDIDATE], z[Z_RIGID]
+    vx, vy, vz = z[Z_X + 3], z[Z_X + 4], z[Z_X + 5]
+    for b in range(nb):
+        mask[b] = 0.0 if rigid[b] != 0.0 else float(ALL_CABLES)
+    for i in range(3):
+        bit = float(1 << i)
+        r, l0, angle, speed, length = z[Z_RADIUS + i], z[Z_LENGTH0 + i], z[Z_X + 6 + i], z[Z_X + 9 + i], z[Z_LENGTH + i]
+        ux, uy, uz = z[Z_UNIT + 3 * i], z[Z_UNIT + 3 * i + 1], z[Z_UNIT + 3 * i + 2]
+        for b in range(nb):
+            gap = l0[b] - r[b] * angle[b] - length[b]
+            uv = ux[b] * vx[b] + uy[b] * vy[b] + uz[b] * vz[b]
+            rate = -r[b] * speed[b] - uv
+            taut = gap <= TAUT_TOLERANCE and rate <= SEPARATION_TOLERANCE and rigid[b] != 0.0
+            mask[b] += bit if taut else 0.0
+
+
+@njit_noalloc
+def _matrix_block(z: FloatArray, nb: int) -> None:
+    """The LCP's matrix K (rows ``Z_K``) of every lane from its unit vectors: u_i·u_c/m + r_i²/J_i on the diagonal."""
+    mass = z[Z_MASS]
+    for i in range(3):
+        ui = Z_UNIT + 3 * i
+        for c in range(i, 3):
+            uc = Z_UNIT + 3 * c
+            a0, a1, a2, c0, c1, c2 = z[ui], z[ui + 1], z[ui + 2], z[uc], z[uc + 1], z[uc + 2]
+            k = z[Z_K + 3 * i + c]
+            for b in range(nb):
+                k[b] = (a0[b] * c0[b] + a1[b] * c1[b] + a2[b] * c2[b]) / mass[b]
+        kd, refl = z[Z_K + 4 * i], z[Z_REFLECTED + i]
+        for b in range(nb):
+            kd[b] += refl[b]
+        for c in range(i):  # symmetric, as in _derivative_rows
+            _copy_row(z, Z_K + 3 * c + i, Z_K + 3 * i + c, nb)
+
+
+@njit_noalloc
+def _lcp_lane(z: FloatArray, b: int, mask: int, w: FloatArray, out: int) -> None:
+    """:func:`_lcp3` of lane b (K from rows ``Z_K``, b from ``Z_B``) in the scalar scratch ``w``;
+    the solution into rows ``out .. out + 2`` of the lane."""
+    for i in range(3):
+        for c in range(3):
+            w[i, c] = z[Z_K + 3 * i + c, b]
+        w[3, i] = z[Z_B + i, b]
+    _lcp3(w, 0, mask, w, LCP_ROWS)
+    for i in range(3):
+        z[out + i, b] = w[LCP_ROWS, i]
+
+
+@njit_noalloc
+def _derivative_block(
+    z: FloatArray,
+    xr: int,
+    dr: int,
+    nb: int,
+    rigid: bool,
+    coulomb: bool,
+    packed: FloatArray,
+    lo: int,
+    w: FloatArray,
+    geometry: bool,
+) -> None:
+    """:func:`_derivative_rows` of every lane: the derivative of state rows ``xr`` into rows
+    ``dr`` with the candidates of row ``Z_CANDIDATE``, the tensions left in rows ``Z_TENSION``.
+    ``rigid``: some lane has rigid cables; ``packed``/``lo``: the lanes' parameters (friction)."""
+    if not geometry:
+        _geometry_block(z, xr, nb)
+    for i in range(3):  # C_m - friction (_friction: viscous in lanes, then the Coulomb lanes' own)
+        tau, torque, speed, viscous = z[Z_TAU + i], z[Z_TORQUE + i], z[xr + 9 + i], z[Z_VISCOUS + i]
+        for b in range(nb):
+            tau[b] = torque[b] - viscous[b] * speed[b]
+    if coulomb:
+        for b in range(nb):
+            for i in range(3):
+                z[Z_TAU + i, b] = z[Z_TORQUE + i, b] - _friction(i, z[xr + 9 + i, b], packed[lo + b])
+    vx, vy, vz = z[xr + 3], z[xr + 4], z[xr + 5]
+    gx, gy, gz = z[Z_LOAD], z[Z_LOAD + 1], z[Z_LOAD + 2]
+    if rigid:
+        for i in range(3):
+            ux, uy, uz = z[Z_UNIT + 3 * i], z[Z_UNIT + 3 * i + 1], z[Z_UNIT + 3 * i + 2]
+            length, r, j_m, tau, rhs = z[Z_LENGTH + i], z[Z_RADIUS + i], z[Z_INERTIA + i], z[Z_TAU + i], z[Z_B + i]
+            for b in range(nb):
+                v2 = vx[b] * vx[b] + vy[b] * vy[b] + vz[b] * vz[b]
+                uv = ux[b] * vx[b] + uy[b] * vy[b] + uz[b] * vz[b]
+                ug = ux[b] * gx[b] + uy[b] * gy[b] + uz[b] * gz[b]
+                centripetal = (v2 - uv * uv) / length[b]
+                rhs[b] = r[b] * tau[b] / j_m[b] + ug + centripetal
+        _matrix_block(z, nb)
+    for b in range(nb):
+        if z[Z_RIGID, b] != 0.0:
+            _lcp_lane(z, b, int(z[Z_CANDIDATE, b]), w, Z_TENSION)
+            continue
+        for i in range(3):  # elastic cables
+            r = z[Z_RADIUS + i, b]
+            u = Z_UNIT + 3 * i
+            stretch = z[Z_LENGTH + i, b] - (z[Z_LENGTH0 + i, b] - r * z[xr + 6 + i, b])
+            rate = z[u, b] * vx[b] + z[u + 1, b] * vy[b] + z[u + 2, b] * vz[b] + r * z[xr + 9 + i, b]
+            t = z[Z_STIFFNESS, b] * stretch + z[Z_DAMPING, b] * rate if stretch > 0.0 else 0.0
+            z[Z_TENSION + i, b] = t if t > 0.0 else 0.0
+    # Eq. 1: m·p̈ = m·g - Σ T_i·u_i (+ external force)
+    mass = z[Z_MASS]
+    t0, t1, t2 = z[Z_TENSION], z[Z_TENSION + 1], z[Z_TENSION + 2]
+    for a in range(3):
+        _copy_row(z, xr + 3 + a, dr + a, nb)
+        g, d = z[Z_LOAD + a], z[dr + 3 + a]
+        u0, u1, u2 = z[Z_UNIT + a], z[Z_UNIT + 3 + a], z[Z_UNIT + 6 + a]
+        for b in range(nb):
+            acc = g[b]
+            acc -= t0[b] * u0[b] / mass[b]
+            acc -= t1[b] * u1[b] / mass[b]
+            acc -= t2[b] * u2[b] / mass[b]
+            d[b] = acc
+    # Eq. 15 as the plant: J·θ̈ = C_m - f_v·θ̇ - C_friction - r·T
+    for i in range(3):
+        _copy_row(z, xr + 9 + i, dr + 6 + i, nb)
+        d, tau, r, t, j_m = z[dr + 9 + i], z[Z_TAU + i], z[Z_RADIUS + i], z[Z_TENSION + i], z[Z_INERTIA + i]
+        for b in range(nb):
+            d[b] = (tau[b] - r[b] * t[b]) / j_m[b]
+
+
+@njit_noalloc
+def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> None:
+    """:func:`_enforce_cables` of the rigid lanes at state ``Z_X`` (the geometry of every lane's
+    position is left in ``z``)."""
+    _geometry_block(z, Z_X, nb)
+    _matrix_block(z, nb)
+    for b in range(nb):
+        if z[Z_RIGID, b] == 0.0:
+            continue
+        constrained = 0
+        for i in range(3):
+            length = z[Z_LENGTH + i, b]
+            gap = z[Z_LENGTH0 + i, b] - z[Z_RADIUS + i, b] * z[Z_X + 6 + i, b] - length
+            if gap <= TAUT_TOLERANCE:
+                z[Z_X + 6 + i, b] = (z[Z_LENGTH0 + i, b] - length) / z[Z_RADIUS + i, b]
+                constrained |= 1 << i
+        if constrained == 0:
+            continue
+        for i in range(3):
+            r = z[Z_RADIUS + i, b]
+            u = Z_UNIT + 3 * i
+            uv = z[u, b] * z[Z_X + 3, b] + z[u + 1, b] * z[Z_X + 4, b] + z[u + 2, b] * z[Z_X + 5, b]
+            rate = -r * z[Z_X + 9 + i, b] - uv  # d(gap)/dt
+            z[Z_B + i, b] = -rate
+        # LCP in Q: v = K·(Q - carried) + rate >= 0, Q >= 0, Q·v = 0
+        for i in range(3):
+            for c in range(3):
+                if (constrained >> c) & 1:
+                    z[Z_B + i, b] += z[Z_K + 3 * i + c, b] * z[Z_CARRIED + c, b]
+        _lcp_lane(z, b, constrained, w, Z_PROBE)  # the total impulse Q (the probe rows are free now)
+        mass = z[Z_MASS, b]
+        for i in range(3):
+            impulse = z[Z_PROBE + i, b] - z[Z_CARRIED + i, b] if (constrained >> i) & 1 else 0.0
+            if impulse != 0.0:
+                for a in range(3):
+                    z[Z_X + 3 + a, b] -= impulse * z[Z_UNIT + 3 * i + a, b] / mass
+                z[Z_X + 9 + i, b] -= z[Z_RADIUS + i, b] * impulse / z[Z_INERTIA + i, b]
+
+
+@njit_noalloc
+def _add_stage(z: FloatArray, nb: int, row: int, k: int, scale: float) -> None:
+    """Row ``row`` of the state (the probe) is x + scale·k, lane by lane."""
+    for j in range(N_STATE):
+        x, d, p = z[Z_X + j], z[k + j], z[Z_PROBE + j]
+        for b in range(nb):
+            p[b] = x[b] + scale * d[b]
+
+
+@njit_noalloc
+def _carry(z: FloatArray, nb: int, weight: float, first: bool) -> None:
+    """The carried impulse plus ``weight``·T (or ``weight``·T alone when ``first``), lane by lane."""
+    for i in range(3):
+        c, t = z[Z_CARRIED + i], z[Z_TENSION + i]
+        for b in range(nb):
+            c[b] = weight * t[b] if first else c[b] + weight * t[b]
+
+
+@njit_noalloc
+def step_block(
+    z: FloatArray,
+    nb: int,
+    rigid: bool,
+    coulomb: bool,
+    dt: float,
+    substeps: int,
+    packed: FloatArray,
+    lo: int,
+    w: FloatArray,
+    known: bool,
+) -> None:
+    """:func:`step_robot` for the ``nb`` lanes of ``z`` (loaded by :func:`load_block`), in place;
+    the tensions (N) at the end are left in rows ``Z_TENSION``, with the derivative there in
+    ``Z_K1`` and the candidates in ``Z_CANDIDATE``. ``known``: they are there already from the
+    call before for the same lanes, torques and loads (step_robot's ``known``, for each lane).
+    ``w`` is a scalar (WORK_ROWS, 3) scratch for the LCPs."""
+    h = dt / substeps
+    for k in range(substeps):
+        if not (known and k == 0):
+            if k == 0:  # later sub-steps: the cable enforcement left the geometry
+                _geometry_block(z, Z_X, nb)
+            _candidates_block(z, nb)
+            _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, packed, lo, w, True)
+        _carry(z, nb, h / 6.0, True)
+        _add_stage(z, nb, Z_PROBE, Z_K1, 0.5 * h)
+        _derivative_block(z, Z_PROBE, Z_K2, nb, rigid, coulomb, packed, lo, w, False)
+        _carry(z, nb, h / 3.0, False)
+        _add_stage(z, nb, Z_PROBE, Z_K2, 0.5 * h)
+        _derivative_block(z, Z_PROBE, Z_K3, nb, rigid, coulomb, packed, lo, w, False)
+        _carry(z, nb, h / 3.0, False)
+        _add_stage(z, nb, Z_PROBE, Z_K3, h)
+        _derivative_block(z, Z_PROBE, Z_K4, nb, rigid, coulomb, packed, lo, w, False)
+        _carry(z, nb, h / 6.0, False)
+        weight = h / 6.0
+        for j in range(N_STATE):
+            x, k1, k2, k3, k4 = z[Z_X + j], z[Z_K1 + j], z[Z_K2 + j], z[Z_K3 + j], z[Z_K4 + j]
+            for b in range(nb):
+                x[b] += weight * (k1[b] + 2.0 * k2[b] + 2.0 * k3[b] + k4[b])
+        if rigid:
+            _enforce_block(z, nb, w)
+        else:
+            _geometry_block(z, Z_X, nb)
+    _candidates_block(z, nb)
+    _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, packed, lo, w, True)

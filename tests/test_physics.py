@@ -463,6 +463,49 @@ def test_step_batch_equals_single_steps() -> None:
         np.testing.assert_array_equal(slack[i], singles[i][2])
 
 
+@pytest.mark.parametrize(("substeps", "periods"), [(1, 1), (3, 2)])
+def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int) -> None:
+    # the env steps robots physics.BLOCK at a time in SIMD lanes: the bits of step_robot, lane by
+    # lane, for a last block that is not full, rigid and elastic cables and Coulomb friction mixed
+    # in one block, external forces, and torques that slacken and re-tauten the cables
+    kinds = [PARAMS, PARAMS.replace(cable_model="elastic"), PARAMS.replace(coulomb_friction=(0.02, 0.0, 0.01))]
+    n = 2 * physics.BLOCK + 3
+    params = [kinds[k % 3] for k in range(n)]
+    packed = np.array([physics.pack_params(prm) for prm in params])
+    rng = np.random.default_rng(15)
+    starts = rng.uniform(-0.1, 0.1, (n, 3)) + np.array(POSES[0])
+    hold = np.array([physics.holding_torques(q, prm) for q, prm in zip(starts, params, strict=True)])
+    scalar = np.array([physics.initial_state(q, prm) for q, prm in zip(starts, params, strict=True)])
+    lanes = scalar.copy()
+    tensions, slack = np.empty((n, 3)), np.empty((n, 3), dtype=bool)
+    w, s = np.empty((physics.WORK_ROWS, 3)), np.empty((physics.N_STAGES, physics.N_STATE))
+    z = np.full((physics.BLOCK_ROWS, physics.BLOCK), np.nan)
+    slackened = 0
+    for _ in range(60):
+        torques = hold * (1.0 + rng.normal(0.0, 1.5, (n, 3)))
+        forces = rng.normal(0.0, 2.0, (n, 3))
+        expected = np.empty((n, periods, 3))
+        for k in range(n):
+            known = -1
+            for j in range(periods):
+                known = physics.step_robot(
+                    scalar, k, torques[k], forces[k], packed[k], 2e-3, substeps, tensions, slack, w, s, known
+                )
+                expected[k, j] = tensions[k]
+        slackened += int(slack.sum())
+        for lo in range(0, n, physics.BLOCK):
+            nb = min(physics.BLOCK, n - lo)
+            rigid, coulomb = physics.load_block(z, lanes, torques, forces, packed, lo, nb)
+            for j in range(periods):
+                physics.step_block(z, nb, rigid, coulomb, 2e-3, substeps, packed, lo, w, j > 0)
+                np.testing.assert_array_equal(
+                    z[physics.Z_TENSION : physics.Z_TENSION + 3, :nb].T, expected[lo : lo + nb, j]
+                )
+            lanes[lo : lo + nb] = z[physics.Z_X : physics.Z_X + physics.N_STATE, :nb].T
+        np.testing.assert_array_equal(lanes, scalar)
+    assert slackened > 0 and np.isfinite(scalar).all()
+
+
 def test_external_force_enters_eq1() -> None:
     p = np.array(POSES[1])
     state = physics.initial_state(p, PARAMS)

@@ -10,9 +10,11 @@ import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import cspr_gym  # noqa: F401
+from cspr_gym import physics
 from cspr_gym.envs import CSPREnv, CSPRVectorEnv
 from cspr_gym.envs.simulation import MAX_THREADS, PARALLEL_MIN_ROBOTS, Simulation
 from cspr_gym.envs.threads import usable_cpus
+from cspr_gym.params import RobotParams
 from cspr_gym.references import Hold, make_reference
 from cspr_gym.scenarios import scenario_env_kwargs
 
@@ -193,6 +195,31 @@ def test_threads_do_not_change_results(kwargs: dict[str, Any]) -> None:
     assert one.num_threads == 1 and three.num_threads == 3
     np.testing.assert_array_equal(one.reset(seed=1)[0], three.reset(seed=1)[0])
     for a in _actions(150, 7, seed=2):
+        x, y = one.step(a), three.step(a)
+        for u, v in zip(x[:4], y[:4], strict=True):
+            np.testing.assert_array_equal(u, v)
+        _assert_infos_equal(x[4], y[4], "threads")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"reference": "random", "preview_steps": 2, "frame_skip": 2, "substeps": 2},
+        {"reference": "random", "params": RobotParams(cable_model="elastic"), "frame_skip": 2},
+    ],
+    ids=["rigid-frameskip-substeps", "elastic"],
+)
+def test_blocks_of_robots_match_single_envs_and_threads(kwargs: dict[str, Any]) -> None:
+    # the physics steps robots physics.BLOCK at a time in SIMD lanes: more robots than a block,
+    # not a multiple of it, split into thread ranges that are not either, give the single envs' bits
+    num_envs = physics.BLOCK + 5
+    actions = _actions(40, num_envs, seed=3)
+    _run_both(kwargs, num_envs, 40, seed=5, actions=actions)
+    one = CSPRVectorEnv(num_envs, num_threads=1, **kwargs)
+    three = CSPRVectorEnv(num_envs, num_threads=3, **kwargs)
+    np.testing.assert_array_equal(one.reset(seed=5)[0], three.reset(seed=5)[0])
+    for a in actions:
         x, y = one.step(a), three.step(a)
         for u, v in zip(x[:4], y[:4], strict=True):
             np.testing.assert_array_equal(u, v)

@@ -3,9 +3,9 @@
 :class:`~cspr_gym.envs.simulation.Simulation` calls them for robots ``lo`` to ``hi - 1`` (all
 of them in one call, or contiguous ranges in numba's threads through their ``*_ranges`` forms):
 :func:`command` saturates the actions, :func:`advance` runs the physics
-(:func:`cspr_gym.physics.step_robot`), :func:`evaluate` the clock, errors, :func:`reward` and
-end flags, :func:`observe` the observation. They write into the columns of
-:mod:`cspr_gym.envs.layout` and allocate nothing.
+(:func:`cspr_gym.physics.step_block`: robots in SIMD lanes, the numbers of ``step_robot``),
+:func:`evaluate` the clock, errors, :func:`reward` and end flags, :func:`observe` the observation.
+They write into the columns of :mod:`cspr_gym.envs.layout` and allocate nothing.
 """
 
 from __future__ import annotations
@@ -140,21 +140,28 @@ def advance(
     """``periods`` control periods of ``dt`` (s) of robots ``lo`` to ``hi - 1`` under held motor
     torques ``acting`` (N·m) and external forces ``force`` (N) (:func:`physics.step_robot`); the
     worst tension violation (N outside [t_min, t_max]) and any slack are accumulated in ``out``/``flags``.
-    ``work[thread]`` and ``stages[thread]`` are this thread's scratch."""
+    ``work[thread]`` (WORK_ROWS, 3) and ``stages[thread]`` (BLOCK_ROWS, BLOCK) are this thread's
+    scratch: the robots are stepped physics.BLOCK at a time in SIMD lanes
+    (:func:`physics.step_block`, the numbers of :func:`physics.step_robot`)."""
     w = work[thread]
-    s = stages[thread]
-    for n in range(lo, hi):
-        torque = acting[n]
-        f = force[n]
-        prm = packed[n]
-        known = -1  # later periods reuse the derivative the last one ended with (same torque and force)
-        for _ in range(periods):
-            known = physics.step_robot(state, n, torque, f, prm, dt, substeps, tensions, slack, w, s, known)
-            for i in range(3):
-                t = tensions[n, i]
-                v = _maximum(t_min - t, 0.0) + _maximum(t - t_max, 0.0)
-                out[n, _VIOLATION + i] = _maximum(out[n, _VIOLATION + i], v)
-                flags[n, _SLACK + i] |= slack[n, i]
+    z = stages[thread]
+    for first in range(lo, hi, physics.BLOCK):
+        nb = min(physics.BLOCK, hi - first)
+        rigid, coulomb = physics.load_block(z, state, acting, force, packed, first, nb)
+        for period in range(periods):  # later periods reuse the derivative the last one ended with
+            physics.step_block(z, nb, rigid, coulomb, dt, substeps, packed, first, w, period > 0)
+            for b in range(nb):
+                n = first + b
+                for i in range(3):
+                    t = z[physics.Z_TENSION + i, b]
+                    tensions[n, i] = t
+                    slack[n, i] = t <= 0.0
+                    v = _maximum(t_min - t, 0.0) + _maximum(t - t_max, 0.0)
+                    out[n, _VIOLATION + i] = _maximum(out[n, _VIOLATION + i], v)
+                    flags[n, _SLACK + i] |= slack[n, i]
+        for b in range(nb):
+            for j in range(physics.N_STATE):
+                state[first + b, j] = z[physics.Z_X + j, b]
 
 
 @njit_noalloc_using(physics, references, layout)

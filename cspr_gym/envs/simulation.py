@@ -104,7 +104,7 @@ class Simulation:
         self._substeps = config.physics_substeps
         # Scratch of the compiled kernels, one per thread.
         self._work = thread_scratch(self.num_threads, physics.WORK_ROWS, 3)
-        self._stages = thread_scratch(self.num_threads, physics.N_STAGES, physics.N_STATE)
+        self._stages = thread_scratch(self.num_threads, physics.BLOCK_ROWS, physics.BLOCK)  # robots in SIMD lanes
         #: The true robot of each robot's current episode (``params`` unless randomized).
         self.true_params: list[RobotParams] = [p] * num_envs
         self.nominal_packed[:] = physics.pack_params(config.nominal)
