@@ -863,6 +863,23 @@ class MPC(Controller):
         self.last_bound_violation = 0.0
         self._steps = 0
 
+    def set_applied_tensions(self, tensions: ArrayLike) -> None:
+        """Bumpless transfer: the plant was commanded ``tensions`` (N), not this step's T^MPC(k)
+        (a supervisor applied another controller's, or a blend). The next step's previous tensions
+        T(k-1) (Eq. 10's embedded integrator on ΔT) and, with ``feedforward``, its correction
+        δ(k) = T - T_ff(k) become those of the command, so this MPC continues from what the plant
+        got rather than from its own unapplied plan. Call it after :meth:`control_observation`."""
+        applied = np.asarray(tensions, dtype=np.float64).reshape(-1)
+        if applied.shape != (3,) or not np.all(np.isfinite(applied)):
+            raise ValueError(f"tensions must be 3 finite numbers (N), got {applied.tolist()}")
+        if self.last_tensions is None:
+            raise ValueError("set_applied_tensions needs a step first: call control_observation()")
+        self._memory[M_TENSIONS : M_TENSIONS + 3] = applied
+        self._memory[M_HAS_TENSIONS] = 1.0
+        if self.feedforward and self.last_feedforward is not None:
+            self._memory[M_OFFSET : M_OFFSET + 3] = applied - self.last_feedforward
+        self.last_tensions = applied.copy()
+
     def stats(self) -> dict[str, Any]:
         """Counts of this episode: control steps, failed QP solves, and the solver's name."""
         return {"steps": self._steps, "qp_failures": self.qp_failures, "solver": self.solver}

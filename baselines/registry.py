@@ -123,6 +123,13 @@ def _rl_mpc(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor
     return RLController(params, structure, MPC_AGENT)  # baselines/agents/ppo-mpc: a residual on mpc-ff (docs/rl.md)
 
 
+def _rl_supervisor(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
+    from .rl import SUPERVISOR_AGENT, RLController
+
+    # baselines/agents/ppo-supervisor: a learned blend of mpc-ff, mpc-guarantee and pid-bounded (docs/rl.md)
+    return RLController(params, structure, SUPERVISOR_AGENT)
+
+
 def _pid_antiwindup(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .pid import PID
 
@@ -143,6 +150,7 @@ CONTROLLERS: dict[str, Factory] = {
     "rl": _rl,
     "rl-bounded": _rl_bounded,
     "rl-mpc": _rl_mpc,
+    "rl-supervisor": _rl_supervisor,
 }
 
 
@@ -152,6 +160,7 @@ ENV_REQUIREMENTS: dict[str, dict[str, Any]] = {
     "mpc-preview": MPC.env_requirements(prediction_horizon=90),
     "mpc-ff": MPC.env_requirements(prediction_horizon=90),
     "rl-mpc": MPC.env_requirements(prediction_horizon=90),  # its base is mpc-ff
+    "rl-supervisor": MPC.env_requirements(prediction_horizon=90),  # mpc-ff is one of its bases
 }
 
 

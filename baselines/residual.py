@@ -236,25 +236,28 @@ class MPCResidualFeedback(gym.Wrapper[NDArray[np.float32], NDArray[np.float32], 
             raise ValueError(
                 f"the base MPC acts every control period: build the env with frame_skip=1, not {frame_skip}"
             )
-        self.residual = MPCResidual(params, structure, **options)
+        self.residual: Any = self.controller_transform(params, structure, **options)
         #: With ``baseline``: a twin of the env driven by the base MPC alone (a zero action), reset with
         #: the same seed and path; its step's terms go to ``info["baseline"]`` (for training only).
         self.baseline = bool(baseline)
         self._twin: Any = copy.deepcopy(unwrapped) if self.baseline else None
-        self._twin_residual = MPCResidual(params, structure, **options) if self.baseline else None
+        self._twin_residual: Any = self.base_transform(params, structure, **options) if self.baseline else None
         self._twin_obs: NDArray[np.float32] | None = None
         self._seeds: np.random.Generator | None = None
         self.action_space = spaces.Box(-1.0, 1.0, (self.residual.action_size,), dtype=np.float32)
         self._last_obs: NDArray[np.float32] | None = None
 
     @classmethod
-    def controller_transform(
-        cls, params: RobotParams, observation_structure: dict[str, slice], **options: Any
-    ) -> MPCResidual:
-        """The transform this wrapper applies, for a controller on raw observations (RLController);
-        ``baseline`` is a training option, without effect on the transform."""
+    def controller_transform(cls, params: RobotParams, observation_structure: dict[str, slice], **options: Any) -> Any:
+        """The transform this wrapper applies (an :class:`MPCResidual`), for a controller on raw
+        observations (RLController); ``baseline`` is a training option, without effect on it."""
         options.pop("baseline", None)
         return MPCResidual(params, observation_structure, **options)
+
+    @classmethod
+    def base_transform(cls, params: RobotParams, observation_structure: dict[str, slice], **options: Any) -> Any:
+        """The transform the twin runs with a zero action (the base controller alone): the same one."""
+        return cls.controller_transform(params, observation_structure, **options)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

@@ -35,6 +35,8 @@ DEFAULT_AGENT = AGENTS_DIR / "ppo-residual"
 BOUNDED_AGENT = AGENTS_DIR / "ppo-bounded"
 #: ``rl-mpc``: a residual on ``mpc-ff``'s command (cspr_gym.baselines.residual, docs/rl.md).
 MPC_AGENT = AGENTS_DIR / "ppo-mpc"
+#: ``rl-supervisor``: a learned blend of mpc-ff, mpc-guarantee and pid-bounded (cspr_gym.baselines.supervisor).
+SUPERVISOR_AGENT = AGENTS_DIR / "ppo-supervisor"
 #: Wrappers that only shape the training reward or choose its paths: nothing to apply at deployment.
 TRAINING_ONLY_WRAPPERS = (
     "cspr_gym.wrappers.AliveBonus",

@@ -14,7 +14,10 @@ each with its own ranges (:class:`TrainingPathConfig`):
 * ``steps``: a position step (:class:`cspr_gym.references.Step`) between two random points of
   the core box, 0.1-1.1 m long, half of them vertical;
 * ``moves``: 1-4 rest-to-rest point-to-point moves (:class:`MoveSequence`) of 0.3-2 s with
-  dwells, half of them vertical up-and-down sequences.
+  dwells, half of them vertical up-and-down sequences;
+* ``top``: 1-2 rest-to-rest rises from the core box to a height of -0.3 to -0.07 m near the
+  centre line and back down (moves of 0.6-2.5 s, dwells of 0.2-1.2 s), where the static
+  tensions approach T_max and the cables flatten (weight 0 unless asked for).
 
 Nothing is drawn by name: no ``random-<seed>`` path of the leaderboard (or any other named
 path) is ever a training path. The paths come from a generator the caller seeds;
@@ -51,7 +54,7 @@ from cspr_gym.references import (
 from cspr_gym.wrappers import wrapper_specs
 
 #: The families of :func:`sample_training_path`, in the order of :class:`TrainingPathConfig`'s weights.
-FAMILIES = ("smooth", "fast", "curves", "steps", "moves")
+FAMILIES = ("smooth", "fast", "curves", "steps", "moves", "top")
 #: Seeds of the agent's *selection* paths (``cspr train``'s evaluation callback): one path per
 #: seed, ``validation_paths(VALIDATION_SEED + k)``. Training draws its paths from the training
 #: envs' generators (seeded with the run's seed), never with these seeds.
@@ -135,6 +138,8 @@ class TrainingPathConfig:
     curves: float = 0.2
     steps: float = 0.15
     moves: float = 0.15
+    #: Off by default (the earlier agents' distribution draws the same paths with it at 0).
+    top: float = 0.0
     #: The box every waypoint, step end and curve centre is drawn in (the random paths' box).
     x_range: tuple[float, float] = (-0.35, 0.35)
     y_range: tuple[float, float] = (-0.25, 0.45)
@@ -245,7 +250,32 @@ def _moves(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) 
     return MoveSequence(w, times, dwells, float(rng.uniform(0.2, 0.8)), "training-moves", prm)
 
 
-_DRAW = {"smooth": _smooth, "fast": _fast, "curves": _curves, "steps": _steps, "moves": _moves}
+#: Heights (m) and horizontal box (m) of the ``top`` family's highest waypoint: above the core box,
+#: where the static tensions approach and exceed T_max and the cables flatten.
+TOP_Z_RANGE = (-0.3, -0.07)
+TOP_XY_BOX = ((-0.12, -0.1), (0.12, 0.2))
+
+
+def _top(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
+    lo, hi = cfg.box()
+    cycles = int(rng.integers(1, 3))
+    xy = rng.uniform(TOP_XY_BOX[0], TOP_XY_BOX[1])
+    points = [np.array([*xy, rng.uniform(-0.9, lo[2] + 0.9 * (hi[2] - lo[2]))])]
+    for _ in range(cycles):
+        up = np.array([*(xy + rng.uniform(-0.05, 0.05, size=2)), rng.uniform(*TOP_Z_RANGE)])
+        down = np.array([*xy, rng.uniform(-0.9, hi[2])])
+        points += [up, down]
+    w = np.array(points)
+    if np.any(np.linalg.norm(np.diff(w, axis=0), axis=1) < 0.1):
+        raise ValueError("waypoints too close")
+    n = len(points) - 1
+    times = rng.uniform(0.6, 2.5, size=n)
+    dwells = rng.uniform(0.2, 1.2, size=n)
+    dwells[-1] = max(dwells[-1], 0.5)
+    return MoveSequence(w, times, dwells, float(rng.uniform(0.2, 0.8)), "training-top", prm)
+
+
+_DRAW = {"smooth": _smooth, "fast": _fast, "curves": _curves, "steps": _steps, "moves": _moves, "top": _top}
 
 
 def sample_training_path(

@@ -66,13 +66,16 @@ def test_move_sequence_is_rest_to_rest_and_differentiable() -> None:
 def test_every_family_is_drawn_inside_the_workspace_and_fast_paths_bind() -> None:
     rng = np.random.default_rng(0)
     drawn: dict[str, list[Any]] = {f: [] for f in FAMILIES}
+    with_top = TrainingPathConfig(top=0.15)
     for _ in range(60):
-        family, ref = sample_training_path(rng, PARAMS)
+        family, ref = sample_training_path(rng, PARAMS, with_top)
         drawn[family].append(ref)
         ref.check_inside(PARAMS.workspace)  # raises if not
     assert all(drawn[f] for f in FAMILIES), {f: len(r) for f, r in drawn.items()}
     assert all(isinstance(r, Step) for r in drawn["steps"])
-    assert all(isinstance(r, MoveSequence) for r in drawn["moves"])
+    assert all(isinstance(r, MoveSequence) for r in drawn["moves"] + drawn["top"])
+    # the top family rises above the core box (z <= -0.4 m) to where the cables flatten
+    assert all(-0.3 <= r.waypoints[:, 2].max() <= -0.07 for r in drawn["top"])
     assert all(isinstance(r, TimedPath) and is_feasible(r, PARAMS, 2.0) for r in drawn["smooth"])
     # some of the fast and curve paths need tensions outside [T_min, T_max] (the bounds bind)
     binding = [r for r in drawn["fast"] + drawn["curves"] if not is_feasible(r, PARAMS)]
@@ -90,6 +93,11 @@ def test_family_weights_and_seeds() -> None:
         TrainingPathConfig(smooth=0, fast=0, curves=0, steps=0, moves=0)
     with pytest.raises(ValueError, match="x_range"):
         TrainingPathConfig(x_range=(0.3, -0.3))
+    # the top family at its default weight 0 leaves the earlier agents' distribution as it was
+    # (docs/rl.md's 200 draws: 52 smooth, 38 fast, 44 curves, 34 steps, 32 moves)
+    rng = np.random.default_rng(0)
+    counts = [f for f, _ in (sample_training_path(rng, PARAMS) for _ in range(200))]
+    assert [counts.count(f) for f in FAMILIES] == [52, 38, 44, 34, 32, 0]
     names = [r.name for r in validation_paths(VALIDATION_SEED, 3)]
     assert [n.rpartition("-")[0] for n in names] == [f"validation-{VALIDATION_SEED + k}" for k in range(3)]
     with pytest.raises(ValueError, match="count must be"):

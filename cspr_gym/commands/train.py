@@ -386,15 +386,30 @@ def vecnormalize_beside(model_path: Path) -> Path | None:
     return next((c for c in candidates if c.is_file()), None)
 
 
-def selection_paths(args: Args, scenario_kwargs: dict[str, Any]) -> list[Any]:
+def selection_paths(args: Args, scenario_kwargs: dict[str, Any], wrappers: object = None) -> list[Any]:
     """The evaluation callback's paths: ``validation_paths(eval_seed, eval_episodes)`` of the
-    training distribution, or the names ``random-<eval_seed + k>`` (``--eval-paths random``)."""
+    training distribution (with the family weights of the ``env_wrapper`` chain's
+    ``TrainingPaths`` where it gives a family the default leaves out, e.g. ``top``), or the
+    names ``random-<eval_seed + k>`` (``--eval-paths random``)."""
     from cspr_gym.training_paths import validation_paths
 
     if args.eval_paths == "random":
         return [f"random-{args.eval_seed + k}" for k in range(args.eval_episodes)]
     nominal = scenario_kwargs.get("nominal_params") or scenario_kwargs.get("params")
-    return list(validation_paths(args.eval_seed, args.eval_episodes, nominal))
+    return list(validation_paths(args.eval_seed, args.eval_episodes, nominal, path_config_of(wrappers)))
+
+
+def path_config_of(wrappers: object) -> Any:
+    """The :class:`~cspr_gym.training_paths.TrainingPathConfig` of selection and test paths for an
+    ``env_wrapper`` chain: its ``TrainingPaths`` weights if they draw the ``top`` family, else the
+    default one (so the earlier agents' selection and test sets stay what they were)."""
+    from cspr_gym.training_paths import PATH_WRAPPERS, TrainingPathConfig, _path_config
+    from cspr_gym.wrappers import wrapper_specs
+
+    for name, kwargs in wrapper_specs(wrappers):
+        if name in PATH_WRAPPERS and float(kwargs.get("top", 0.0)) > 0.0:
+            return _path_config(kwargs)
+    return TrainingPathConfig()
 
 
 def train(args: Args, command: str) -> Path:
@@ -423,7 +438,7 @@ def train(args: Args, command: str) -> Path:
     scenario_kwargs = scenario_env_kwargs(args.scenario)
     env_kwargs = {**env_kwargs, **scenario_kwargs}
     wrappers = hp.get("env_wrapper")
-    eval_references = selection_paths(args, scenario_kwargs)
+    eval_references = selection_paths(args, scenario_kwargs, wrappers)
     normalize = _normalize_kwargs(hp)
     out = output_folder(args.out or f"runs/{args.algo}-{args.scenario}-seed{args.seed}", "--out")
     out.mkdir(parents=True, exist_ok=True)
@@ -658,18 +673,24 @@ def _comparison_controller(spec: str) -> tuple[str, Any]:
 
 
 def compare_on_test_paths(
-    controllers: list[str], count: int, scenario: str = "realistic", first_seed: int | None = None
+    controllers: list[str],
+    count: int,
+    scenario: str = "realistic",
+    first_seed: int | None = None,
+    wrappers: object = None,
 ) -> dict[str, Any]:
     """Each controller on ``count`` paths of the training distribution drawn with seeds
     ``first_seed + k`` (default :data:`cspr_gym.training_paths.TEST_SEED`), episode k seeded
-    ``first_seed + k`` too; never trained or selected on. Rows: controller, path, family, metrics."""
+    ``first_seed + k`` too; never trained or selected on (with the ``top`` family if the agent's
+    ``env_wrapper`` chain ``wrappers`` draws it, :func:`path_config_of`). Rows: controller, path,
+    family, metrics."""
     from cspr_gym.baselines.registry import evaluate
     from cspr_gym.baselines.rl import agent_env_requirements
     from cspr_gym.training_paths import TEST_SEED, validation_paths
 
     seed0 = TEST_SEED if first_seed is None else int(first_seed)
     kwargs = scenario_env_kwargs(scenario)
-    paths = validation_paths(seed0, count, kwargs.get("nominal_params"))
+    paths = validation_paths(seed0, count, kwargs.get("nominal_params"), path_config_of(wrappers))
     rows: list[dict[str, Any]] = []
     for spec in controllers:
         name, controller = _comparison_controller(spec)
@@ -754,7 +775,8 @@ def run_report(ns: argparse.Namespace) -> int:
     if ns.test_paths:
         if ns.test_paths < 1:
             raise ValueError(f"--test-paths must be >= 1, got {ns.test_paths}")
-        report = compare_on_test_paths([str(agent), *ns.compare], ns.test_paths, ns.scenario)
+        wrappers = (yaml.safe_load((agent / "config.yml").read_text()) or {}).get("env_wrapper")
+        report = compare_on_test_paths([str(agent), *ns.compare], ns.test_paths, ns.scenario, wrappers=wrappers)
         (agent / "test_paths.json").write_text(json.dumps(report, indent=2) + "\n")
         print(comparison_table(report))
         print(f"wrote {agent / 'test_paths.json'}")

@@ -1,0 +1,109 @@
+env_id: CSPR-v0
+args:
+  algo: ppo
+  seed: 13
+  total_timesteps: 100000
+  hyperparams: train/hyperparams/ppo-supervisor-gated.yml
+  out: runs/ppo-supervisor-gated-seed13
+  scenario: randomized
+  resume: runs/ppo-supervisor-sde-seed13/checkpoints/rl_model_80000_steps.zip
+  n_envs: null
+  vec_env: dummy
+  eval_freq: 20000
+  eval_episodes: 10
+  eval_seed: 1000000
+  eval_reward: shaped
+  eval_paths: training
+  checkpoint_freq: 20000
+  progress_bar: false
+  threads: 1
+  device: cpu
+hyperparams_file: train/hyperparams/ppo-supervisor-gated.yml
+hyperparams:
+  n_timesteps: 600000.0
+  policy: cspr_gym.baselines.residual:ZeroMeanPolicy
+  n_envs: 8
+  env_kwargs:
+    reference: random
+    frame_skip: 1
+    preview_steps: 90
+    preview_stride: 1
+  env_wrapper: &id001
+  - cspr_gym.training_paths.TrainingPaths:
+      smooth: 0.2
+      fast: 0.2
+      curves: 0.15
+      steps: 0.1
+      moves: 0.2
+      top: 0.15
+  - cspr_gym.baselines.supervisor.MPCSupervisorFeedback:
+      bases:
+      - mpc-ff
+      - mpc-guarantee
+      - pid-bounded
+      hold: 25
+      dead_zone: 0.2
+      gate_height: -0.35
+      gate_error: 0.005
+      gate_hold: 0.5
+      baseline: true
+  - cspr_gym.wrappers.TrackingErrorObservation:
+      integral: false
+      keep:
+      - reference_position
+      - reference_velocity
+      - reference_acceleration
+      error_limit: 0.5
+      velocity_error_limit: 2.0
+      resolution:
+      - 0.0001
+      - 0.001
+      - 1.0e-05
+  - cspr_gym.bounded_residual.LogTrackingReward:
+      weight: 0.05
+      scale: 0.0001
+      contour_weight: 0.2
+      relative: true
+  - cspr_gym.bounded_residual.PlantBoundsCost:
+      weight: 0.5
+      slack_penalty: 1.0
+      relative: true
+  - cspr_gym.wrappers.AliveBonus:
+      bonus: 1.0
+      termination_penalty: 300.0
+  normalize: '{''norm_obs'': True, ''norm_reward'': True}'
+  n_steps: 64
+  batch_size: 128
+  n_epochs: 10
+  learning_rate: 0.001
+  gamma: 0.98
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  use_sde: true
+  sde_sample_freq: 8
+  policy_kwargs: dict(log_std_init=-2.5, net_arch=dict(pi=[64, 64], vf=[128, 128]))
+total_timesteps: 100000
+n_envs: 8
+scenario: randomized
+env_kwargs:
+  reference: random
+  frame_skip: 1
+  preview_steps: 90
+  preview_stride: 1
+eval_references:
+- validation-1000000-curves
+- validation-1000001-fast
+- validation-1000002-curves
+- validation-1000003-steps
+- validation-1000004-smooth
+- validation-1000005-top
+- validation-1000006-smooth
+- validation-1000007-moves
+- validation-1000008-moves
+- validation-1000009-curves
+env_wrapper: *id001
+normalize:
+  norm_obs: true
+  norm_reward: true
+  gamma: 0.98
