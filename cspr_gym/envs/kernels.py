@@ -116,6 +116,48 @@ def command(actions: FloatArray, limit: float, commanded: FloatArray, flags: Boo
     return True
 
 
+#: Fewer robots than this in a block are stepped one at a time (physics.step_robot).
+_FEW_LANES = 4
+
+
+@njit_noalloc_using(physics, references, layout)
+def _advance_robot(
+    n: int,
+    state: FloatArray,
+    acting: FloatArray,
+    force: FloatArray,
+    packed: FloatArray,
+    dt: float,
+    substeps: int,
+    periods: int,
+    t_min: float,
+    t_max: float,
+    tensions: FloatArray,
+    slack: BoolArray,
+    out: FloatArray,
+    flags: BoolArray,
+    w: FloatArray,
+    s: FloatArray,
+) -> None:
+    """:func:`advance` of robot n alone, with :func:`physics.step_robot` (scratch ``w``, ``s``)."""
+    known = -1  # later periods reuse the derivative the last one ended with (same torque and force)
+    for _ in range(periods):
+        known = physics.step_robot(state, n, acting[n], force[n], packed[n], dt, substeps, tensions, slack, w, s, known)
+        _accumulate(n, tensions, slack, t_min, t_max, out, flags)
+
+
+@njit_noalloc
+def _accumulate(
+    n: int, tensions: FloatArray, slack: BoolArray, t_min: float, t_max: float, out: FloatArray, flags: BoolArray
+) -> None:
+    """The worst tension violation (N outside [t_min, t_max]) and any slack of robot n so far."""
+    for i in range(3):
+        t = tensions[n, i]
+        v = _maximum(t_min - t, 0.0) + _maximum(t - t_max, 0.0)
+        out[n, _VIOLATION + i] = _maximum(out[n, _VIOLATION + i], v)
+        flags[n, _SLACK + i] |= slack[n, i]
+
+
 @njit_noalloc_using(physics, references, layout)
 def advance(
     lo: int,
@@ -142,11 +184,34 @@ def advance(
     worst tension violation (N outside [t_min, t_max]) and any slack are accumulated in ``out``/``flags``.
     ``work[thread]`` (WORK_ROWS, 3) and ``stages[thread]`` (BLOCK_ROWS, BLOCK) are this thread's
     scratch: the robots are stepped physics.BLOCK at a time in SIMD lanes
-    (:func:`physics.step_block`, the numbers of :func:`physics.step_robot`)."""
+    (:func:`physics.step_block`, the numbers of :func:`physics.step_robot`), a block of fewer
+    than ``_FEW_LANES`` robots (a single env's) one by one."""
     w = work[thread]
     z = stages[thread]
+    s = z.reshape(z.size)[: physics.N_STAGES * physics.N_STATE].reshape((physics.N_STAGES, physics.N_STATE))
     for first in range(lo, hi, physics.BLOCK):
         nb = min(physics.BLOCK, hi - first)
+        if nb < _FEW_LANES:  # too few robots to fill a SIMD register: one at a time, the same numbers
+            for n in range(first, first + nb):
+                _advance_robot(
+                    n,
+                    state,
+                    acting,
+                    force,
+                    packed,
+                    dt,
+                    substeps,
+                    periods,
+                    t_min,
+                    t_max,
+                    tensions,
+                    slack,
+                    out,
+                    flags,
+                    w,
+                    s,
+                )
+            continue
         rigid, coulomb = physics.load_block(z, state, acting, force, packed, first, nb)
         for period in range(periods):  # later periods reuse the derivative the last one ended with
             physics.step_block(z, nb, rigid, coulomb, dt, substeps, packed, first, w, period > 0)
@@ -156,9 +221,7 @@ def advance(
                     t = z[physics.Z_TENSION + i, b]
                     tensions[n, i] = t
                     slack[n, i] = t <= 0.0
-                    v = _maximum(t_min - t, 0.0) + _maximum(t - t_max, 0.0)
-                    out[n, _VIOLATION + i] = _maximum(out[n, _VIOLATION + i], v)
-                    flags[n, _SLACK + i] |= slack[n, i]
+                _accumulate(n, tensions, slack, t_min, t_max, out, flags)
         for b in range(nb):
             for j in range(physics.N_STATE):
                 state[first + b, j] = z[physics.Z_X + j, b]
