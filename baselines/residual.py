@@ -52,6 +52,16 @@ from .registry import ENV_REQUIREMENTS, make_controller
 BASES = ("mpc-ff",)
 
 
+def checked_inputs(observation: NDArray[Any], action: NDArray[Any], size: int) -> tuple[FloatArray, FloatArray]:
+    """The raw observation and the flat action as float64; ValueError unless the action is ``size``
+    finite numbers (the observation may be non-finite: the caller holds its last command then)."""
+    obs = np.asarray(observation, dtype=np.float64)
+    a = np.asarray(action, dtype=np.float64).reshape(-1)
+    if a.size != size or not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be {size} finite numbers in [-1, 1], got {a.tolist()}")
+    return obs, a
+
+
 class MPCResidual:
     """Raw observation and action in [-1, 1]³ → (base, correction) motor torques (N·m); stateful.
 
@@ -173,10 +183,7 @@ class MPCResidual:
     def torques(self, observation: NDArray[Any], action: NDArray[Any]) -> tuple[FloatArray, FloatArray]:
         """(base MPC, agent's correction) motor torques (N·m) for one raw observation; the command
         is their sum. One step of the base MPC."""
-        obs = np.asarray(observation, dtype=np.float64)
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.size != self.action_size or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be {self.action_size} finite numbers in [-1, 1], got {a.tolist()}")
+        obs, a = checked_inputs(observation, action, self.action_size)
         if not np.all(np.isfinite(obs)):
             return self._last.copy(), np.zeros(3)
         seen = obs

@@ -43,7 +43,7 @@ from .base import FloatArray
 from .mpc import MPC
 from .pid import PID, guaranteed_torques
 from .registry import ENV_REQUIREMENTS, make_controller
-from .residual import MPCResidual, MPCResidualFeedback
+from .residual import MPCResidual, MPCResidualFeedback, checked_inputs
 
 #: The bases a supervisor may blend: registered controllers that expose the tensions they command.
 SUPERVISED = ("mpc-ff", "mpc-guarantee", "pid-bounded")
@@ -174,10 +174,7 @@ class MPCSupervisor:
 
     def torques(self, observation: NDArray[Any], action: NDArray[Any]) -> tuple[FloatArray, FloatArray]:
         """(command, zeros) motor torques (N·m) for one raw observation: one step of every base."""
-        obs = np.asarray(observation, dtype=np.float64)
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.size != self.action_size or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be {self.action_size} finite numbers in [-1, 1], got {a.tolist()}")
+        obs, a = checked_inputs(observation, action, self.action_size)
         if not np.all(np.isfinite(obs)):
             return self._last.copy(), np.zeros(3)
         steps = [self._base_step(k, obs) for k in range(len(self.controllers))]
