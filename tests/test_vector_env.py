@@ -163,6 +163,39 @@ def test_mixed_step_gives_each_robot_its_entries() -> None:
     assert mixed == 2
 
 
+def test_info_keys_builds_those_step_entries_with_the_same_values() -> None:
+    keys = ("cost", "slack", "tension_max", "termination_reason", "observation_clipped")
+    hold = Hold((0.05, 0.1, -0.7), duration=0.7)  # robot 0 falls out of the workspace after ~300 steps
+    full, lean = CSPRVectorEnv(3, reference=hold), CSPRVectorEnv(3, reference=hold, info_keys=keys)
+    actions = _actions(360, 3, seed=2, scale=1.0)
+    actions[:, 0] = -8.0  # full unwinding torque
+    steps = ended = 0
+    for e in (full, lean):
+        e.reset(seed=4)
+    for t, a in enumerate(actions):
+        out_f, out_l = full.step(a), lean.step(a)
+        for x, y in zip(out_f[:4], out_l[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        info_f, info_l = out_f[4], out_l[4]
+        _assert_infos_equal({k: info_l[k] for k in keys if k in info_l}, {k: info_f[k] for k in keys if k in info_f}, t)
+        assert set(info_l) <= set(info_f)
+        for key in set(info_l) - set(keys) - {f"_{k}" for k in keys}:  # entries of the robots that reset
+            assert "_reference_name" in info_l, (t, key)
+            if not key.startswith("_"):
+                rows = info_l[f"_{key}"]
+                assert (info_f[f"_{key}"] >= rows).all(), (t, key)
+                _assert_infos_equal({key: np.asarray(info_l[key])[rows]}, {key: np.asarray(info_f[key])[rows]}, t)
+        steps += "_cost" in info_l
+        ended += int(out_f[2].sum())
+    assert steps == 360 and ended >= 1  # terminations (and its reason) and autoresets were compared
+    lean.info_keys = None
+    assert lean.info_keys is None and "tensions" in lean.step(np.zeros((3, 3), dtype=np.float32))[4]
+    with pytest.raises(ValueError, match=r"^info_keys \['bogus'\] are not step info entries; expected some of "):
+        lean.info_keys = ["cost", "bogus"]
+    with pytest.raises(ValueError, match=r"^info_keys must be None or a sequence of step info names, got 'cost'$"):
+        CSPRVectorEnv(1, info_keys="cost")
+
+
 def test_disabled_autoreset_and_reset_mask() -> None:
     env = CSPRVectorEnv(3, reference=SHORT, autoreset_mode="Disabled")
     assert env.metadata["autoreset_mode"] == AutoresetMode.DISABLED
@@ -363,6 +396,7 @@ def test_sb3_adapter_matches_dummy_vec_env() -> None:
     lean.reset()
     _, _, _, infos = lean.step(np.zeros((2, 3), dtype=np.float32))
     assert set(infos[0]) == {"cost", "TimeLimit.truncated"}
+    assert lean.venv.unwrapped.info_keys == ("cost",)  # the vector env builds only that one
 
 
 def test_sb3_adapter_vec_env_api_and_ppo() -> None:

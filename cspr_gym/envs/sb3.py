@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
+from cspr_gym.envs.layout import INFO_NAMES
 from cspr_gym.envs.vector_env import CSPRVectorEnv
 
 
@@ -27,7 +28,9 @@ class CSPRVecEnv(VecEnv):
     whose ``reset`` accepts ``options={"reset_mask": ...}``, normally :class:`CSPRVectorEnv`.
 
     ``info_keys``: the per-step info entries copied into each robot's info dict (default: all of
-    them, as ``DummyVecEnv`` would; ``()`` for speed when nothing reads them). The attributes
+    them, as ``DummyVecEnv`` would; ``()`` for speed when nothing reads them); a
+    :class:`CSPRVectorEnv` beneath is asked to build only those (its ``info_keys``: a Gymnasium
+    vector wrapper in between sees no others). The attributes
     that ``get_attr``/``env_method`` reach are those of the (unwrapped) vector env, the same for
     every robot (``nominal_params``, ``observation_structure``, ``dt``, ...). ``reward_dtype``:
     float32 as ``DummyVecEnv`` gives, or the env's float64 for wrappers that add to the reward
@@ -47,6 +50,9 @@ class CSPRVecEnv(VecEnv):
             raise ValueError(f"reward_dtype must be numpy.float32 or numpy.float64, got {reward_dtype!r}")
         self.venv = env
         self.info_keys = None if info_keys is None else tuple(info_keys)
+        base = env.unwrapped
+        if self.info_keys is not None and isinstance(base, CSPRVectorEnv):
+            base.info_keys = [k for k in self.info_keys if k in INFO_NAMES]  # the others are not step entries
         self.reward_dtype = reward_dtype
         self._actions: NDArray[Any] | None = None
         super().__init__(env.num_envs, env.single_observation_space, env.single_action_space)

@@ -9,6 +9,7 @@ env reset with seed ``s + i``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -22,6 +23,7 @@ from cspr_gym.envs.layout import (
     INFO_FLAG_VECTORS,
     INFO_FLOAT_SCALARS,
     INFO_FLOAT_VECTORS,
+    INFO_NAMES,
     STEP_FLAGS,
     STEP_FLOATS,
     StepResult,
@@ -37,6 +39,9 @@ _TRUNCATED = STEP_FLAGS["truncated"].start
 _ENDED = (STEP_FLAGS["left_workspace"].start, STEP_FLAGS["non_finite"].start)
 _AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
 _FLOAT_COLUMNS = [*INFO_FLOAT_SCALARS, *INFO_FLOAT_VECTORS]
+_COLUMNS = {name: ("out", column) for name, column in _FLOAT_COLUMNS} | {
+    name: ("flags", sl) for name, sl in INFO_FLAG_VECTORS
+}
 _NONE = np.zeros(0, dtype=np.int64)  # no robot
 
 
@@ -65,7 +70,10 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
 
     A dict of arrays over the robots with a boolean `_key` mask each (Gymnasium's vector
     convention): the single env's step entries for the robots that stepped, its reset entries
-    (`reference_name`, `true_params`, ...) for those that were reset.
+    (`reference_name`, `true_params`, ...) for those that were reset. `info_keys` (a sequence
+    of step entry names, settable later) builds only those step entries, with the same values
+    and masks, for a consumer that reads a few (the SB3 adapter asks for its own); None, the
+    default, builds them all. The reset entries are always complete.
 
     ## Arguments
 
@@ -91,6 +99,7 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         num_envs: int = 1,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         num_threads: int | None = None,
+        info_keys: Sequence[str] | None = None,
         **env_args: Any,
     ) -> None:
         if not isinstance(num_envs, (int, np.integer)) or isinstance(num_envs, bool) or num_envs < 1:
@@ -130,6 +139,25 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             _read_only(np.full(self.num_envs, self.params.tension_max)),
         )
         self._no_reasons = _read_only(np.full(self.num_envs, None, dtype=object))
+        self._info_keys: tuple[str, ...] | None = None
+        self.info_keys = info_keys
+
+    @property
+    def info_keys(self) -> tuple[str, ...] | None:
+        """The step info entries built (None: all of them, the default; see the class)."""
+        return self._info_keys
+
+    @info_keys.setter
+    def info_keys(self, keys: Sequence[str] | None) -> None:
+        if keys is None:
+            self._info_keys = None
+            return
+        if isinstance(keys, str) or not all(isinstance(k, str) for k in keys):
+            raise ValueError(f"info_keys must be None or a sequence of step info names, got {keys!r}")
+        unknown = [k for k in keys if k not in INFO_NAMES]
+        if unknown:
+            raise ValueError(f"info_keys {unknown} are not step info entries; expected some of {list(INFO_NAMES)}")
+        self._info_keys = tuple(dict.fromkeys(keys))
 
     @property
     def references(self) -> list[Reference | None]:
@@ -227,7 +255,8 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         for i, info in zip(resetting, reset_infos, strict=True):
             infos = self._add_info(infos, info, int(i))
         self._obs = self._sim.observe()
-        if stepped.any():  # as the single env's step info: robots that reset have no such entry
+        wanted = self._info_keys is None or "observation_clipped" in self._info_keys
+        if wanted and stepped.any():  # as the single env's step info: robots that reset have no such entry
             infos["observation_clipped"] = self._sim.observation_clipped & stepped
             infos["_observation_clipped"] = stepped.copy()
         rewards = result.out[:, _REWARD].copy()
@@ -240,27 +269,55 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         """The step's info entries of the robots that stepped, each with its ``_key`` mask."""
         if not stepped.any():
             return {}
-        out, flags = result.out, result.flags
-        n = self.num_envs
-        ended = flags[:, _ENDED[0]] | flags[:, _ENDED[1]]
-        reasons = self._no_reasons
-        if ended.any():
-            reasons = np.full(n, None, dtype=object)
-            for i in np.flatnonzero(ended):
-                reasons[i] = termination_reason(result, int(i))
-        infos: dict[str, Any] = {name: out[:, column] for name, column in _FLOAT_COLUMNS}
-        infos.update({name: flags[:, sl] for name, sl in INFO_FLAG_VECTORS})
-        if separate_masks:  # the resets' infos write their tension bounds into these
-            infos["tension_min"], infos["tension_max"] = (bound.copy() for bound in self._tension_bounds)
+        if self._info_keys is None:
+            infos = self._all_step_infos(result, separate_masks)
         else:
-            infos["tension_min"], infos["tension_max"] = self._tension_bounds
-        infos["termination_reason"] = reasons
+            infos = self._some_step_infos(result, separate_masks, self._info_keys)
         if separate_masks:  # resets will add to some masks
             infos.update({f"_{name}": stepped.copy() for name in list(infos)})
         else:  # one shared read-only mask
             stepped.flags.writeable = False
             infos.update(dict.fromkeys([f"_{name}" for name in infos], stepped))
         return infos
+
+    def _all_step_infos(self, result: StepResult, separate_masks: bool) -> dict[str, Any]:
+        """Every step entry, without masks (see :meth:`_step_infos`)."""
+        out, flags = result.out, result.flags
+        infos: dict[str, Any] = {name: out[:, column] for name, column in _FLOAT_COLUMNS}
+        infos.update({name: flags[:, sl] for name, sl in INFO_FLAG_VECTORS})
+        if separate_masks:  # the resets' infos write their tension bounds into these
+            infos["tension_min"], infos["tension_max"] = (bound.copy() for bound in self._tension_bounds)
+        else:
+            infos["tension_min"], infos["tension_max"] = self._tension_bounds
+        infos["termination_reason"] = self._reasons(result)
+        return infos
+
+    def _some_step_infos(self, result: StepResult, separate_masks: bool, keys: tuple[str, ...]) -> dict[str, Any]:
+        """The step entries ``keys`` (``observation_clipped`` aside: :meth:`step` adds it), the
+        same arrays as :meth:`_all_step_infos` gives them."""
+        arrays = {"out": result.out, "flags": result.flags}
+        infos: dict[str, Any] = {}
+        for name in keys:
+            if name in _COLUMNS:
+                source, column = _COLUMNS[name]
+                infos[name] = arrays[source][:, column]
+            elif name in ("tension_min", "tension_max"):
+                bound = self._tension_bounds[name == "tension_max"]
+                infos[name] = bound.copy() if separate_masks else bound
+            elif name == "termination_reason":
+                infos[name] = self._reasons(result)
+        return infos
+
+    def _reasons(self, result: StepResult) -> NDArray[Any]:
+        """Each robot's ``termination_reason`` of this step (None where its episode goes on)."""
+        flags = result.flags
+        ended = flags[:, _ENDED[0]] | flags[:, _ENDED[1]]
+        if not ended.any():
+            return self._no_reasons
+        reasons = np.full(self.num_envs, None, dtype=object)
+        for i in np.flatnonzero(ended):
+            reasons[i] = termination_reason(result, int(i))
+        return reasons
 
     def __repr__(self) -> str:
         return f"CSPRVectorEnv(num_envs={self.num_envs})"
