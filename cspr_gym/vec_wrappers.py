@@ -23,19 +23,23 @@ observation in ``infos[i]["terminal_observation"]``.
 from __future__ import annotations
 
 import math
+import pickle
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, is_vecenv_wrapped
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecNormalize, is_vecenv_wrapped
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
+from cspr_gym._numba import njit_noalloc
 from cspr_gym.bounded_residual import BoundedFeedback, BoundedFeedbackOptions
 from cspr_gym.params import RobotParams, check_non_negative, check_positive
+from cspr_gym.references import FloatArray
 from cspr_gym.training_paths import VectorTrainingPaths
 from cspr_gym.wrappers import Residual, TrackingFeatures, check_alive_bonus, wrapper_specs
 
@@ -322,6 +326,211 @@ class Sealed(VecEnv):
     def get_images(self) -> Sequence[NDArray[Any] | None]:
         """The chain's images."""
         return self.inner.get_images()
+
+
+#: Largest number of envs whose sums :class:`CompiledVecNormalize` forms as numpy does (one
+#: block of numpy's pairwise summation; larger counts take SB3's code).
+_PAIRWISE_BLOCK = 128
+
+
+class CompiledVecNormalize(VecNormalize):
+    """SB3's ``VecNormalize`` whose training step (statistics update, normalized observations
+    and rewards) runs in two compiled kernels with numpy's arithmetic operation for operation:
+    the same statistics, observations and rewards to the bit, and :meth:`save` writes the bytes
+    SB3's ``VecNormalize`` writes (a plain ``VecNormalize`` with the same state, loaded by
+    ``VecNormalize.load``). SB3's step costs some 25 numpy calls on (N, D) arrays; the env side
+    of a PPO learn on the native vector env spends about a third of its time there.
+
+    The kernels reproduce ``RunningMeanStd.update`` (``numpy.mean`` and ``numpy.var`` along
+    the envs: float32 sums of the observations row after row, the returns' float64 sum in
+    numpy's pairwise order, each divided in float64 as numpy divides by its integer count),
+    ``update_from_moments``, the clipping and the float32 casts. Anything else (dict or float64
+    observations, a single observation column, more than 128 envs, ``training=False``,
+    ``norm_obs`` or ``norm_reward`` off) takes SB3's code. Arguments: those of ``VecNormalize``.
+    """
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step and normalize (SB3's ``VecNormalize.step_wait``, the same numbers)."""
+        obs, rewards, dones, infos = self.venv.step_wait()
+        if not self._compiled_form(obs, rewards):
+            return self._numpy_step(obs, rewards, dones, infos)
+        assert isinstance(obs, np.ndarray)
+        self.old_obs = obs
+        self.old_reward = rewards
+        obs_rms, ret_rms = self.obs_rms, self.ret_rms
+        assert isinstance(obs_rms, RunningMeanStd)
+        n = obs.shape[0]
+        mean, var = np.empty(obs.shape[1]), np.empty(obs.shape[1])
+        normalized = np.empty(obs.shape, dtype=np.float32)
+        scratch = np.empty((2, obs.shape[1]), dtype=np.float32)
+        _normalize_observations(
+            obs,
+            obs_rms.mean,
+            obs_rms.var,
+            float(obs_rms.count),
+            self.epsilon,
+            self.clip_obs,
+            mean,
+            var,
+            normalized,
+            scratch,
+        )
+        obs_rms.mean, obs_rms.var, obs_rms.count = mean, var, n + obs_rms.count
+        returns, stats = np.empty(n), np.empty(2)
+        scaled = np.empty(n, dtype=np.float32)
+        reward_moments = np.array([ret_rms.mean, ret_rms.var], dtype=np.float64)
+        _normalize_rewards(
+            self.returns, self.gamma, np.ascontiguousarray(rewards), reward_moments, float(ret_rms.count),
+            self.epsilon, self.clip_reward, returns, stats, scaled, np.empty(n),
+        )  # fmt: skip
+        self.returns = returns
+        ret_rms.mean, ret_rms.var, ret_rms.count = stats[0], stats[1], n + ret_rms.count
+        for idx in np.flatnonzero(dones):
+            if "terminal_observation" in infos[idx]:
+                infos[idx]["terminal_observation"] = self.normalize_obs(infos[idx]["terminal_observation"])
+        self.returns[dones] = 0
+        return normalized, scaled, dones, infos
+
+    def _compiled_form(self, obs: object, rewards: object) -> bool:
+        """Whether this step's arrays are of the form the kernels reproduce numpy's arithmetic for."""
+        return (
+            self.training
+            and self.norm_obs
+            and self.norm_reward
+            and isinstance(self.obs_rms, RunningMeanStd)
+            and isinstance(obs, np.ndarray)
+            and obs.dtype == np.float32
+            and obs.ndim == 2
+            and obs.flags.c_contiguous
+            and 2 <= obs.shape[1]
+            and 1 <= obs.shape[0] <= _PAIRWISE_BLOCK
+            and isinstance(rewards, np.ndarray)
+            and rewards.dtype in (np.float32, np.float64)
+            and rewards.shape == (obs.shape[0],)
+            and isinstance(self.obs_rms.mean, np.ndarray)
+            and self.obs_rms.mean.shape == (obs.shape[1],)
+            and self.obs_rms.mean.dtype == self.obs_rms.var.dtype == np.float64
+            and np.shape(self.ret_rms.mean) == np.shape(self.ret_rms.var) == ()
+        )
+
+    def _numpy_step(self, obs: Any, rewards: Any, dones: Any, infos: Any) -> VecEnvStepReturn:
+        """SB3's step on arrays the wrapped env already returned."""
+        inner, self.venv = self.venv, cast(VecEnv, _Returns((obs, rewards, dones, infos)))
+        try:
+            return super().step_wait()
+        finally:
+            self.venv = inner
+
+    def save(self, save_path: str) -> None:
+        """Pickle the statistics as SB3's ``VecNormalize`` (the same bytes as its ``save``)."""
+        plain = VecNormalize.__new__(VecNormalize)
+        plain.__dict__.update(self.__dict__)
+        with open(save_path, "wb") as file_handler:
+            pickle.dump(plain, file_handler)
+
+
+class _Returns:
+    """A stand-in VecEnv whose ``step_wait`` returns a step already taken."""
+
+    def __init__(self, step: VecEnvStepReturn) -> None:
+        self.step = step
+
+    def step_wait(self) -> VecEnvStepReturn:
+        return self.step
+
+
+@njit_noalloc
+def _normalize_observations(
+    obs: NDArray[np.float32], mean: FloatArray, var: FloatArray, count: float, epsilon: float, clip: float,
+    new_mean: FloatArray, new_var: FloatArray, out: NDArray[np.float32], scratch: NDArray[np.float32],
+) -> None:  # fmt: skip
+    """``RunningMeanStd.update(obs)`` (the new ``mean`` and ``var`` into ``new_mean``,
+    ``new_var``) then ``VecNormalize``'s normalized float32 observations into ``out``.
+
+    numpy's order: ``numpy.mean(obs, axis=0)`` and ``numpy.var`` of float32 rows sum in float32
+    from 0, row after row, and divide in float64 by the integer count (rounded to float32);
+    ``batch_var * batch_count`` stays float32 (a Python int does not widen numpy's float32)."""
+    n, width = obs.shape
+    sums, squares = scratch[0], scratch[1]
+    for j in range(width):
+        sums[j] = np.float32(0.0)
+    for i in range(n):
+        for j in range(width):
+            sums[j] = sums[j] + obs[i, j]
+    for j in range(width):
+        sums[j] = np.float32(np.float64(sums[j]) / n)  # the batch mean
+        squares[j] = np.float32(0.0)
+    for i in range(n):
+        for j in range(width):
+            x = obs[i, j] - sums[j]
+            squares[j] = squares[j] + x * x
+    for j in range(width):
+        batch_var = np.float32(np.float64(squares[j]) / n)
+        delta = np.float64(sums[j]) - mean[j]
+        new_mean[j] = mean[j] + delta * n / (count + n)
+        m_b = np.float64(np.float32(batch_var * np.float32(n)))
+        new_var[j] = (var[j] * count + m_b + delta * delta * count * n / (count + n)) / (count + n)
+    for j in range(width):
+        scale = math.sqrt(new_var[j] + epsilon)
+        for i in range(n):
+            out[i, j] = np.float32(_clip((np.float64(obs[i, j]) - new_mean[j]) / scale, clip))
+
+
+@njit_noalloc
+def _normalize_rewards(
+    returns: FloatArray, gamma: float, rewards: NDArray[Any], moments: FloatArray, count: float, epsilon: float,
+    clip: float, new_returns: FloatArray, new_moments: FloatArray, out: NDArray[np.float32], scratch: FloatArray,
+) -> None:  # fmt: skip
+    """``VecNormalize``'s discounted returns (``new_returns``), ``ret_rms.update`` of them (the
+    new mean and var into ``new_moments``) and the normalized float32 rewards into ``out``
+    (``moments``: the old mean and var). The returns' sums in numpy's pairwise order."""
+    n = returns.shape[0]
+    for i in range(n):
+        new_returns[i] = returns[i] * gamma + np.float64(rewards[i])
+    batch_mean = _pairwise_sum(new_returns) / n
+    for i in range(n):
+        x = new_returns[i] - batch_mean
+        scratch[i] = x * x
+    batch_var = _pairwise_sum(scratch[:n]) / n
+    mean, var = moments[0], moments[1]
+    delta = batch_mean - mean
+    new_moments[0] = mean + delta * n / (count + n)
+    new_moments[1] = (var * count + batch_var * n + delta * delta * count * n / (count + n)) / (count + n)
+    scale = math.sqrt(new_moments[1] + epsilon)
+    for i in range(n):
+        out[i] = np.float32(_clip(np.float64(rewards[i]) / scale, clip))
+
+
+@njit_noalloc
+def _pairwise_sum(a: FloatArray) -> float:
+    """``numpy.add.reduce`` of at most 128 float64 (0 plus numpy's pairwise sum: sequential
+    below 8 terms, else 8 running sums combined in a tree, then the rest)."""
+    n = a.shape[0]
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return 0.0 + res
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+    i = 8
+    while i < n - n % 8:
+        r0, r1, r2, r3 = r0 + a[i], r1 + a[i + 1], r2 + a[i + 2], r3 + a[i + 3]
+        r4, r5, r6, r7 = r4 + a[i + 4], r5 + a[i + 5], r6 + a[i + 6], r7 + a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i]
+        i += 1
+    return 0.0 + res
+
+
+@njit_noalloc
+def _clip(x: float, bound: float) -> float:
+    """``numpy.clip(x, -bound, bound)`` (NaN stays NaN)."""
+    if x != x:
+        return x
+    y = x if x > -bound else -bound
+    return y if y < bound else bound
 
 
 #: The ``VecEnv`` form of each single-env wrapper of :mod:`cspr_gym.wrappers`, by its dotted name.

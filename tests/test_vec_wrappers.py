@@ -333,3 +333,70 @@ def test_compiled_tracking_features_are_numpys_arithmetic(options: dict[str, Any
             got = batch(step if which is None else step[mask], which)
             np.testing.assert_array_equal(got, want)
             np.testing.assert_array_equal(batch._integral, integral)
+
+
+class _Stream:
+    """A VecEnv stand-in that returns recorded steps (observations, rewards, dones, terminal observations)."""
+
+    def __init__(self, n: int, width: int, seed: int, obs_dtype: Any = np.float32) -> None:
+        from gymnasium import spaces
+
+        self.rng = np.random.default_rng(seed)
+        self.num_envs, self.width, self.obs_dtype = n, width, obs_dtype
+        self.observation_space = spaces.Box(-np.inf, np.inf, (width,), dtype=obs_dtype)
+        self.action_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+        self.render_mode = None
+
+    def _obs(self) -> np.ndarray:
+        rng, shape = self.rng, (self.num_envs, self.width)
+        obs = rng.normal(size=shape) * 10.0 ** rng.integers(-4, 4, size=shape) + rng.integers(
+            -2, 3, size=(1, self.width)
+        )
+        obs[rng.random(shape) < 0.05] = -0.0
+        obs[:, 0] = 0.0 if rng.random() < 0.1 else obs[:, 0]  # a constant column now and then
+        return obs.astype(self.obs_dtype)
+
+    def reset(self) -> np.ndarray:
+        return self._obs()
+
+    def step_async(self, actions: Any) -> None:
+        pass
+
+    def step_wait(self) -> Any:
+        rng = self.rng
+        dones = rng.random(self.num_envs) < 0.1
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        for i in np.flatnonzero(dones):
+            infos[i]["terminal_observation"] = self._obs()[0]
+        rewards = (rng.normal(size=self.num_envs) * 10.0 ** rng.integers(-3, 3)).astype(np.float32)
+        return self._obs(), rewards, dones, infos
+
+
+@pytest.mark.parametrize(
+    ("n", "width", "obs_dtype"), [(8, 9, np.float32), (3, 2, np.float32), (61, 17, np.float32), (128, 5, np.float32),
+                                  (200, 4, np.float32), (4, 1, np.float32), (5, 3, np.float64)]
+)  # fmt: skip
+def test_compiled_vec_normalize_gives_sb3s_bytes(n: int, width: int, obs_dtype: Any, tmp_path: Any) -> None:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from cspr_gym.vec_wrappers import CompiledVecNormalize
+
+    kwargs = {"norm_obs": True, "norm_reward": True, "gamma": 0.98, "clip_obs": 5.0}
+    sb3 = VecNormalize(_Stream(n, width, 5, obs_dtype), **kwargs)  # type: ignore[arg-type]
+    ours = CompiledVecNormalize(_Stream(n, width, 5, obs_dtype), **kwargs)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(sb3.reset(), ours.reset())
+    for t in range(60):
+        a, b = sb3.step_wait(), ours.step_wait()
+        for x, y in zip(a[:3], b[:3], strict=True):
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), t
+        for p, q in zip(a[3], b[3], strict=True):
+            assert p.keys() == q.keys() and all(p[k].tobytes() == q[k].tobytes() for k in p), t
+        if t == 30:  # evaluation mode: SB3's code on both
+            sb3.training = ours.training = False
+        if t == 40:
+            sb3.training = ours.training = True
+    sb3.save(str(tmp_path / "sb3.pkl"))
+    ours.save(str(tmp_path / "ours.pkl"))
+    assert (tmp_path / "sb3.pkl").read_bytes() == (tmp_path / "ours.pkl").read_bytes()
+    loaded = VecNormalize.load(str(tmp_path / "ours.pkl"), _Stream(n, width, 5, obs_dtype))  # type: ignore[arg-type]
+    assert type(loaded) is VecNormalize and loaded.obs_rms.var.tobytes() == sb3.obs_rms.var.tobytes()

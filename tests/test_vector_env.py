@@ -564,3 +564,24 @@ def test_after_autoresets_only_the_reset_robots_are_observed_anew() -> None:
         np.testing.assert_array_equal(obs, env._sim.observe())
         np.testing.assert_array_equal(clipped, env._sim.observation_clipped)
     assert resets >= 6
+
+
+def test_shared_rows_reuse_released_rows_and_keep_every_block() -> None:
+    from cspr_gym.envs.rows import SharedRows
+
+    rng = np.random.default_rng(0)
+    shared, live, most = SharedRows(4), {}, 0
+    keys = [object() for _ in range(300)]
+    for k, key in enumerate(keys):
+        rows = rng.normal(size=(int(rng.choice([50, 50, 80, 20])), 4))
+        shared.acquire(key, lambda rows=rows: rows)
+        live[k] = rows
+        if len(live) > 8:  # an episode ends: its rows are released
+            gone = int(rng.choice(list(live)))
+            shared.release(keys[gone])
+            del live[gone]
+        for j, rows in live.items():
+            start = shared.start(keys[j])
+            np.testing.assert_array_equal(shared.data[start : start + len(rows)], rows)
+        most = max(most, shared._end)
+    assert most < 20 * 80  # released rows were used again (not 300 blocks one after another until a compaction)

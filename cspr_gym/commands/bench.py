@@ -234,6 +234,7 @@ def train_steps_per_s(
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     from cspr_gym.commands.train import HYPERPARAMS_DIR, _algo_kwargs, _normalize_kwargs, load_hyperparams, make_envs
+    from cspr_gym.vec_wrappers import CompiledVecNormalize
 
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
@@ -247,8 +248,8 @@ def train_steps_per_s(
         else:
             venv = make_vec_env(env_id, n_envs=n_envs, seed=seed, vec_env_cls=DummyVecEnv)
         normalize = _normalize_kwargs(hp)
-        if normalize is not None:
-            venv = VecNormalize(venv, **normalize)
+        if normalize is not None:  # as cspr train normalizes CSPR-v0 (the same bytes); SB3's class for Pendulum-v1
+            venv = (CompiledVecNormalize if env_id == cspr_gym.ENV_ID else VecNormalize)(venv, **normalize)
         clock = _EnvClock()
         model = PPO(
             hp.get("policy", "MlpPolicy"), clock.wrap(venv), seed=seed, device="cpu", verbose=0, **_algo_kwargs(hp)

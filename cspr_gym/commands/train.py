@@ -482,8 +482,10 @@ def train(args: Args, command: str) -> Path:
             if stats is None:
                 raise ValueError(f"no VecNormalize statistics beside {str(resume)!r}")
             venv = load_normalizer(stats, venv)
-    elif normalize is not None:
-        venv = VecNormalize(venv, **normalize)
+    elif normalize is not None:  # SB3's VecNormalize with its training step compiled: the same bytes
+        from cspr_gym.vec_wrappers import CompiledVecNormalize
+
+        venv = CompiledVecNormalize(venv, **normalize)
     if normalize is not None:
         eval_env = VecNormalize(eval_env, training=False, norm_obs=normalize.get("norm_obs", True), norm_reward=False)
 

@@ -25,14 +25,17 @@ class _Block:
 class SharedRows:
     """Arrays of many references packed one after another in ``data`` (rows of ``width`` floats),
     so that a compiled kernel reads every robot's array from one place; robots that use the same
-    reference object share its rows. Rows no robot uses are reclaimed when they outnumber the
-    used ones (``data`` is then rebuilt and every ``start`` may move: see :attr:`version`)."""
+    reference object share its rows. The rows of a block no robot uses any more are reused for
+    a new block that fits in them (a new episode's path or table: most are of the same size);
+    rows no robot uses are reclaimed when they outnumber the used ones (``data`` is then rebuilt
+    and every ``start`` may move: see :attr:`version`)."""
 
     def __init__(self, width: int) -> None:
         self.data = np.zeros((0, width))
         self._blocks: dict[int, _Block] = {}
         self._end = 0
         self._live = 0
+        self._free: list[tuple[int, int]] = []  # (start, rows) of released blocks, reusable
         #: Increases whenever blocks move.
         self.version = 0
 
@@ -41,15 +44,18 @@ class SharedRows:
         block = self._blocks.get(id(key))
         if block is None:
             rows = np.asarray(build(), dtype=np.float64)
-            if self._end - self._live > max(self._live, 4096):
-                self._compact()
-            if self._end + rows.shape[0] > self.data.shape[0]:
-                grown = np.zeros((max(2 * self.data.shape[0], self._end + rows.shape[0]), self.data.shape[1]))
-                grown[: self._end] = self.data[: self._end]
-                self.data = grown
-            block = _Block(key, self._end, rows.shape[0])
-            self.data[self._end : self._end + rows.shape[0]] = rows
-            self._end += rows.shape[0]
+            start = self._reuse(rows.shape[0])
+            if start < 0:
+                if self._end - self._live > max(self._live, 4096):
+                    self._compact()
+                if self._end + rows.shape[0] > self.data.shape[0]:
+                    grown = np.zeros((max(2 * self.data.shape[0], self._end + rows.shape[0]), self.data.shape[1]))
+                    grown[: self._end] = self.data[: self._end]
+                    self.data = grown
+                start = self._end
+                self._end += rows.shape[0]
+            block = _Block(key, start, rows.shape[0])
+            self.data[start : start + rows.shape[0]] = rows
             self._live += rows.shape[0]
             self._blocks[id(key)] = block
         block.users += 1
@@ -62,6 +68,19 @@ class SharedRows:
         if block.users == 0:
             del self._blocks[id(key)]
             self._live -= block.rows
+            self._free.append((block.start, block.rows))
+
+    def _reuse(self, rows: int) -> int:
+        """The start of released rows that hold ``rows`` rows (the smallest such block, its
+        rest kept for later), or -1."""
+        fits = [k for k, (_, size) in enumerate(self._free) if size >= rows]
+        if not fits:
+            return -1
+        k = min(fits, key=lambda k: self._free[k][1])
+        start, size = self._free.pop(k)
+        if size > rows:
+            self._free.append((start + rows, size - rows))
+        return start
 
     def start(self, key: object) -> int:
         """First row of ``key``'s array in ``data``."""
@@ -75,6 +94,7 @@ class SharedRows:
             block.start = end
             end += block.rows
         self.data, self._end = data, end
+        self._free = []
         self.version += 1
 
     def __getstate__(self) -> dict[str, Any]:
