@@ -547,9 +547,14 @@ class TimedPath(Reference):
         tau = (tt - self.rest_before) / self.motion_time
         s, ds, dds = quintic_timing(tau)
         c, dc, ddc = self.curve(s)
-        sdot = (ds / self.motion_time)[..., None]
-        sddot = (dds / self.motion_time**2)[..., None]
-        return c, dc * sdot, ddc * sdot**2 + dc * sddot
+        sdot, sddot = ds / self.motion_time, dds / self.motion_time**2
+        if dc.shape != sdot.shape + (3,) or ddc.shape != dc.shape:  # a curve of other shapes: numpy broadcasts
+            return c, dc * sdot[..., None], ddc * sdot[..., None] ** 2 + dc * sddot[..., None]
+        v, a = np.empty(dc.shape), np.empty(dc.shape)
+        flat = (-1, 3)
+        _chain_rule(*(np.ascontiguousarray(x, dtype=np.float64).reshape(flat) for x in (dc, ddc)),
+                    sdot.reshape(-1), sddot.reshape(-1), v.reshape(flat), a.reshape(flat))  # fmt: skip
+        return c, v, a
 
     def positions(self, t: ArrayLike) -> FloatArray:
         """Position at time(s) t, ``(..., 3)`` (the curve's positions only)."""
@@ -578,6 +583,44 @@ class TimedPath(Reference):
         return box_inside(lo, hi, low, high)
 
 
+def _plane_rows(scale: float, x: ArrayLike, y: ArrayLike, centre: ArrayLike | None = None) -> FloatArray:
+    """``[centre +] scale * numpy.stack([x, y, zeros], axis=-1)`` (``(..., 3)``) with numpy's
+    arithmetic, so the same bits, in one compiled pass (numpy broadcasts the centre over the rows
+    of 3 one row at a time, which cost a circle's 8,001 path vertices some 0.2 ms)."""
+    xs, ys = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    out = np.empty(xs.shape + (3,))
+    offset = np.zeros(3) if centre is None else np.asarray(centre, dtype=np.float64)
+    _plane_kernel(float(scale), np.ascontiguousarray(xs).reshape(-1), np.ascontiguousarray(ys).reshape(-1),
+                  offset, centre is not None, out.reshape(-1, 3))  # fmt: skip
+    return out
+
+
+@njit_noalloc
+def _plane_kernel(
+    scale: float, x: FloatArray, y: FloatArray, centre: FloatArray, offset: bool, out: FloatArray
+) -> None:
+    """Row k of ``out``: scale·(x_k, y_k, 0), plus ``centre`` if ``offset`` (added after the product, as numpy does)."""
+    for k in range(x.shape[0]):
+        px, py, pz = scale * x[k], scale * y[k], scale * 0.0
+        if offset:
+            px, py, pz = centre[0] + px, centre[1] + py, centre[2] + pz
+        out[k, 0], out[k, 1], out[k, 2] = px, py, pz
+
+
+@njit_noalloc
+def _chain_rule(
+    dc: FloatArray, ddc: FloatArray, sdot: FloatArray, sddot: FloatArray, v: FloatArray, a: FloatArray
+) -> None:
+    """Velocity c'·ṡ and acceleration c''·ṡ² + c'·s̈ row by row (m/s, m/s²), as numpy's
+    ``dc * sdot``, ``ddc * sdot**2 + dc * sddot`` over rows of 3 (``sdot**2`` is numpy's square)."""
+    for k in range(dc.shape[0]):
+        sd, sdd = sdot[k], sddot[k]
+        sd2 = sd * sd
+        for j in range(3):
+            v[k, j] = dc[k, j] * sd
+            a[k, j] = ddc[k, j] * sd2 + dc[k, j] * sdd
+
+
 @dataclass(frozen=True)
 class CircleCurve:
     """Horizontal circle, counter-clockwise seen from above (+z), from ``start_angle`` (rad)."""
@@ -596,17 +639,16 @@ class CircleCurve:
         """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
         span = 2.0 * math.pi * self.turns
         phi = self.start_angle + span * np.asarray(s, dtype=float)
-        cos, sin, zero = np.cos(phi), np.sin(phi), np.zeros_like(phi)
-        p = np.asarray(self.centre) + self.radius * np.stack([cos, sin, zero], axis=-1)
-        dp = self.radius * span * np.stack([-sin, cos, zero], axis=-1)
-        ddp = -self.radius * span**2 * np.stack([cos, sin, zero], axis=-1)
+        cos, sin = np.cos(phi), np.sin(phi)
+        p = _plane_rows(self.radius, cos, sin, self.centre)  # centre + radius·(cos, sin, 0)
+        dp = _plane_rows(self.radius * span, -sin, cos)
+        ddp = _plane_rows(-self.radius * span**2, cos, sin)
         return p, dp, ddp
 
     def position(self, s: FloatArray) -> FloatArray:
         """c(s) alone (the same numbers as the first of :meth:`__call__`)."""
         phi = self.start_angle + 2.0 * math.pi * self.turns * np.asarray(s, dtype=float)
-        circle = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=-1)
-        return np.asarray(self.centre) + self.radius * circle  # type: ignore[no-any-return]
+        return _plane_rows(self.radius, np.cos(phi), np.sin(phi), self.centre)
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Low and high corner of a box that holds the curve (m): the whole circle's."""
@@ -631,18 +673,17 @@ class GeronoCurve:
         """c(s), dc/ds, d²c/ds² at s ∈ [0, 1]."""
         span, a = 2.0 * math.pi, self.alpha
         phi = self.start_angle + span * np.asarray(s, dtype=float)
-        cos, sin, zero = np.cos(phi), np.sin(phi), np.zeros_like(phi)
+        cos, sin = np.cos(phi), np.sin(phi)
         cos2, sin2 = np.cos(2 * phi), np.sin(2 * phi)
-        p = np.asarray(self.centre) + a * np.stack([cos, 0.5 * sin2, zero], axis=-1)
-        dp = a * span * np.stack([-sin, cos2, zero], axis=-1)
-        ddp = a * span**2 * np.stack([-cos, -2.0 * sin2, zero], axis=-1)
+        p = _plane_rows(a, cos, 0.5 * sin2, self.centre)  # centre + α·(cos φ, sin 2φ / 2, 0)
+        dp = _plane_rows(a * span, -sin, cos2)
+        ddp = _plane_rows(a * span**2, -cos, -2.0 * sin2)
         return p, dp, ddp
 
     def position(self, s: FloatArray) -> FloatArray:
         """c(s) alone (the same numbers as the first of :meth:`__call__`)."""
         phi = self.start_angle + 2.0 * math.pi * np.asarray(s, dtype=float)
-        loop = np.stack([np.cos(phi), 0.5 * np.sin(2 * phi), np.zeros_like(phi)], axis=-1)
-        return np.asarray(self.centre) + self.alpha * loop  # type: ignore[no-any-return]
+        return _plane_rows(self.alpha, np.cos(phi), 0.5 * np.sin(2 * phi), self.centre)
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Low and high corner of a box that holds the curve (m): |x - x_c| <= α, |y - y_c| <= α/2."""

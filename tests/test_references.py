@@ -465,3 +465,51 @@ def test_references_pickle(name: str) -> None:
         np.testing.assert_array_equal(x, y)
     pts = np.random.default_rng(0).uniform(-0.5, 0.5, size=(50, 3)) + [0.0, 0.0, -1.0]
     np.testing.assert_array_equal(ref.path.distance(pts), clone.path.distance(pts))
+
+
+def _numpy_curve(curve: R.CircleCurve | R.GeronoCurve, s: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The curves' and TimedPath's numpy expressions before they were compiled (the reference bits)."""
+    zero = np.zeros_like(s)
+    centre = np.asarray(curve.centre)
+    if isinstance(curve, R.CircleCurve):
+        span = 2.0 * math.pi * curve.turns
+        phi = curve.start_angle + span * s
+        cos, sin = np.cos(phi), np.sin(phi)
+        p = centre + curve.radius * np.stack([cos, sin, zero], axis=-1)
+        dp = curve.radius * span * np.stack([-sin, cos, zero], axis=-1)
+        ddp = -curve.radius * span**2 * np.stack([cos, sin, zero], axis=-1)
+        alone = np.stack([np.cos(curve.start_angle + 2.0 * math.pi * curve.turns * s), np.sin(phi), zero], axis=-1)
+        return p, dp, ddp, centre + curve.radius * alone
+    span, a = 2.0 * math.pi, curve.alpha
+    phi = curve.start_angle + span * s
+    cos, sin, cos2, sin2 = np.cos(phi), np.sin(phi), np.cos(2 * phi), np.sin(2 * phi)
+    p = centre + a * np.stack([cos, 0.5 * sin2, zero], axis=-1)
+    dp = a * span * np.stack([-sin, cos2, zero], axis=-1)
+    ddp = a * span**2 * np.stack([-cos, -2.0 * sin2, zero], axis=-1)
+    return p, dp, ddp, centre + a * np.stack([cos, 0.5 * np.sin(2 * phi), zero], axis=-1)
+
+
+def test_compiled_curves_and_timing_give_numpys_bits() -> None:
+    rng = np.random.default_rng(7)
+    for k in range(200):
+        centre = (float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.3, 0.3)), float(rng.choice([-0.5, -0.0, 0.0])))
+        size, phase = float(rng.uniform(0.05, 0.5)), float(rng.uniform(-7.0, 7.0))
+        curve: R.CircleCurve | R.GeronoCurve
+        if k % 2:
+            curve = R.CircleCurve(centre, size, phase, turns=float(rng.uniform(0.2, 2.0)))
+        else:
+            curve = R.GeronoCurve(centre, size, phase)
+        shape = [(), (int(rng.integers(1, 500)),), (3, 7)][k % 3]
+        s = rng.uniform(-0.2, 1.2, size=shape)
+        expected = _numpy_curve(curve, np.asarray(s, dtype=float))
+        for got, want in zip((*curve(s), curve.position(s)), expected, strict=True):
+            assert got.shape == want.shape and got.tobytes() == want.tobytes(), (k, type(curve).__name__)
+        ref = R.TimedPath(curve, float(rng.uniform(1.0, 6.0)), 0.5, 1.0, check_workspace=False)
+        t = rng.uniform(-1.0, 8.0, size=shape)
+        tau = (np.asarray(t) - ref.rest_before) / ref.motion_time
+        q, dq, ddq = R.quintic_timing(tau)
+        c, dc, ddc = curve(q)
+        sdot, sddot = (dq / ref.motion_time)[..., None], (dds := ddq / ref.motion_time**2)[..., None]
+        assert dds.shape == sddot.shape[:-1]
+        for got, want in zip(ref.sample(t), (c, dc * sdot, ddc * sdot**2 + dc * sddot), strict=True):
+            assert got.tobytes() == want.tobytes(), k

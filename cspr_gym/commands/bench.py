@@ -59,6 +59,8 @@ TARGETS: dict[str, tuple[str, float]] = {
     "vector_steps_per_s/4096": (">=", 4e6),
     "train_vs_pendulum": (">=", 0.9),
     "train_env_share": ("<=", 0.2),
+    # issue 15: a random path on reset (drawn, a robot reset on it) costs "a few" CSPR-v0 steps
+    "train_path_vs_env_step": ("<=", 5.0),
     "mpc_step_median_us": ("<=", 15.0),
     "mpc_step_p99_us": ("<=", 60.0),
 }
@@ -225,8 +227,9 @@ def train_steps_per_s(
     PPO takes the shipped agent's hyperparameters (:data:`TRAIN_HYPERPARAMS`). ``CSPR-v0``:
     the envs of ``cspr train --vec-env <vec_env>`` (``native``: the native vector env and the
     file's wrappers in their vector forms; ``dummy``: a ``DummyVecEnv`` of wrapped single envs),
-    VecNormalize; ``Pendulum-v1``: a ``DummyVecEnv`` of as many single envs and the same
-    VecNormalize. torch runs in one thread, deterministic, as ``cspr train`` sets it.
+    normalized as ``cspr train`` does (:class:`~cspr_gym.vec_wrappers.CompiledVecNormalize`, SB3's
+    ``VecNormalize`` with the same bytes); ``Pendulum-v1``: a ``DummyVecEnv`` of as many single
+    envs and SB3's ``VecNormalize`` with the same arguments. torch runs in one thread, deterministic, as ``cspr train`` sets it.
     """
     import torch
     from stable_baselines3 import PPO
@@ -474,6 +477,7 @@ def format_report(record: dict[str, Any]) -> str:
             f"random training path    {record['train_path_draw_us']:>12,.0f} µs to draw, "
             f"{record['train_path_reset_us']:,.0f} µs to reset a robot on it "
             f"(= {record['train_path_vs_env_step']:.0f} CSPR-v0 steps)"
+            + _target("train_path_vs_env_step", record["train_path_vs_env_step"])
         )
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")
