@@ -229,7 +229,8 @@ def train_steps_per_s(
     file's wrappers in their vector forms; ``dummy``: a ``DummyVecEnv`` of wrapped single envs),
     normalized as ``cspr train`` does (:class:`~cspr_gym.vec_wrappers.CompiledVecNormalize`, SB3's
     ``VecNormalize`` with the same bytes); ``Pendulum-v1``: a ``DummyVecEnv`` of as many single
-    envs and SB3's ``VecNormalize`` with the same arguments. torch runs in one thread, deterministic, as ``cspr train`` sets it.
+    envs and SB3's ``VecNormalize`` with the same arguments. torch runs in one thread,
+    deterministic, as ``cspr train`` sets it.
     """
     import torch
     from stable_baselines3 import PPO
