@@ -551,9 +551,9 @@ class TimedPath(Reference):
         if dc.shape != sdot.shape + (3,) or ddc.shape != dc.shape:  # a curve of other shapes: numpy broadcasts
             return c, dc * sdot[..., None], ddc * sdot[..., None] ** 2 + dc * sddot[..., None]
         v, a = np.empty(dc.shape), np.empty(dc.shape)
-        flat = (-1, 3)
-        _chain_rule(*(np.ascontiguousarray(x, dtype=np.float64).reshape(flat) for x in (dc, ddc)),
-                    sdot.reshape(-1), sddot.reshape(-1), v.reshape(flat), a.reshape(flat))  # fmt: skip
+        rows = (np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3) for x in (dc, ddc, v, a))
+        dc_rows, ddc_rows, v_rows, a_rows = rows  # v's and a's rows are views: the kernel fills v and a
+        _chain_rule(dc_rows, ddc_rows, sdot.reshape(-1), sddot.reshape(-1), v_rows, a_rows)
         return c, v, a
 
     def positions(self, t: ArrayLike) -> FloatArray:
