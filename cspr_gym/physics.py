@@ -993,7 +993,8 @@ def mechanical_energy(state: ArrayLike, params: RobotParams) -> float:
 # operation of the scalar kernels above runs for all the block's robots in one loop, which the
 # compiler turns into packed instructions. Every lane's arithmetic is the scalar kernels'
 # operation for operation (numba without fastmath neither reorders nor contracts them), so a
-# block gives the bits of step_robot; the LCP, which branches per robot, stays scalar per lane.
+# block gives the bits of step_robot. The LCP runs in lanes for the index sets it meets most
+# (no cable, one, all three) and falls back to the scalar _lcp3 per lane for the others.
 # =========================================================================================
 
 #: Robots of one block (lanes of ``z``).
@@ -1003,8 +1004,9 @@ Z_LENGTH, Z_UNIT, Z_TAU, Z_TENSION = 72, 75, 84, 87  # l_i, u_i (row Z_UNIT + 3i
 Z_K, Z_B, Z_CARRIED, Z_LOAD, Z_TORQUE = 90, 99, 102, 105, 108  # K (row Z_K + 3i + c), b, carried impulse
 Z_ANCHOR, Z_LENGTH0, Z_RADIUS, Z_INERTIA, Z_REFLECTED = 111, 120, 123, 126, 129  # parameters, gathered
 Z_MASS, Z_STIFFNESS, Z_DAMPING, Z_CANDIDATE, Z_RIGID, Z_VISCOUS = 132, 133, 134, 135, 136, 137
+Z_MASK, Z_SCALAR, Z_BITS = 140, 141, 142  # an LCP's index set and its lanes left to _lcp3; the taut cables (3 rows)
 #: Rows of a block's scratch ``z`` (BLOCK_ROWS, BLOCK).
-BLOCK_ROWS = 140
+BLOCK_ROWS = 145
 
 
 @njit_noalloc
@@ -1126,6 +1128,76 @@ def _lcp_lane(z: FloatArray, b: int, mask: int, w: FloatArray, out: int) -> None
 
 
 @njit_noalloc
+def _lcp_block(z: FloatArray, nb: int, masks: int, out: int, w: FloatArray) -> None:
+    """:func:`_lcp3` of every lane (K from rows ``Z_K``, b from ``Z_B``, the index set of row
+    ``masks`` as a float), the solution into rows ``out .. out + 2`` (garbage in lanes of
+    elastic cables, left to the caller). The index sets the LCP meets most (none, one cable,
+    all three) are solved in lanes with _lcp3's operations; a lane whose answer is not that (all
+    three with a tension < 0, or two cables) is solved by _lcp3 itself.
+
+    None: y = 0. One cable i: _lcp3 takes y_i = b_i/K_ii if it is not negative, else (with y = 0
+    satisfying the complementarity or not) y = 0. All three: _solve_small's elimination with
+    partial pivoting, its pivot choices made per lane as selections (the same comparisons, the
+    same rows combined in the same order), taken if no y_i < 0 (as _lcp3, which accepts NaN)."""
+    rows = (z[out], z[out + 1], z[out + 2])
+    mask, scalar = z[masks], z[Z_SCALAR]
+    k00, k01, k02, k10, k11, k12 = z[Z_K], z[Z_K + 1], z[Z_K + 2], z[Z_K + 3], z[Z_K + 4], z[Z_K + 5]
+    k20, k21, k22, r0, r1, r2 = z[Z_K + 6], z[Z_K + 7], z[Z_K + 8], z[Z_B], z[Z_B + 1], z[Z_B + 2]
+    y0, y1, y2 = rows
+    for b in range(nb):
+        m = mask[b]
+        # column 0: the row of the largest |K_i0| (the first of equals) to the top
+        p1 = abs(k10[b]) > abs(k00[b])
+        p2 = abs(k20[b]) > (abs(k10[b]) if p1 else abs(k00[b]))
+        a00 = k20[b] if p2 else (k10[b] if p1 else k00[b])
+        a01 = k21[b] if p2 else (k11[b] if p1 else k01[b])
+        a02 = k22[b] if p2 else (k12[b] if p1 else k02[b])
+        s0 = r2[b] if p2 else (r1[b] if p1 else r0[b])
+        a10 = k00[b] if p1 and not p2 else k10[b]
+        a11 = k01[b] if p1 and not p2 else k11[b]
+        a12 = k02[b] if p1 and not p2 else k12[b]
+        s1 = r0[b] if p1 and not p2 else r1[b]
+        a20 = k00[b] if p2 else k20[b]
+        a21 = k01[b] if p2 else k21[b]
+        a22 = k02[b] if p2 else k22[b]
+        s2 = r0[b] if p2 else r2[b]
+        f = a10 / a00
+        a11 -= f * a01
+        a12 -= f * a02
+        s1 -= f * s0
+        f = a20 / a00
+        a21 -= f * a01
+        a22 -= f * a02
+        s2 -= f * s0
+        # column 1: rows 1 and 2 swapped if |a21| > |a11|
+        q = abs(a21) > abs(a11)
+        c11, c12, t1 = (a21, a22, s2) if q else (a11, a12, s1)
+        c21, c22, t2 = (a11, a12, s1) if q else (a21, a22, s2)
+        f = c21 / c11
+        c22 -= f * c12
+        t2 -= f * t1
+        x2 = t2 / c22
+        x1 = (t1 - c12 * x2) / c11
+        x0 = (s0 - a01 * x1 - a02 * x2) / a00
+        # one cable: its own row
+        one = m == 1.0 or m == 2.0 or m == 4.0
+        num = r0[b] if m == 1.0 else (r1[b] if m == 2.0 else r2[b])
+        den = k00[b] if m == 1.0 else (k11[b] if m == 2.0 else k22[b])
+        single = num / den
+        single = 0.0 if single < 0.0 else single
+        full = m == 7.0
+        y0[b] = x0 if full else (single if m == 1.0 else 0.0)
+        y1[b] = x1 if full else (single if m == 2.0 else 0.0)
+        y2[b] = x2 if full else (single if m == 4.0 else 0.0)
+        solved = (full and not (x0 < 0.0 or x1 < 0.0 or x2 < 0.0)) or one or m == 0.0
+        scalar[b] = 0.0 if solved else 1.0
+    rigid = z[Z_RIGID]
+    for b in range(nb):
+        if scalar[b] != 0.0 and rigid[b] != 0.0:
+            _lcp_lane(z, b, int(mask[b]), w, out)
+
+
+@njit_noalloc
 def _derivative_block(
     z: FloatArray,
     xr: int,
@@ -1164,9 +1236,9 @@ def _derivative_block(
                 centripetal = (v2 - uv * uv) / length[b]
                 rhs[b] = r[b] * tau[b] / j_m[b] + ug + centripetal
         _matrix_block(z, nb)
+        _lcp_block(z, nb, Z_CANDIDATE, Z_TENSION, w)
     for b in range(nb):
         if z[Z_RIGID, b] != 0.0:
-            _lcp_lane(z, b, int(z[Z_CANDIDATE, b]), w, Z_TENSION)
             continue
         for i in range(3):  # elastic cables
             r = z[Z_RADIUS + i, b]
@@ -1199,40 +1271,53 @@ def _derivative_block(
 @njit_noalloc
 def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> None:
     """:func:`_enforce_cables` of the rigid lanes at state ``Z_X`` (the geometry of every lane's
-    position is left in ``z``)."""
+    position is left in ``z``), lane by lane with its operations: the taut tests as 0/1 rows
+    (``Z_BITS``), what it skips (the cables not constrained, a zero impulse) as selections, the
+    LCP in lanes (:func:`_lcp_block`)."""
     _geometry_block(z, Z_X, nb)
     _matrix_block(z, nb)
+    rigid, mask, mass = z[Z_RIGID], z[Z_MASK], z[Z_MASS]
+    vx, vy, vz = z[Z_X + 3], z[Z_X + 4], z[Z_X + 5]
     for b in range(nb):
-        if z[Z_RIGID, b] == 0.0:
-            continue
-        constrained = 0
-        for i in range(3):
-            length = z[Z_LENGTH + i, b]
-            gap = z[Z_LENGTH0 + i, b] - z[Z_RADIUS + i, b] * z[Z_X + 6 + i, b] - length
-            if gap <= TAUT_TOLERANCE:
-                z[Z_X + 6 + i, b] = (z[Z_LENGTH0 + i, b] - length) / z[Z_RADIUS + i, b]
-                constrained |= 1 << i
-        if constrained == 0:
-            continue
-        for i in range(3):
-            r = z[Z_RADIUS + i, b]
-            u = Z_UNIT + 3 * i
-            uv = z[u, b] * z[Z_X + 3, b] + z[u + 1, b] * z[Z_X + 4, b] + z[u + 2, b] * z[Z_X + 5, b]
-            rate = -r * z[Z_X + 9 + i, b] - uv  # d(gap)/dt
-            z[Z_B + i, b] = -rate
-        # LCP in Q: v = K·(Q - carried) + rate >= 0, Q >= 0, Q·v = 0
-        for i in range(3):
-            for c in range(3):
-                if (constrained >> c) & 1:
-                    z[Z_B + i, b] += z[Z_K + 3 * i + c, b] * z[Z_CARRIED + c, b]
-        _lcp_lane(z, b, constrained, w, Z_PROBE)  # the total impulse Q (the probe rows are free now)
-        mass = z[Z_MASS, b]
-        for i in range(3):
-            impulse = z[Z_PROBE + i, b] - z[Z_CARRIED + i, b] if (constrained >> i) & 1 else 0.0
-            if impulse != 0.0:
-                for a in range(3):
-                    z[Z_X + 3 + a, b] -= impulse * z[Z_UNIT + 3 * i + a, b] / mass
-                z[Z_X + 9 + i, b] -= z[Z_RADIUS + i, b] * impulse / z[Z_INERTIA + i, b]
+        mask[b] = 0.0
+    for i in range(3):
+        bit = float(1 << i)
+        taut, angle, speed, rhs = z[Z_BITS + i], z[Z_X + 6 + i], z[Z_X + 9 + i], z[Z_B + i]
+        length, l0, r = z[Z_LENGTH + i], z[Z_LENGTH0 + i], z[Z_RADIUS + i]
+        ux, uy, uz = z[Z_UNIT + 3 * i], z[Z_UNIT + 3 * i + 1], z[Z_UNIT + 3 * i + 2]
+        for b in range(nb):
+            on = rigid[b] != 0.0 and l0[b] - r[b] * angle[b] - length[b] <= TAUT_TOLERANCE
+            closed = (l0[b] - length[b]) / r[b]
+            angle[b] = closed if on else angle[b]
+            taut[b] = 1.0 if on else 0.0
+            mask[b] += bit if on else 0.0
+            uv = ux[b] * vx[b] + uy[b] * vy[b] + uz[b] * vz[b]
+            rate = -r[b] * speed[b] - uv  # d(gap)/dt
+            rhs[b] = -rate
+    # LCP in Q: v = K·(Q - carried) + rate >= 0, Q >= 0, Q·v = 0
+    for i in range(3):
+        rhs = z[Z_B + i]
+        for c in range(3):
+            k, carried, taut = z[Z_K + 3 * i + c], z[Z_CARRIED + c], z[Z_BITS + c]
+            for b in range(nb):
+                added = rhs[b] + k[b] * carried[b]
+                rhs[b] = added if taut[b] != 0.0 else rhs[b]
+    _lcp_block(z, nb, Z_MASK, Z_PROBE, w)  # the total impulse Q (the probe rows are free now)
+    for i in range(3):
+        total, carried, taut = z[Z_PROBE + i], z[Z_CARRIED + i], z[Z_BITS + i]
+        speed, r, j_m = z[Z_X + 9 + i], z[Z_RADIUS + i], z[Z_INERTIA + i]
+        ux, uy, uz = z[Z_UNIT + 3 * i], z[Z_UNIT + 3 * i + 1], z[Z_UNIT + 3 * i + 2]
+        for b in range(nb):
+            impulse = total[b] - carried[b] if taut[b] != 0.0 else 0.0
+            moved = impulse != 0.0
+            nx = vx[b] - impulse * ux[b] / mass[b]
+            ny = vy[b] - impulse * uy[b] / mass[b]
+            nz = vz[b] - impulse * uz[b] / mass[b]
+            ns = speed[b] - r[b] * impulse / j_m[b]
+            vx[b] = nx if moved else vx[b]
+            vy[b] = ny if moved else vy[b]
+            vz[b] = nz if moved else vz[b]
+            speed[b] = ns if moved else speed[b]
 
 
 @njit_noalloc

@@ -506,6 +506,46 @@ def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int)
     assert slackened > 0 and np.isfinite(scalar).all()
 
 
+def test_lcp_in_lanes_equals_lcp3() -> None:
+    # the LCP of a block's lanes (physics._lcp_block: none, one or all three cables in lanes, the
+    # rest by _lcp3) gives _lcp3's bits: every index set, tensions of either sign, pivots of
+    # every order (non-symmetric matrices too), ties, zeros, -0.0 and NaN
+    rng = np.random.default_rng(3)
+    n = 8 * physics.BLOCK
+    k = rng.normal(size=(n, 3, 3))
+    k[: n // 2] = k[: n // 2] @ k[: n // 2].transpose(0, 2, 1) + 0.1 * np.eye(3)  # symmetric positive definite
+    rhs = rng.normal(size=(n, 3))
+    masks = np.arange(n) % 8
+    k[:8] = 1.0  # ties of the pivots, of equal rows and of different rows
+    k[32:64, 1, 0], k[32:64, 2, 0] = -k[32:64, 0, 0], k[32:64, 0, 0]
+    k[64:96, :, 0], k[64:96, 2, 1] = [1.0, 0.0, 0.0], -k[64:96, 1, 1]
+    masks[32:96] = 7
+    rhs[8:16] = -0.0
+    k[16, 1, 1] = 0.0
+    rhs[17, 2] = np.nan
+    k[18, 0, 0] = np.nan
+    rhs[24:32] = np.abs(rhs[24:32]) + 10.0 * k[24:32].sum(axis=2)
+    z = np.full((physics.BLOCK_ROWS, physics.BLOCK), np.nan)
+    w = np.empty((physics.WORK_ROWS, 3))
+    out = physics.Z_TENSION
+    paths = set()
+    for lo in range(0, n, physics.BLOCK):
+        lanes = slice(lo, lo + physics.BLOCK)
+        z[physics.Z_K : physics.Z_K + 9] = k[lanes].reshape(-1, 9).T
+        z[physics.Z_B : physics.Z_B + 3] = rhs[lanes].T
+        z[physics.Z_MASK] = masks[lanes]
+        z[physics.Z_RIGID] = 1.0
+        physics._lcp_block(z, physics.BLOCK, physics.Z_MASK, out, w)
+        paths.update(z[physics.Z_SCALAR].tolist())
+        for b in range(physics.BLOCK):
+            expected = np.empty((physics.WORK_ROWS, 3))
+            expected[:3], expected[3] = k[lo + b], rhs[lo + b]
+            physics._lcp3(expected, 0, int(masks[lo + b]), expected, physics.LCP_ROWS)
+            got = z[out : out + 3, b].copy()
+            np.testing.assert_array_equal(got.view(np.int64), expected[physics.LCP_ROWS].view(np.int64))
+    assert paths == {0.0, 1.0}  # lanes solved in lanes and by _lcp3
+
+
 def test_external_force_enters_eq1() -> None:
     p = np.array(POSES[1])
     state = physics.initial_state(p, PARAMS)
