@@ -522,7 +522,7 @@ class TimedPath(Reference):
         self.motion_start = self.rest_before
         self.motion_end = self.rest_before + self.motion_time
         self._path: Polyline | None = None
-        self.initial_position = curve(np.zeros(1))[0][0]
+        self.initial_position = self._curve_positions(np.zeros(1))[0]  # c(0) alone (the same numbers)
         if check_workspace:
             self.check_inside(workspace or RobotParams().workspace)
 
