@@ -105,3 +105,4 @@ class SharedRows:
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._blocks = {id(b.key): b for b in state["_blocks"]}  # ids change across pickling
+        self._free = list(state.get("_free", []))  # a pickle of a version without reuse: none free
