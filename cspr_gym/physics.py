@@ -1128,6 +1128,60 @@ def _lcp_lane(z: FloatArray, b: int, mask: int, w: FloatArray, out: int) -> None
 
 
 @njit_noalloc
+def _solve3(
+    k00: float,
+    k01: float,
+    k02: float,
+    k10: float,
+    k11: float,
+    k12: float,
+    k20: float,
+    k21: float,
+    k22: float,
+    r0: float,
+    r1: float,
+    r2: float,
+) -> tuple[float, float, float]:
+    """:func:`_solve_small` of the 3×3 system K·y = r, written for one SIMD lane: its pivot
+    choices made as selections (the same comparisons, the same rows combined in the same
+    order), so a loop over lanes calling it vectorizes and gives _solve_small's bits."""
+    # column 0: the row of the largest |K_i0| (the first of equals) to the top
+    p1 = abs(k10) > abs(k00)
+    p2 = abs(k20) > (abs(k10) if p1 else abs(k00))
+    a00 = k20 if p2 else (k10 if p1 else k00)
+    a01 = k21 if p2 else (k11 if p1 else k01)
+    a02 = k22 if p2 else (k12 if p1 else k02)
+    s0 = r2 if p2 else (r1 if p1 else r0)
+    a10 = k00 if p1 and not p2 else k10
+    a11 = k01 if p1 and not p2 else k11
+    a12 = k02 if p1 and not p2 else k12
+    s1 = r0 if p1 and not p2 else r1
+    a20 = k00 if p2 else k20
+    a21 = k01 if p2 else k21
+    a22 = k02 if p2 else k22
+    s2 = r0 if p2 else r2
+    f = a10 / a00
+    a11 -= f * a01
+    a12 -= f * a02
+    s1 -= f * s0
+    f = a20 / a00
+    a21 -= f * a01
+    a22 -= f * a02
+    s2 -= f * s0
+    # column 1: rows 1 and 2 swapped if |a21| > |a11|
+    q = abs(a21) > abs(a11)
+    c11, c12, t1 = (a21, a22, s2) if q else (a11, a12, s1)
+    c21, c22, t2 = (a11, a12, s1) if q else (a21, a22, s2)
+    f = c21 / c11
+    c22 -= f * c12
+    t2 -= f * t1
+    x2 = t2 / c22
+    x1 = (t1 - c12 * x2) / c11
+    x0 = (s0 - a01 * x1 - a02 * x2) / a00
+    return x0, x1, x2
+
+
+@njit_noalloc
 def _lcp_block(z: FloatArray, nb: int, masks: int, out: int, w: FloatArray) -> None:
     """:func:`_lcp3` of every lane (K from rows ``Z_K``, b from ``Z_B``, the index set of row
     ``masks`` as a float), the solution into rows ``out .. out + 2`` (garbage in lanes of
@@ -1136,9 +1190,8 @@ def _lcp_block(z: FloatArray, nb: int, masks: int, out: int, w: FloatArray) -> N
     three with a tension < 0, or two cables) is solved by _lcp3 itself.
 
     None: y = 0. One cable i: _lcp3 takes y_i = b_i/K_ii if it is not negative, else (with y = 0
-    satisfying the complementarity or not) y = 0. All three: _solve_small's elimination with
-    partial pivoting, its pivot choices made per lane as selections (the same comparisons, the
-    same rows combined in the same order), taken if no y_i < 0 (as _lcp3, which accepts NaN)."""
+    satisfying the complementarity or not) y = 0. All three: :func:`_solve3` (_solve_small's
+    elimination with partial pivoting), taken if no y_i < 0 (as _lcp3, which accepts NaN)."""
     rows = (z[out], z[out + 1], z[out + 2])
     mask, scalar = z[masks], z[Z_SCALAR]
     k00, k01, k02, k10, k11, k12 = z[Z_K], z[Z_K + 1], z[Z_K + 2], z[Z_K + 3], z[Z_K + 4], z[Z_K + 5]
@@ -1146,39 +1199,9 @@ def _lcp_block(z: FloatArray, nb: int, masks: int, out: int, w: FloatArray) -> N
     y0, y1, y2 = rows
     for b in range(nb):
         m = mask[b]
-        # column 0: the row of the largest |K_i0| (the first of equals) to the top
-        p1 = abs(k10[b]) > abs(k00[b])
-        p2 = abs(k20[b]) > (abs(k10[b]) if p1 else abs(k00[b]))
-        a00 = k20[b] if p2 else (k10[b] if p1 else k00[b])
-        a01 = k21[b] if p2 else (k11[b] if p1 else k01[b])
-        a02 = k22[b] if p2 else (k12[b] if p1 else k02[b])
-        s0 = r2[b] if p2 else (r1[b] if p1 else r0[b])
-        a10 = k00[b] if p1 and not p2 else k10[b]
-        a11 = k01[b] if p1 and not p2 else k11[b]
-        a12 = k02[b] if p1 and not p2 else k12[b]
-        s1 = r0[b] if p1 and not p2 else r1[b]
-        a20 = k00[b] if p2 else k20[b]
-        a21 = k01[b] if p2 else k21[b]
-        a22 = k02[b] if p2 else k22[b]
-        s2 = r0[b] if p2 else r2[b]
-        f = a10 / a00
-        a11 -= f * a01
-        a12 -= f * a02
-        s1 -= f * s0
-        f = a20 / a00
-        a21 -= f * a01
-        a22 -= f * a02
-        s2 -= f * s0
-        # column 1: rows 1 and 2 swapped if |a21| > |a11|
-        q = abs(a21) > abs(a11)
-        c11, c12, t1 = (a21, a22, s2) if q else (a11, a12, s1)
-        c21, c22, t2 = (a11, a12, s1) if q else (a21, a22, s2)
-        f = c21 / c11
-        c22 -= f * c12
-        t2 -= f * t1
-        x2 = t2 / c22
-        x1 = (t1 - c12 * x2) / c11
-        x0 = (s0 - a01 * x1 - a02 * x2) / a00
+        x0, x1, x2 = _solve3(
+            k00[b], k01[b], k02[b], k10[b], k11[b], k12[b], k20[b], k21[b], k22[b], r0[b], r1[b], r2[b]
+        )
         # one cable: its own row
         one = m == 1.0 or m == 2.0 or m == 4.0
         num = r0[b] if m == 1.0 else (r1[b] if m == 2.0 else r2[b])
@@ -1318,6 +1341,73 @@ def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> None:
             vy[b] = ny if moved else vy[b]
             vz[b] = nz if moved else vz[b]
             speed[b] = ns if moved else speed[b]
+
+
+#: Rows of the frame of the anchors (P_FRAME's 12 entries) in a block of :func:`encoder_pose_block`.
+Z_FRAME = Z_K1
+
+
+@njit_noalloc
+def encoder_pose_block(
+    z: FloatArray,
+    angles: FloatArray,
+    speeds: FloatArray,
+    params: FloatArray,
+    lo: int,
+    nb: int,
+    pos: FloatArray,
+    vel: FloatArray,
+) -> None:
+    """:func:`encoder_pose` of robots ``lo`` to ``lo + nb - 1`` in the lanes of ``z`` (any
+    contents; overwritten), with its operations lane by lane (the trilateration's choices as
+    selections, the velocity's system by :func:`_solve3`): the same bits."""
+    for b in range(nb):
+        n = lo + b
+        prm = params[n]
+        for i in range(3):
+            z[Z_X + 6 + i, b] = angles[n, i]
+            z[Z_X + 9 + i, b] = speeds[n, i]
+            z[Z_LENGTH0 + i, b] = prm[P_LENGTH0_1 + i]
+            z[Z_RADIUS + i, b] = prm[P_RADIUS_1 + i]
+        for k in range(9):
+            z[Z_ANCHOR + k, b] = prm[P_ANCHOR_1 + k]
+        for k in range(12):
+            z[Z_FRAME + k, b] = prm[P_FRAME + k]
+    # _forward_kinematics
+    f = Z_FRAME
+    ex0, ex1, ex2, ey0, ey1, ey2 = z[f], z[f + 1], z[f + 2], z[f + 3], z[f + 4], z[f + 5]
+    ez0, ez1, ez2, dd, ii, jj = z[f + 6], z[f + 7], z[f + 8], z[f + 9], z[f + 10], z[f + 11]
+    a0, a1, a2 = z[Z_ANCHOR], z[Z_ANCHOR + 1], z[Z_ANCHOR + 2]
+    px, py, pz = z[Z_X], z[Z_X + 1], z[Z_X + 2]
+    for b in range(nb):
+        l0 = z[Z_LENGTH0, b] - z[Z_RADIUS, b] * z[Z_X + 6, b]
+        l1 = z[Z_LENGTH0 + 1, b] - z[Z_RADIUS + 1, b] * z[Z_X + 7, b]
+        l2 = z[Z_LENGTH0 + 2, b] - z[Z_RADIUS + 2, b] * z[Z_X + 8, b]
+        d, i_, j_ = dd[b], ii[b], jj[b]
+        x = (l0**2 - l1**2 + d * d) / (2.0 * d)
+        y = (l0**2 - l2**2 + i_ * i_ + j_ * j_) / (2.0 * j_) - (i_ / j_) * x
+        z2 = l0**2 - x * x - y * y
+        root = math.sqrt(z2)
+        zz = root if z2 >= 0.0 else 0.0
+        sz = (-1.0 if ez2[b] > 0.0 else 1.0) * zz  # pick the solution below the anchors' plane
+        px[b] = a0[b] + x * ex0[b] + y * ey0[b] + sz * ez0[b]
+        py[b] = a1[b] + x * ex1[b] + y * ey1[b] + sz * ez1[b]
+        pz[b] = a2[b] + x * ex2[b] + y * ey2[b] + sz * ez2[b]
+    # _encoder_velocity: V^T·ṗ = l̇ = -r·θ̇, the rows of V^T the unit vectors u_i
+    _geometry_block(z, Z_X, nb)
+    u = Z_UNIT
+    vx, vy, vz = z[Z_X + 3], z[Z_X + 4], z[Z_X + 5]
+    for b in range(nb):
+        v0, v1, v2 = _solve3(
+            z[u, b], z[u + 1, b], z[u + 2, b], z[u + 3, b], z[u + 4, b], z[u + 5, b], z[u + 6, b], z[u + 7, b],
+            z[u + 8, b], -z[Z_RADIUS, b] * z[Z_X + 9, b], -z[Z_RADIUS + 1, b] * z[Z_X + 10, b],
+            -z[Z_RADIUS + 2, b] * z[Z_X + 11, b],
+        )  # fmt: skip
+        vx[b], vy[b], vz[b] = v0, v1, v2
+    for b in range(nb):
+        for a in range(3):
+            pos[lo + b, a] = z[Z_X + a, b]
+            vel[lo + b, a] = z[Z_X + 3 + a, b]
 
 
 @njit_noalloc

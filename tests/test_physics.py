@@ -506,6 +506,33 @@ def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int)
     assert slackened > 0 and np.isfinite(scalar).all()
 
 
+def test_encoder_pose_in_lanes_equals_encoder_pose() -> None:
+    # the observation's forward kinematics over a block's lanes (physics.encoder_pose_block)
+    # gives encoder_pose's bits: two robots, a last block that is not full, angles of slack
+    # cables whose lengths cannot meet (z^2 < 0), NaN
+    robots = [PARAMS, PARAMS.replace(drum_radius=(0.03, 0.04, 0.05))]
+    n = physics.BLOCK + 5
+    packed = np.array([physics.pack_params(robots[k % 2]) for k in range(n)])
+    rng = np.random.default_rng(9)
+    starts = rng.uniform(-0.3, 0.3, (n, 3)) + np.array(POSES[1])
+    states = np.array([physics.initial_state(q, robots[k % 2]) for k, q in enumerate(starts)])
+    angles = states[:, 6:9] + rng.normal(0.0, 0.5, (n, 3)) * (np.arange(n) % 3 == 0)[:, None]
+    speeds = rng.normal(0.0, 2.0, (n, 3))
+    angles[7, 1], speeds[8, 2] = np.nan, np.nan
+    expected_p, expected_v = np.empty((n, 3)), np.empty((n, 3))
+    w = np.empty((physics.WORK_ROWS, 3))
+    for k in range(n):
+        physics.encoder_pose(angles, speeds, packed, k, expected_p, expected_v, w)
+    pos, vel = np.full((n, 3), np.inf), np.full((n, 3), np.inf)
+    z = np.full((physics.BLOCK_ROWS, physics.BLOCK), np.nan)
+    for lo in range(0, n, physics.BLOCK):
+        physics.encoder_pose_block(z, angles, speeds, packed, lo, min(physics.BLOCK, n - lo), pos, vel)
+    np.testing.assert_array_equal(pos.view(np.int64), expected_p.view(np.int64))
+    np.testing.assert_array_equal(vel.view(np.int64), expected_v.view(np.int64))
+    no_meeting = [k for k in range(n) if not physics._forward_kinematics(angles[k], packed[k], np.empty(3))]
+    assert no_meeting and np.isnan(pos).any() and np.isfinite(pos[:5]).all()
+
+
 def test_lcp_in_lanes_equals_lcp3() -> None:
     # the LCP of a block's lanes (physics._lcp_block: none, one or all three cables in lanes, the
     # rest by _lcp3) gives _lcp3's bits: every index set, tensions of either sign, pivots of

@@ -324,6 +324,7 @@ def observe(
     pos: FloatArray,
     vel: FloatArray,
     work: FloatArray,
+    stages: FloatArray,
     obs: NDArray[np.float32],
     clipped: NDArray[np.bool_],
 ) -> None:
@@ -331,11 +332,21 @@ def observe(
     pose from the encoder readings ``angles``/``speeds`` through the nominal robot's forward
     kinematics, the readings, the reference now and its preview. A value outside the Box (e.g.
     the forward kinematics of a slack cable's encoder) is clipped to it, NaN read as 0, and
-    ``clipped[n]`` says so. ``work[thread]`` is this thread's scratch."""
+    ``clipped[n]`` says so. ``work[thread]`` and ``stages[thread]`` are this thread's scratch:
+    the pose is computed physics.BLOCK robots at a time in SIMD lanes
+    (:func:`physics.encoder_pose_block`, the numbers of :func:`physics.encoder_pose`), a block
+    of fewer than ``_FEW_LANES`` robots one by one."""
     w = work[thread]
+    z = stages[thread]
+    for first in range(lo, hi, physics.BLOCK):
+        nb = min(physics.BLOCK, hi - first)
+        if nb < _FEW_LANES:
+            for n in range(first, first + nb):
+                physics.encoder_pose(angles, speeds, nominal, n, pos, vel, w)
+        else:
+            physics.encoder_pose_block(z, angles, speeds, nominal, first, nb, pos, vel)
     for n in range(lo, hi):
         clipped[n] = False
-        physics.encoder_pose(angles, speeds, nominal, n, pos, vel, w)
         row = table_start[n] + step_index[n]
         for a in range(3):
             obs[n, a] = pos[n, a]
@@ -571,6 +582,7 @@ def step_robots(
         position,
         velocity,
         work,
+        stages,
         observations,
         flags[:, _CLIPPED],
     )

@@ -296,6 +296,7 @@ class Simulation:
             self._pose[0],
             self._pose[1],
             self._work,
+            self._stages,
             obs,
             clipped,
         )
