@@ -543,3 +543,28 @@ def test_robot_arrays_are_views_of_the_packed_buffers_also_after_pickling() -> N
         assert sim._fused_args[0] is sim._floats
     np.testing.assert_array_equal(env.state, clone.state)
     _assert_same(_rollout(env, np.zeros((20, 3), np.float32)), _rollout(clone, np.zeros((20, 3), np.float32)))
+
+
+def test_step_reuses_only_arrays_the_caller_dropped() -> None:
+    # the single env's step writes into a kept set of arrays only when nothing refers to them any
+    # more: an observation, an info or a view of it that the caller holds is never written again
+    env = gym.make("CSPR-v0")
+    env.reset(seed=4)
+    env.action_space.seed(4)
+    held_obs, _, _, _, held_info = env.step(env.action_space.sample())
+    _, _, _, _, info = env.step(env.action_space.sample())
+    held_view = info["tensions"]
+    del info
+    expected = (held_obs.copy(), held_info["position"].copy(), held_info["slack"].copy(), held_view.copy())
+    spares = env.unwrapped._sim._spares
+    reused = 0
+    for _ in range(40):
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        reused += any(obs is arrays[2] for arrays in spares)
+        if terminated or truncated:
+            env.reset()
+    np.testing.assert_array_equal(held_obs, expected[0])
+    np.testing.assert_array_equal(held_info["position"], expected[1])
+    np.testing.assert_array_equal(held_info["slack"], expected[2])
+    np.testing.assert_array_equal(held_view, expected[3])
+    assert not np.array_equal(obs, expected[0]) and reused >= 15  # every other step: the last obs is still bound

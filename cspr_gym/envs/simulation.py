@@ -9,6 +9,7 @@ vector env with N robots.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -128,6 +129,7 @@ class Simulation:
         self.one_call = not self._hooks and num_envs == 1
         self._tension_bounds = (p.tension_min, p.tension_max)
         self._entries: dict[np.dtype[Any], Callable[..., bool]] = {}  # step_robots by action dtype
+        self._spares: list[tuple[FloatArray, NDArray[np.bool_], NDArray[np.float32]]] = []  # step_one's arrays
 
     def _bind_views(self) -> None:
         """The robots' arrays as views of the packed buffers (again after unpickling: pickle copies views)."""
@@ -163,7 +165,7 @@ class Simulation:
     _VIEWS = (
         "state", "torque", "_previous", "force", "tensions", "packed", "nominal_packed", "_pose", "step_index",
         "n_steps", "_table_start", "_path_start", "_path_vertices", "_path_hint", "_bounds", "_weights",
-        "_fused_args", "_entries",
+        "_fused_args", "_entries", "_spares",
     )  # fmt: skip
 
     def __getstate__(self) -> dict[str, Any]:
@@ -174,6 +176,7 @@ class Simulation:
         self._bind_views()
         self._pack_fused_args()
         self._entries = {}
+        self._spares = []
 
     # --- episodes -------------------------------------------------------------------------
     def _reference_table(self, reference: Reference) -> FloatArray:
@@ -459,6 +462,28 @@ class Simulation:
             raise ValueError(f"action must be finite motor torques (N·m), got {actions.reshape(n, 3).tolist()}")
         return results, marks, obs
 
+    #: How many sets of step_one's arrays are kept for reuse.
+    SPARES = 3
+
+    def _one_robot_arrays(self) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.float32]]:
+        """Arrays for :meth:`step_one` to return (results, flags in rows of 3, observation;
+        the kernel writes every entry): a kept set that nothing refers to any more (the caller
+        dropped the observation and the info of that step, and every view of them), else new
+        ones (allocating them is a large part of a one-robot step). Nothing the caller still
+        holds is ever written again."""
+        refs = sys.getrefcount
+        for arrays in self._spares:  # 2 references: the kept tuple's and refs' argument
+            if refs(arrays[0]) == 2 and refs(arrays[1]) == 2 and refs(arrays[2]) == 2:
+                return arrays
+        arrays = (
+            np.empty((N_FLOAT_ROWS, 3)),
+            np.empty((N_FLAG_ROWS, 3), dtype=np.bool_),
+            np.empty(self._obs_high.shape[0], dtype=np.float32),
+        )
+        if len(self._spares) < self.SPARES:
+            self._spares.append(arrays)
+        return arrays
+
     def step_one(self, action: object) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         """The agent step of a simulation of one robot that steps in one call (:attr:`one_call`),
         as the single env returns it: :func:`~cspr_gym.envs.layout.robot_returns` (observation,
@@ -471,9 +496,7 @@ class Simulation:
             kernel = self._entries.get(action.dtype)  # only float dtypes are ever added
         flat: FloatArray = action if kernel is not None else self._shaped_actions(action).reshape(-1)  # type: ignore[assignment]
         self.threads.steps += 1  # one robot: one thread, nothing to measure
-        results = np.empty((N_FLOAT_ROWS, 3))  # one robot's: the arrays it returns (the kernel writes every entry)
-        marks = np.empty((N_FLAG_ROWS, 3), dtype=np.bool_)
-        obs = np.empty(self._obs_high.shape[0], dtype=np.float32)
+        results, marks, obs = self._one_robot_arrays()
         if kernel is not None:  # the types of the arguments are those of the first call, by construction
             done = kernel(0, 1, 0, flat, *self._fused_args, results, marks, obs)
         else:  # numba's dispatch (the first call of this action dtype compiles or loads it)
