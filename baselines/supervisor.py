@@ -46,7 +46,11 @@ from .registry import ENV_REQUIREMENTS, make_controller
 from .residual import MPCResidual, MPCResidualFeedback, checked_inputs
 
 #: The bases a supervisor may blend: registered controllers that expose the tensions they command.
-SUPERVISED = ("mpc-ff", "mpc-guarantee", "pid-bounded")
+SUPERVISED = ("mpc-ff", "mpc-guarantee", "pid-bounded", "rl-mpc")
+#: The bases of a supervisor unless told otherwise.
+DEFAULT_BASES = ("mpc-ff", "mpc-guarantee", "pid-bounded")
+#: The bases a zero action may apply (the first): ``mpc-ff``, or ``rl-mpc`` (a learned reference offset on it).
+FIRST_BASES = ("mpc-ff", "rl-mpc")
 
 
 def blend_weights(action: NDArray[Any], count: int, dead_zone: float = 0.0) -> FloatArray:
@@ -64,18 +68,23 @@ class MPCSupervisor:
     """Raw observation and action in [-1, 1]^(K-1) → (command, zero) motor torques (N·m); stateful.
 
     Arguments: the *nominal* robot, the env's ``observation_structure`` (with ``mpc-ff``'s
-    preview), ``bases``: registered controllers of :data:`SUPERVISED`, the first (``mpc-ff``) the
-    one a zero action applies, ``hold``: control periods per decision (the action is held, every
-    base acts every period), ``lookahead``: where in the period Eq. 15 takes the plant's motion
-    (control periods; the bases' own 0.5), ``bumpless``: each base continues from the applied
-    command (False: from its own, for the comparison in docs/rl.md), ``dead_zone`` d in [0, 1):
-    an action a_k <= d gives base k no weight (a policy whose mean sits near zero is ``mpc-ff``).
-    The gate (off unless ``gate_height`` or ``gate_error`` is given) lets the action act only where
-    ``mpc-ff`` is measured to lose, and applies ``mpc-ff`` alone elsewhere, whatever the action:
-    it opens where the reference is higher than ``gate_height`` (m: where ``mpc-ff``'s reference
-    governor holds the mass below the path) or the tracking error |p_ref - p| exceeds ``gate_error``
-    (m: ``mpc-ff`` falling behind where the bounds bind), and stays open for ``gate_hold`` s
-    counted from the last period that opened it.
+    preview), ``bases``: registered controllers of :data:`SUPERVISED`, the first (``mpc-ff`` or
+    ``rl-mpc``, :data:`FIRST_BASES`) the one a zero action applies, ``hold``: control periods per
+    decision (the action is held, every base acts every period), ``lookahead``: where in the period
+    Eq. 15 takes the plant's motion (control periods; the bases' own 0.5), ``bumpless``: each base
+    continues from the applied command (False: from its own, for the comparison in docs/rl.md),
+    ``dead_zone`` d in [0, 1): an action a_k <= d gives base k no weight (a policy whose mean sits
+    near zero is the first base). The gate (off unless ``gate_height`` or ``gate_error`` is given)
+    lets the action act only where ``mpc-ff`` is measured to lose, and applies the first base alone
+    elsewhere, whatever the action: it opens where the reference is higher than ``gate_height`` (m:
+    where ``mpc-ff``'s reference governor holds the mass below the path) or the tracking error
+    |p_ref - p| exceeds ``gate_error`` (m: ``mpc-ff`` falling behind where the bounds bind), and
+    stays open for ``gate_hold`` s counted from the last period that opened it. ``high_base`` (one
+    of the bases after the first, with ``gate_height``): above ``gate_height`` the first base's
+    weight goes to it, so that there the agent blends only the others (``mpc-guarantee`` where
+    ``mpc-ff``'s governor would park the mass below the path). ``rl-mpc`` as the
+    first base runs its own network every 5 periods (:class:`~cspr_gym.baselines.rl.RLController`),
+    its ``mpc-ff`` continuing from the applied tensions as the other MPCs do.
 
     Call :meth:`torques` once per control period, in order. A non-finite observation holds the
     last command; a base whose command is not finite restarts and gets no weight this period.
@@ -86,7 +95,7 @@ class MPCSupervisor:
         self,
         params: RobotParams,
         observation_structure: dict[str, slice],
-        bases: tuple[str, ...] | list[str] = SUPERVISED,
+        bases: tuple[str, ...] | list[str] = DEFAULT_BASES,
         hold: int = 5,
         lookahead: float = 0.5,
         bumpless: bool = True,
@@ -94,12 +103,15 @@ class MPCSupervisor:
         gate_height: float | None = None,
         gate_error: float | None = None,
         gate_hold: float = 0.5,
+        high_base: str | None = None,
     ) -> None:
         names = tuple(bases)
         if len(names) < 2 or len(set(names)) != len(names) or any(b not in SUPERVISED for b in names):
             raise ValueError(f"bases must be 2 or more distinct names of {SUPERVISED}, got {list(bases)!r}")
-        if names[0] != "mpc-ff":
-            raise ValueError(f"the first base (a zero action) must be 'mpc-ff', got {names[0]!r}")
+        if names[0] not in FIRST_BASES:
+            raise ValueError(f"the first base (a zero action) must be one of {FIRST_BASES}, got {names[0]!r}")
+        if any(b in FIRST_BASES for b in names[1:]):
+            raise ValueError(f"only the first base may be one of {FIRST_BASES}, got {list(names)!r}")
         if not (isinstance(hold, int) and not isinstance(hold, bool) and hold >= 1):
             raise ValueError(f"hold must be an integer >= 1 (control periods per decision), got {hold!r}")
         if not (np.isfinite(lookahead) and 0.0 <= lookahead <= 2.0):
@@ -119,6 +131,13 @@ class MPCSupervisor:
             raise ValueError(f"gate_hold must be a time >= 0 (s), got {gate_hold!r}")
         self.gate_height = None if gate_height is None else float(gate_height)
         self.gate_error = None if gate_error is None else float(gate_error)
+        if high_base is not None and (high_base not in names[1:] or gate_height is None):
+            raise ValueError(
+                f"high_base must be one of the bases after the first, {list(names[1:])}, with a gate_height; "
+                f"got {high_base!r} (gate_height {gate_height!r})"
+            )
+        #: Above ``gate_height`` the first base's weight goes to this base (index), if any.
+        self._high_base = None if high_base is None else names.index(high_base)
         self._gate_periods = round(float(gate_hold) / params.control_period)
         self._open_for = 0
         self.bases = names
@@ -166,7 +185,8 @@ class MPCSupervisor:
             torques = np.array(controller.control_observation(obs), dtype=np.float64)
         except np.linalg.LinAlgError:  # pid-bounded at a singular pose with no command to hold yet
             torques = np.full(3, np.nan)
-        tensions = controller.last_tensions
+        mpc = _inner_mpc(controller)
+        tensions = controller.last_tensions if mpc is None else mpc.last_tensions
         if tensions is None or not (np.all(np.isfinite(torques)) and np.all(np.isfinite(tensions))):
             controller.reset()
             return None
@@ -179,6 +199,11 @@ class MPCSupervisor:
             return self._last.copy(), np.zeros(3)
         steps = [self._base_step(k, obs) for k in range(len(self.controllers))]
         weights = blend_weights(a if self.gate(obs) else np.zeros_like(a), len(self.bases), self.dead_zone)
+        high = self.gate_height if self.gate_height is not None else np.inf
+        if self._high_base is not None and float(obs[self.structure["reference_position"]][2]) > high:
+            # above mpc-ff's governor height, where it holds the mass below the path: its share to high_base
+            weights[self._high_base] += weights[0]
+            weights[0] = 0.0
         alive = np.array([s is not None for s in steps])
         if not np.any(alive):
             return self._last.copy(), np.zeros(3)
@@ -210,8 +235,9 @@ class MPCSupervisor:
         for k, (controller, step) in enumerate(zip(self.controllers, steps, strict=True)):
             if step is None or weights[k] == 1.0:
                 continue
-            if isinstance(controller, MPC):
-                controller.set_applied_tensions(applied)
+            mpc = _inner_mpc(controller)
+            if mpc is not None:
+                mpc.set_applied_tensions(applied)
             elif isinstance(controller, PID) and controller.anti_windup:
                 # back-calculation against the command: ξ̇ gains (f_applied - f_own)/(K_i·T_t), the
                 # force the applied tensions did not give (Eq. 1: f = -V(p)·T), on top of its own step
@@ -222,6 +248,34 @@ class MPCSupervisor:
                 controller.integral = controller.integral + prm.control_period * lost / (
                     gain * controller.tracking_time
                 )
+
+
+def _inner_mpc(controller: Any) -> MPC | None:
+    """The MPC that computes a base's tensions: the base itself, or ``rl-mpc``'s ``mpc-ff`` (the
+    MPC of its residual transform); None for the PID."""
+    if isinstance(controller, MPC):
+        return controller
+    mpc = getattr(getattr(controller, "residual", None), "mpc", None)
+    return mpc if isinstance(mpc, MPC) else None
+
+
+class BaseAlone:
+    """A registered controller as a transform with no action (the twin of a supervisor whose first
+    base is ``rl-mpc``): ``torques(observation, action)`` is its command and zeros, ``hold``
+    control periods a decision."""
+
+    action_size = 0
+
+    def __init__(self, controller: Any, hold: int) -> None:
+        self.controller, self.hold = controller, hold
+
+    def reset(self) -> None:
+        """Start an episode."""
+        self.controller.reset()
+
+    def torques(self, observation: NDArray[Any], action: NDArray[Any]) -> tuple[FloatArray, FloatArray]:
+        """(command, zeros) motor torques (N·m) for one raw observation; the action is ignored."""
+        return np.array(self.controller.control_observation(np.asarray(observation, np.float64))), np.zeros(3)
 
 
 class MPCSupervisorFeedback(MPCResidualFeedback):
@@ -243,9 +297,13 @@ class MPCSupervisorFeedback(MPCResidualFeedback):
 
     @classmethod
     def base_transform(cls, params: RobotParams, observation_structure: dict[str, slice], **options: Any) -> Any:
-        """``mpc-ff`` alone, held as the agent's decisions (a residual that is never moved)."""
+        """The first base alone (what a zero action applies), held as the agent's decisions:
+        ``mpc-ff`` as a residual that is never moved, ``rl-mpc`` as the registered controller."""
         hold = int(options.get("hold", 5))
-        return MPCResidual(params, observation_structure, limit=0.0, offset_limit=1e-3, hold=hold)
+        first = next(iter(options.get("bases", DEFAULT_BASES)))
+        if first == "mpc-ff":
+            return MPCResidual(params, observation_structure, limit=0.0, offset_limit=1e-3, hold=hold)
+        return BaseAlone(make_controller(first, params, observation_structure), hold)
 
     def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float32], Any, bool, bool, dict[str, Any]]:
         """:meth:`MPCResidualFeedback.step`, with the applied weights in ``info``."""

@@ -87,6 +87,54 @@ def test_bumpless_every_mpc_continues_from_the_applied_tensions() -> None:
         fresh.set_applied_tensions([10.0, 10.0, 10.0])
 
 
+def test_rl_mpc_as_the_first_base_is_rl_mpc_bit_for_bit() -> None:
+    """With rl-mpc first, a zero action (and a full one where the gate is shut) is the registered
+    rl-mpc's command bit for bit, its network deciding every 5 periods; so is the twin's transform."""
+    env = _env("circle")
+    u = env.unwrapped
+    p, s = u.nominal_params, u.observation_structure
+    bases = ("rl-mpc", "mpc-guarantee", "pid-bounded")
+    sup = MPCSupervisor(p, s, bases=bases, gate_height=-0.35, gate_error=0.02)
+    twin = MPCSupervisorFeedback.base_transform(p, s, bases=list(bases), hold=25)
+    alone = make_controller("rl-mpc", p, s)
+    obs, _ = env.reset(seed=1)
+    for c in (sup, twin, alone):
+        c.reset()
+    for k in range(120):
+        command, _ = sup.torques(obs, np.array([1.0, 0.0]) if k % 2 else np.zeros(2))
+        expected = np.asarray(alone.control_observation(obs.astype(np.float64)))
+        np.testing.assert_array_equal(command, expected)
+        np.testing.assert_array_equal(twin.torques(obs, np.zeros(0))[0], expected)
+        obs, *_ = env.step(command.astype(np.float32))
+    assert twin.hold == 25 and twin.action_size == 0
+
+
+def test_above_the_gate_height_high_base_takes_the_first_base_share() -> None:
+    """high_base: above gate_height the first base gets no weight, its share goes to mpc-guarantee
+    (a zero action is then mpc-guarantee); below it the weights are the plain blend."""
+    env = _env("circle")
+    u = env.unwrapped
+    p, s = u.nominal_params, u.observation_structure
+    sup = MPCSupervisor(p, s, dead_zone=0.2, gate_height=-0.35, gate_error=0.04, high_base="mpc-guarantee")
+    obs, _ = env.reset(seed=0)
+    sup.reset()
+    low = obs.astype(np.float64)
+    high = low.copy()
+    high[s["reference_position"].start + 2] = -0.3
+    for x, action, weights in (
+        (high, (0.0, 0.0), [0.0, 1.0, 0.0]),
+        (high, (0.0, 1.0), [0.0, 0.0, 1.0]),
+        (high, (0.2, 0.6), [0.0, 0.5, 0.5]),
+        (low, (0.2, 0.6), [0.5, 0.0, 0.5]),  # within the gate's hold, the blend as without high_base
+    ):
+        sup.torques(x, np.array(action))
+        np.testing.assert_allclose(sup.last_weights, weights, atol=1e-12)
+    with pytest.raises(ValueError, match="high_base must be one of the bases after the first"):
+        MPCSupervisor(p, s, gate_height=-0.35, high_base="mpc-ff")
+    with pytest.raises(ValueError, match="high_base must be one of the bases after the first"):
+        MPCSupervisor(p, s, high_base="mpc-guarantee")
+
+
 def test_the_gate_applies_mpc_ff_alone_where_it_does_not_lose() -> None:
     """With the gate, a full action on a feasible path close to the reference is mpc-ff bit for bit;
     the gate opens above its height or behind its error, and stays open for its hold."""
@@ -125,6 +173,8 @@ def test_supervisor_errors() -> None:
         MPCSupervisor(p, s, bases=("mpc-ff",))
     with pytest.raises(ValueError, match="first base"):
         MPCSupervisor(p, s, bases=("mpc-guarantee", "mpc-ff"))
+    with pytest.raises(ValueError, match="only the first base may be one of"):
+        MPCSupervisor(p, s, bases=("mpc-ff", "rl-mpc"))
     with pytest.raises(ValueError, match="hold must be"):
         MPCSupervisor(p, s, hold=0)
     with pytest.raises(ValueError, match="dead_zone must be"):

@@ -412,8 +412,20 @@ def path_config_of(wrappers: object) -> Any:
     return TrainingPathConfig()
 
 
-def train(args: Args, command: str) -> Path:
-    """Train one agent; returns the output directory."""
+def train(args: Args, command: str, stage_end: bool = False) -> Path:
+    """Train one agent; returns the output directory. A hyperparameter file with ``stages`` runs
+    them in sequence (:func:`train_stages`). ``stage_end``: also save the model and its
+    VecNormalize statistics at the first step that reaches the run's total, as a checkpoint
+    (``checkpoints/rl_model_<n>_steps.zip``), the start of a next stage."""
+    hp_file = Path(args.hyperparams) if args.hyperparams else HYPERPARAMS_DIR / f"{args.algo}.yml"
+    hp = load_hyperparams(hp_file)
+    if "stages" in hp:
+        return train_stages(args, hp_file, command)
+    return _train_one(args, command, hp_file, hp, stage_end)
+
+
+def _train_one(args: Args, command: str, hp_file: Path, hp: dict[str, Any], stage_end: bool) -> Path:
+    """One training run of one hyperparameter file (:func:`train`)."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
@@ -426,8 +438,6 @@ def train(args: Args, command: str) -> Path:
     torch.use_deterministic_algorithms(True)
     set_random_seed(args.seed)
 
-    hp_file = Path(args.hyperparams) if args.hyperparams else HYPERPARAMS_DIR / f"{args.algo}.yml"
-    hp = load_hyperparams(hp_file)
     total = int(args.total_timesteps or float(hp.get("n_timesteps", 100_000)))
     n_envs = int(args.n_envs or hp.get("n_envs", 1))
     env_kwargs = {"reference": "random", **dict(hp.get("env_kwargs") or {})}
@@ -529,6 +539,10 @@ def train(args: Args, command: str) -> Path:
             save_vecnormalize=True,
         ),
     ]
+    end = stage_end_callback(total, out / "checkpoints") if stage_end else None
+    if end is not None:
+        callbacks.append(end)
+    start_timesteps = int(model.num_timesteps) if args.resume else 0
     t0, cpu0 = time.time(), time.process_time()
     model.learn(
         total_timesteps=total,
@@ -544,15 +558,150 @@ def train(args: Args, command: str) -> Path:
         assert vn is not None
         vn.save(str(out / "final_vecnormalize.pkl"))
     summary = {
+        "start_timesteps": start_timesteps,
         "total_timesteps": int(model.num_timesteps),
         "wall_time_s": round(wall, 1),
         "cpu_time_s": round(cpu, 1),  # this process's CPU time: what the run costs on a shared machine
         "load_average_after": [round(x, 2) for x in os.getloadavg()],
         "threads": args.threads,
     }
+    if end is not None:
+        summary["stage_end_model"] = str(end.path)
     (out / "training.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot_learning_curve(out, f"{args.algo.upper()} on {ENV_ID} ({args.scenario}), seed {args.seed}")
     print(f"trained {model.num_timesteps} steps in {wall:.0f} s wall, {cpu:.0f} s CPU; best model and logs in {out}")
+    return out
+
+
+def stage_end_callback(steps: int, directory: Path) -> Any:
+    """A callback saving the model and its VecNormalize statistics at the first step at which the
+    run has trained ``steps`` agent steps, as CheckpointCallback names them (mid-rollout: what a
+    checkpoint at that step holds); its ``path`` is the model's file once saved."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _SaveAtTotal(BaseCallback):
+        def __init__(self, steps: int, directory: Path) -> None:
+            super().__init__()
+            self.steps, self.directory, self.target = steps, directory, 0
+            self.path: Path | None = None
+
+        def _on_training_start(self) -> None:
+            self.target = self.model.num_timesteps + self.steps  # a resumed run adds its steps
+
+        def _on_step(self) -> bool:
+            if self.path is None and self.model.num_timesteps >= self.target:
+                self.directory.mkdir(parents=True, exist_ok=True)
+                n = self.model.num_timesteps
+                # CheckpointCallback's names, so that vecnormalize_beside finds the statistics
+                self.path = self.directory / f"rl_model_{n}_steps.zip"
+                self.model.save(str(self.path))
+                vn = self.model.get_vec_normalize_env()
+                if vn is not None:
+                    vn.save(str(self.directory / f"rl_model_vecnormalize_{n}_steps.pkl"))
+            return True
+
+    return _SaveAtTotal(steps, directory)
+
+
+#: Keys of one stage of a staged hyperparameter file.
+STAGE_KEYS = ("hyperparams", "timesteps")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a staged hyperparameter file: an ordinary hyperparameter file (a path relative
+    to the staged file's folder) trained for ``timesteps`` agent steps (its ``--total-timesteps``)."""
+
+    hyperparams: Path
+    timesteps: int
+
+
+def load_stages(path: str | Path) -> list[Stage]:
+    """The stages of a staged hyperparameter file: ``CSPR-v0: {stages: [{hyperparams: FILE, timesteps: N}, ...]}``."""
+    entry = load_hyperparams(path)
+    if set(entry) != {"stages"}:
+        raise ValueError(f"staged hyperparameter file {str(path)!r} must hold only 'stages', got keys {sorted(entry)}")
+    stages = entry["stages"]
+    if not isinstance(stages, list) or not stages:
+        raise ValueError(f"{str(path)!r}: stages must be a non-empty list, got {stages!r}")
+    result = []
+    for k, stage in enumerate(stages, 1):
+        if not isinstance(stage, dict) or set(stage) != set(STAGE_KEYS):
+            raise ValueError(f"{str(path)!r}: stage {k} must have exactly the keys {list(STAGE_KEYS)}, got {stage!r}")
+        steps = stage["timesteps"]
+        if isinstance(steps, float) and steps.is_integer():
+            steps = int(steps)
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+            raise ValueError(f"{str(path)!r}: stage {k} timesteps must be an integer >= 1, got {steps!r}")
+        file = Path(path).parent / str(stage["hyperparams"])
+        if "stages" in load_hyperparams(file):
+            raise ValueError(f"{str(path)!r}: stage {k}'s file {str(file)!r} is itself staged")
+        result.append(Stage(file, steps))
+    return result
+
+
+def train_stages(args: Args, hp_file: Path, command: str) -> Path:
+    """Train the stages of a staged hyperparameter file in sequence, as ``cspr train`` runs would:
+    stage k in ``<out>/stage<k>`` with the command's arguments, its file and steps, resumed from
+    stage k-1's model at its last step (and its VecNormalize statistics). The last stage's best
+    model is the run's: ``<out>`` gets its ``best_model.zip``, ``vecnormalize.pkl``, ``config.yml``
+    (with the stages), ``evaluations.npz`` and ``learning_curve.png``, the earlier stages' as
+    ``evaluations_stage<k>.npz`` and ``learning_curve_stage<k>.png``, and a ``training.json`` summing them."""
+    import shutil
+
+    if args.total_timesteps is not None or args.resume is not None:
+        raise ValueError(
+            f"{str(hp_file)!r} is staged (each stage sets its steps and starts from the previous one): "
+            "--total-timesteps and --resume do not apply"
+        )
+    stages = load_stages(hp_file)
+    out = output_folder(args.out or f"runs/{args.algo}-{args.scenario}-seed{args.seed}", "--out")
+    out.mkdir(parents=True, exist_ok=True)
+    resume: str | None = None
+    summaries, runs = [], []
+    for k, stage in enumerate(stages, 1):
+        stage_args = dataclasses.replace(
+            args,
+            hyperparams=str(stage.hyperparams),
+            total_timesteps=stage.timesteps,
+            resume=resume,
+            out=str(out / f"stage{k}"),
+        )
+        run = _train_one(
+            stage_args,
+            f"{command}\n# stage {k}: {_cmd(stage_args)}",
+            stage.hyperparams,
+            load_hyperparams(stage.hyperparams),
+            stage_end=k < len(stages),
+        )
+        runs.append(run)
+        summary = json.loads((run / "training.json").read_text())
+        summaries.append({"hyperparams": str(stage.hyperparams), "timesteps": stage.timesteps, **summary})
+        if k < len(stages):
+            resume = summary["stage_end_model"]
+    last = runs[-1]
+    for name in ("best_model.zip", "vecnormalize.pkl", "evaluations.npz", "learning_curve.png"):
+        if (last / name).is_file():
+            shutil.copyfile(last / name, out / name)
+    for k, run in enumerate(runs[:-1], 1):
+        for name, suffix in (("evaluations", ".npz"), ("learning_curve", ".png")):
+            if (run / f"{name}{suffix}").is_file():
+                shutil.copyfile(run / f"{name}{suffix}", out / f"{name}_stage{k}{suffix}")
+    config = yaml.safe_load((last / "config.yml").read_text())
+    config["stages"] = [{"hyperparams": str(s.hyperparams), "timesteps": s.timesteps} for s in stages]
+    config["staged_hyperparams_file"] = str(hp_file)
+    (out / "config.yml").write_text(yaml.safe_dump(config, sort_keys=False))
+    (out / "command.txt").write_text((last / "command.txt").read_text())
+    shutil.copyfile(last / "versions.json", out / "versions.json")
+    total = {
+        "total_timesteps": summaries[-1]["total_timesteps"],
+        "wall_time_s": round(sum(s["wall_time_s"] for s in summaries), 1),
+        "cpu_time_s": round(sum(s["cpu_time_s"] for s in summaries), 1),
+        "load_average_after": summaries[-1]["load_average_after"],
+        "threads": args.threads,
+        "stages": summaries,
+    }
+    (out / "training.json").write_text(json.dumps(total, indent=2) + "\n")
     return out
 
 
@@ -585,6 +734,8 @@ def export_agent(run_dir: str | Path, agent_dir: str | Path) -> Path:
     for name in AGENT_FILES:
         if (run / name).is_file():
             shutil.copyfile(run / name, agent / name)
+    for path in [*run.glob("evaluations_stage*.npz"), *run.glob("learning_curve_stage*.png")]:  # a staged run's
+        shutil.copyfile(path, agent / path.name)
     return agent
 
 
