@@ -80,9 +80,11 @@ class MPCSupervisor:
     where ``mpc-ff``'s reference governor holds the mass below the path) or the tracking error
     |p_ref - p| exceeds ``gate_error`` (m: ``mpc-ff`` falling behind where the bounds bind), and
     stays open for ``gate_hold`` s counted from the last period that opened it. ``high_base`` (one
-    of the bases after the first, with ``gate_height``): above ``gate_height`` the first base's
-    weight goes to it, so that there the agent blends only the others (``mpc-guarantee`` where
-    ``mpc-ff``'s governor would park the mass below the path). ``rl-mpc`` as the
+    of the bases after the first, with ``gate_height``): wherever the reference or its preview
+    (:meth:`planned_height`) is above ``gate_height`` the first base's weight goes to it, so that
+    there the agent blends only the others (``mpc-guarantee`` where ``mpc-ff``'s governor would park
+    the mass below the path; switched in once the plan, not yet the reference, reaches that height,
+    the mass not yet pulled below the path). ``rl-mpc`` as the
     first base runs its own network every 5 periods (:class:`~cspr_gym.baselines.rl.RLController`),
     its ``mpc-ff`` continuing from the applied tensions as the other MPCs do.
 
@@ -178,6 +180,14 @@ class MPCSupervisor:
         self._open_for = max(self._open_for - 1, 0)
         return high or behind or self._open_for > 0
 
+    def planned_height(self, obs: FloatArray) -> float:
+        """The highest point (m) of the reference and its preview (what ``mpc-ff`` plans along)."""
+        s = self.structure
+        height = float(obs[s["reference_position"]][2])
+        if "preview" in s:
+            height = max(height, float(np.max(obs[s["preview"]][2::3])))
+        return height
+
     def _base_step(self, k: int, obs: FloatArray) -> tuple[FloatArray, FloatArray] | None:
         """(torques, tensions) of base k for this period, or None if its command is not finite."""
         controller = self.controllers[k]
@@ -199,9 +209,9 @@ class MPCSupervisor:
             return self._last.copy(), np.zeros(3)
         steps = [self._base_step(k, obs) for k in range(len(self.controllers))]
         weights = blend_weights(a if self.gate(obs) else np.zeros_like(a), len(self.bases), self.dead_zone)
-        high = self.gate_height if self.gate_height is not None else np.inf
-        if self._high_base is not None and float(obs[self.structure["reference_position"]][2]) > high:
-            # above mpc-ff's governor height, where it holds the mass below the path: its share to high_base
+        if self._high_base is not None and self.planned_height(obs) > self.gate_height:  # type: ignore[operator]
+            # the path mpc-ff plans along enters its governor's zone, where it holds the mass below the path:
+            # its share to high_base, before the governed plan has pulled the mass down
             weights[self._high_base] += weights[0]
             weights[0] = 0.0
         alive = np.array([s is not None for s in steps])

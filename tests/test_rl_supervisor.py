@@ -110,8 +110,9 @@ def test_rl_mpc_as_the_first_base_is_rl_mpc_bit_for_bit() -> None:
 
 
 def test_above_the_gate_height_high_base_takes_the_first_base_share() -> None:
-    """high_base: above gate_height the first base gets no weight, its share goes to mpc-guarantee
-    (a zero action is then mpc-guarantee); below it the weights are the plain blend."""
+    """high_base: where the reference or its preview is above gate_height the first base gets no
+    weight, its share goes to mpc-guarantee (a zero action is then mpc-guarantee); below it the
+    weights are the plain blend."""
     env = _env("circle")
     u = env.unwrapped
     p, s = u.nominal_params, u.observation_structure
@@ -129,6 +130,12 @@ def test_above_the_gate_height_high_base_takes_the_first_base_share() -> None:
     ):
         sup.torques(x, np.array(action))
         np.testing.assert_allclose(sup.last_weights, weights, atol=1e-12)
+    planned = low.copy()  # the reference low, the last point of its preview high: the plan is high
+    planned[s["preview"].stop - 1] = -0.3
+    assert sup.planned_height(planned) == -0.3 and sup.planned_height(low) < -0.35
+    sup.reset()
+    sup.torques(planned, np.zeros(2))
+    np.testing.assert_array_equal(sup.last_weights, [0.0, 1.0, 0.0])
     with pytest.raises(ValueError, match="high_base must be one of the bases after the first"):
         MPCSupervisor(p, s, gate_height=-0.35, high_base="mpc-ff")
     with pytest.raises(ValueError, match="high_base must be one of the bases after the first"):

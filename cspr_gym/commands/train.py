@@ -7,7 +7,10 @@
    ``python -m rl_zoo3.train --algo ppo --env CSPR-v0 --gym-packages cspr_gym --conf-file
    train/hyperparams/ppo.yml`` trains with the same files. ``env_kwargs`` go to ``gym.make``,
    ``env_wrapper`` lists the wrappers of :mod:`cspr_gym.wrappers`, ``normalize`` configures
-   ``VecNormalize``; every other key is an argument of the algorithm.
+   ``VecNormalize``; every other key is an argument of the algorithm. A *staged* file lists
+   ordinary files instead (``CSPR-v0: {stages: [{hyperparams: FILE, timesteps: N}, ...]}``): one
+   command trains them in sequence, each resumed from the previous stage's model at its last step
+   (:func:`train_stages`).
 3. Envs: seeded random reference paths (``reference="random"``, or the training distribution of
    :mod:`cspr_gym.training_paths` when the wrappers start with ``TrainingPaths``), the scenario's
    world (``--scenario``), Monitor, the wrappers, ``VecNormalize``. The evaluation env, which
@@ -81,7 +84,8 @@ class Args:
     total_timesteps: int | None = None
     """agent steps to train (default: n_timesteps of the hyperparameter file)"""
     hyperparams: str | None = None
-    """rl-zoo-style YAML file keyed by env id (default: train/hyperparams/<algo>.yml)"""
+    """rl-zoo-style YAML file keyed by env id, or a staged file of such files run in sequence
+    (default: train/hyperparams/<algo>.yml)"""
     out: str | None = None
     """output directory (default: runs/<algo>-<scenario>-seed<seed>)"""
     scenario: str = "nominal"

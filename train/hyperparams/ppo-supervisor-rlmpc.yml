@@ -1,8 +1,9 @@
 # PPO on CSPR-v0, rl-zoo layout (keyed by env id): the rl-supervisor agent (baselines/agents/ppo-supervisor), a
-# learned supervisor over mpc-ff, mpc-guarantee and pid-bounded (baselines/supervisor.py).
+# learned supervisor over rl-mpc, mpc-guarantee and pid-bounded (baselines/supervisor.py).
 # Stage 3 of 3 (train/hyperparams/ppo-supervisor.yml runs the three): resumed from stage 2's
 # (ppo-supervisor-gated.yml) model at 120k decisions; rl-mpc instead of mpc-ff where the gate is shut, the gate's
-# error threshold at 40 mm instead of 5, and mpc-guarantee instead of the first base above the gate's height.
+# error threshold at 40 mm instead of 5, and mpc-guarantee instead of the first base where the path it plans
+# along rises above the gate's height.
 # rl-zoo cannot read `policy` (a class of ours, not one of SB3's names); the rest is its layout.
 CSPR-v0:
   n_timesteps: !!float 4e4
@@ -19,13 +20,14 @@ CSPR-v0:
     # a new path of the training distribution every episode (cspr_gym/training_paths.py), with the `top` family:
     # rises to -0.3 ... -0.07 m, where mpc-ff's reference governor holds the mass below the path
     - cspr_gym.training_paths.TrainingPaths: {smooth: 0.2, fast: 0.2, curves: 0.15, steps: 0.1, moves: 0.2, top: 0.15}
-    # the agent sets the weights of mpc-guarantee's and pid-bounded's tensions against mpc-ff's (clip((a - 0.2)/0.8,
+    # the agent sets the weights of mpc-guarantee's and pid-bounded's tensions against rl-mpc's (clip((a - 0.2)/0.8,
     # 0, 1)), deciding every 25 control periods (50 ms) while every base acts at every one (bumpless); a twin env
-    # runs the first base alone on the same path and world (baseline), so that the rewards below charge only what it changes
+    # runs rl-mpc alone on the same path and world (baseline), so that the rewards below charge only what it changes
     # the gate: the action acts only where the reference is above -0.35 m (mpc-ff's governor) or the tracking error
     # exceeds 40 mm (mpc-ff far behind: a fast vertical move), and for 0.5 s after; elsewhere the command is rl-mpc's
-    # (its learned reference offset on mpc-ff), and the twin runs rl-mpc alone; above -0.35 m the first base's weight
-    # goes to mpc-guarantee (high_base), which reaches the heights mpc-ff's governor forbids
+    # (its learned reference offset on mpc-ff); where the reference or its preview is
+    # above -0.35 m the first base's weight goes to mpc-guarantee (high_base), which reaches the heights mpc-ff's
+    # governor forbids
     - cspr_gym.baselines.supervisor.MPCSupervisorFeedback:
         {bases: [rl-mpc, mpc-guarantee, pid-bounded], hold: 25, dead_zone: 0.2, gate_height: -0.35, gate_error: 0.04,
          gate_hold: 0.5, high_base: mpc-guarantee, baseline: true}

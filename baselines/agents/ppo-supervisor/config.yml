@@ -2,11 +2,11 @@ env_id: CSPR-v0
 args:
   algo: ppo
   seed: 13
-  total_timesteps: 100000
-  hyperparams: train/hyperparams/ppo-supervisor-gated.yml
-  out: runs/ppo-supervisor-gated-seed13
+  total_timesteps: 40000
+  hyperparams: train/hyperparams/ppo-supervisor-rlmpc.yml
+  out: runs/ppo-supervisor-seed13/stage3
   scenario: randomized
-  resume: runs/ppo-supervisor-sde-seed13/checkpoints/rl_model_80000_steps.zip
+  resume: runs/ppo-supervisor-seed13/stage2/checkpoints/rl_model_120000_steps.zip
   n_envs: null
   vec_env: dummy
   eval_freq: 20000
@@ -18,9 +18,9 @@ args:
   progress_bar: false
   threads: 1
   device: cpu
-hyperparams_file: train/hyperparams/ppo-supervisor-gated.yml
+hyperparams_file: train/hyperparams/ppo-supervisor-rlmpc.yml
 hyperparams:
-  n_timesteps: 600000.0
+  n_timesteps: 40000.0
   policy: cspr_gym.baselines.residual:ZeroMeanPolicy
   n_envs: 8
   env_kwargs:
@@ -38,14 +38,15 @@ hyperparams:
       top: 0.15
   - cspr_gym.baselines.supervisor.MPCSupervisorFeedback:
       bases:
-      - mpc-ff
+      - rl-mpc
       - mpc-guarantee
       - pid-bounded
       hold: 25
       dead_zone: 0.2
       gate_height: -0.35
-      gate_error: 0.005
+      gate_error: 0.04
       gate_hold: 0.5
+      high_base: mpc-guarantee
       baseline: true
   - cspr_gym.wrappers.TrackingErrorObservation:
       integral: false
@@ -83,7 +84,7 @@ hyperparams:
   use_sde: true
   sde_sample_freq: 8
   policy_kwargs: dict(log_std_init=-2.5, net_arch=dict(pi=[64, 64], vf=[128, 128]))
-total_timesteps: 100000
+total_timesteps: 40000
 n_envs: 8
 scenario: randomized
 env_kwargs:
@@ -107,3 +108,11 @@ normalize:
   norm_obs: true
   norm_reward: true
   gamma: 0.98
+stages:
+- hyperparams: train/hyperparams/ppo-supervisor-sde.yml
+  timesteps: 80000
+- hyperparams: train/hyperparams/ppo-supervisor-gated.yml
+  timesteps: 40000
+- hyperparams: train/hyperparams/ppo-supervisor-rlmpc.yml
+  timesteps: 40000
+staged_hyperparams_file: train/hyperparams/ppo-supervisor.yml
