@@ -585,3 +585,86 @@ def test_shared_rows_reuse_released_rows_and_keep_every_block() -> None:
             np.testing.assert_array_equal(shared.data[start : start + len(rows)], rows)
         most = max(most, shared._end)
     assert most < 20 * 80  # released rows were used again (not 300 blocks one after another until a compaction)
+
+
+class _PerRobotResetInfos(CSPRVectorEnv):
+    """The reset infos as Gymnasium builds them: ``_add_info`` of each robot's ``reset_info``."""
+
+    def _add_reset_infos(self, infos: dict[str, Any], robots: np.ndarray) -> None:
+        from cspr_gym.envs.cspr_env import reset_info
+
+        for i in robots:
+            self._add_info(infos, reset_info(self._sim, int(i)), int(i))
+
+
+def _assert_same_bits(a: dict[str, Any], b: dict[str, Any], where: object) -> None:
+    assert list(a) == list(b), (where, list(a), list(b))  # the same keys in the same order
+    for key in a:
+        x, y = a[key], b[key]
+        assert type(x) is type(y) and x.dtype == y.dtype and x.shape == y.shape, (where, key)
+        if x.dtype == object:
+            assert all(p is q or p == q for p, q in zip(x, y, strict=True)), (where, key, x, y)
+        else:
+            assert x.tobytes() == y.tobytes(), (where, key, x, y)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"reference": "random", "preview_steps": 2},
+        {"reference": SHORT, "info_keys": ("cost", "tensions", "termination_reason")},
+        {"reference": SHORT, **scenario_env_kwargs("randomized")},
+    ],
+    ids=["random", "some-info-keys", "randomized"],
+)
+def test_reset_infos_of_a_step_in_one_pass_are_those_of_each_robot(kwargs: dict[str, Any]) -> None:
+    # several robots reset in one step (autoreset and reset_mask), at different times: their
+    # infos, built in one pass, have the keys, order, dtypes, values and masks of _add_info's
+    num_envs = 6
+    batched, per_robot = CSPRVectorEnv(num_envs, **kwargs), _PerRobotResetInfos(num_envs, **kwargs)
+    actions = _actions(90, num_envs, seed=3, scale=8.0)
+    actions[:, :3] *= 0.05  # half the robots stay in the workspace
+    outs = [e.reset(seed=5) for e in (batched, per_robot)]
+    _assert_same_bits(outs[0][1], outs[1][1], "reset")
+    several = 0
+    for t, a in enumerate(actions):
+        if t == 20:  # white box: robots 0, 3 and 5 reach their episode's end (random paths are long)
+            for e in (batched, per_robot):
+                e._sim.step_index[[0, 3, 5]] = e._sim.n_steps[[0, 3, 5]] - 1
+        if t == 40:  # robots 1 and 4 start again by themselves
+            mask = np.isin(np.arange(num_envs), [1, 4])
+            outs = [e.reset(options={"reset_mask": mask}) for e in (batched, per_robot)]
+            _assert_same_bits(outs[0][1], outs[1][1], "reset_mask")
+        (obs_b, *flags_b, infos_b), (obs_p, *flags_p, infos_p) = batched.step(a), per_robot.step(a)
+        assert obs_b.tobytes() == obs_p.tobytes()
+        for x, y in zip(flags_b, flags_p, strict=True):
+            assert x.tobytes() == y.tobytes()
+        _assert_same_bits(infos_b, infos_p, t)
+        several += 2 <= int(infos_b.get("_reference_name", np.zeros(1)).sum()) < num_envs
+    assert several >= 1  # a step where some robots (not all) reset together
+    np.testing.assert_array_equal(batched.state, per_robot.state)
+
+
+def test_reset_robots_at_once_is_reset_robot_after_robot() -> None:
+    # one generator for all robots: randomization, disturbances and sensor noise draw from it in
+    # the order of robot after robot
+    config = CSPRVectorEnv(1, **scenario_env_kwargs("randomized")).config
+    one_by_one, at_once = Simulation(config, 5), Simulation(config, 5)
+    references = [make_reference(name) for name in ("random-1", "circle", "random-2", "line", "random-3")]
+    for sim in (one_by_one, at_once):
+        sim.reset_robots(range(5), references[::-1], [np.random.default_rng(0)] * 5)
+        sim.step(np.zeros((5, 3)))
+    rng = np.random.default_rng(1)
+    for i in (4, 0, 2):
+        one_by_one.reset_robot(i, references[i], rng)
+    at_once.reset_robots([4, 0, 2], [references[4], references[0], references[2]], [np.random.default_rng(1)] * 3)
+    for sim in (one_by_one, at_once):
+        assert sim._unset == 0 and sim._stale == [4, 0, 2]
+    np.testing.assert_array_equal(one_by_one.observe(), at_once.observe())
+    for name in ("_floats", "_ints", "slack"):
+        np.testing.assert_array_equal(getattr(one_by_one, name), getattr(at_once, name), err_msg=name)
+    assert one_by_one.true_params == at_once.true_params and one_by_one.references == at_once.references
+    assert one_by_one.disturbance is not None and at_once.disturbance is not None
+    np.testing.assert_array_equal(one_by_one.disturbance._table, at_once.disturbance._table)
+    for x, y in zip(one_by_one.step(np.ones((5, 3))).out, at_once.step(np.ones((5, 3))).out, strict=True):
+        np.testing.assert_array_equal(x, y)

@@ -82,6 +82,10 @@ class SharedRows:
             self._free.append((start + rows, size - rows))
         return start
 
+    def block(self, key: object) -> _Block:
+        """``key``'s block (its ``start`` follows it when blocks move)."""
+        return self._blocks[id(key)]
+
     def start(self, key: object) -> int:
         """First row of ``key``'s array in ``data``."""
         return self._blocks[id(key)].start

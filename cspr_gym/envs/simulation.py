@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -194,10 +194,69 @@ class Simulation:
         ``rng`` (the env's ``np_random``) is needed only by the random options (randomization,
         disturbances, sensor noise); it is drawn from in that order, and not at all without them.
         """
+        self.reset_robots([i], [reference], [rng])
+
+    def reset_robots(
+        self,
+        robots: Sequence[int] | NDArray[np.int64],
+        references: Sequence[Reference],
+        rngs: Sequence[np.random.Generator | None],
+    ) -> None:
+        """:meth:`reset_robot` of each robot of ``robots`` (distinct) on its reference and
+        generator, with the same results and draws in the same order (robot after robot), the
+        per-robot numbers written in one pass."""
         cfg = self.config
+        robots = [int(i) for i in robots]
         if self._pending is not None:  # the step's observation stands for the others
-            self._stale.append(i)
+            self._stale.extend(robots)
+        blocks = [self._take_rows(i, reference) for i, reference in zip(robots, references, strict=True)]
+        layout = (self._tables.version, self._paths.version)
+        if layout != self._layout:  # blocks moved: every robot's start
+            self._layout = layout
+            for k, ref in enumerate(self.references):
+                if ref is not None:
+                    self._table_start[k] = self._tables.start(ref)
+                    self._path_start[k] = self._paths.start(ref.path)
+        rows = np.array(robots, dtype=np.int64)
+        self._table_start[rows] = [table.start for table, _ in blocks]  # where they are now
+        self._path_start[rows] = [path.start for _, path in blocks]
+        self._path_vertices[rows] = [reference.path.vertices.shape[0] for reference in references]
+        self._path_hint[rows] = -1
+        self._pack_fused_args()  # the tables may have grown
+        n_steps = [max(round(reference.duration / cfg.agent_period), 1) for reference in references]
+        self.n_steps[rows] = n_steps
+        self.step_index[rows] = 0
+        rests = []
+        for k, (i, reference, rng) in enumerate(zip(robots, references, rngs, strict=True)):
+            true = cfg.params
+            if cfg.randomization is not None:
+                if rng is None:
+                    raise ValueError("domain randomization needs a random generator: pass rng (the env's np_random)")
+                true = randomize_params(cfg.params, cfg.randomization, rng)
+                self.packed[i] = physics.pack_params(true)
+            self.true_params[i] = true
+            rest = self._at_rest(blocks[k][0].extra, true, reference.initial_position)
+            rests.append(rest)
+            if self.disturbance is not None:
+                self.disturbance.reset_robot(i, n_steps[k] * cfg.frame_skip, rng)
+            if self.sensors is not None:
+                self.sensors.reset_robot(i, rest[0][physics.S_ANGLE], rest[0][physics.S_SPEED], rng)
+        if all(rest is rests[0] for rest in rests):  # most often: one nominal reference
+            self.state[rows], self.torque[rows], self.tensions[rows] = rests[0]
+        else:
+            self.state[rows], self.torque[rows], self.tensions[rows] = ([rest[j] for rest in rests] for j in range(3))
+        self.slack[rows] = False
+        self.force[rows] = 0.0
+        if self._torque_line is not None:
+            for i in robots:
+                self._torque_line.fill(i, self.torque[i])  # the motors held the mass before the episode
+
+    def _take_rows(self, i: int, reference: Reference) -> tuple[Any, Any]:
+        """Robot i's reference becomes ``reference``: the rows of its table and path acquired (the
+        old one's released; nothing changes when it is the same); their blocks."""
         old = self.references[i]
+        if old is reference:
+            return self._tables.block(reference), self._paths.block(reference.path)
         table = self._tables.acquire(reference, lambda: self._reference_table(reference))
         path = self._paths.acquire(reference.path, lambda: reference.path.packed)
         if old is not None:
@@ -206,47 +265,24 @@ class Simulation:
         else:
             self._unset -= 1
         self.references[i] = reference
-        layout = (self._tables.version, self._paths.version)
-        if layout != self._layout:  # blocks moved: every robot's start
-            self._layout = layout
-            for k, ref in enumerate(self.references):
-                if ref is not None:
-                    self._table_start[k] = self._tables.start(ref)
-                    self._path_start[k] = self._paths.start(ref.path)
-        self._table_start[i] = table.start
-        self._path_start[i] = path.start
-        self._path_vertices[i] = reference.path.vertices.shape[0]
-        self._path_hint[i] = -1
-        self._pack_fused_args()  # the tables may have grown
-        n_steps = max(round(reference.duration / cfg.agent_period), 1)
-        self.n_steps[i] = n_steps
-        self.step_index[i] = 0
-        start = reference.initial_position
-        true = cfg.params
-        if cfg.randomization is not None:
-            if rng is None:
-                raise ValueError("domain randomization needs a random generator: pass rng (the env's np_random)")
-            true = randomize_params(cfg.params, cfg.randomization, rng)
-            self.packed[i] = physics.pack_params(true)
-        self.true_params[i] = true
-        at_rest = table.extra.get("at_rest") if true is cfg.params else None
-        if at_rest is None:  # the state at rest, holding torques and static tensions (Eq. 1, Eq. 15)
+        return table, path
+
+    def _at_rest(
+        self, kept: dict[str, Any], true: RobotParams, start: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The state at rest at ``start``, holding torques and static tensions (Eq. 1, Eq. 15) of
+        robot ``true``; kept in the table's ``kept`` for the nominal robot."""
+        nominal = true is self.config.params
+        at_rest = kept.get("at_rest") if nominal else None
+        if at_rest is None:
             at_rest = (
                 physics.initial_state(start, true),
                 physics.holding_torques(start, true),
                 physics.static_tensions(start, true),
             )
-            if true is cfg.params:
-                table.extra["at_rest"] = at_rest
-        self.state[i], self.torque[i], self.tensions[i] = at_rest
-        self.slack[i] = False
-        self.force[i] = 0.0
-        if self._torque_line is not None:
-            self._torque_line.fill(i, self.torque[i])  # the motors held the mass before the episode
-        if self.disturbance is not None:
-            self.disturbance.reset_robot(i, n_steps * cfg.frame_skip, rng)
-        if self.sensors is not None:
-            self.sensors.reset_robot(i, self.state[i, physics.S_ANGLE], self.state[i, physics.S_SPEED], rng)
+            if nominal:
+                kept["at_rest"] = at_rest
+        return at_rest
 
     # --- what the controller sees ---------------------------------------------------------
     def reference_now(self) -> FloatArray:

@@ -18,7 +18,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from cspr_gym.envs.cspr_env import ConfigView, CSPREnv, check_options, episode_reference, reset_info
+from cspr_gym.envs.cspr_env import ConfigView, CSPREnv, check_options, episode_reference
 from cspr_gym.envs.layout import (
     INFO_FLAG_VECTORS,
     INFO_FLOAT_SCALARS,
@@ -189,10 +189,52 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             self._rngs[i] = rng
         return rng
 
-    def _reset_robot(self, i: int, options: dict[str, Any] | None) -> dict[str, Any]:
-        rng = self._rng(i)
-        self._sim.reset_robot(i, episode_reference(self.default_reference, options, rng, self.params), rng)
-        return reset_info(self._sim, i)
+    def _reset_robots(self, robots: NDArray[np.int64], options: dict[str, Any] | None, infos: dict[str, Any]) -> None:
+        """Start a new episode of each robot of ``robots`` (ascending) and add their reset infos
+        to ``infos``."""
+        rngs = [self._rng(int(i)) for i in robots]
+        references = [episode_reference(self.default_reference, options, rng, self.params) for rng in rngs]
+        self._sim.reset_robots(robots, references, rngs)
+        self._add_reset_infos(infos, robots)
+
+    def _add_reset_infos(self, infos: dict[str, Any], robots: NDArray[np.int64]) -> None:
+        """Gymnasium's ``_add_info(infos, reset_info(sim, i), i)`` for each robot i of ``robots``
+        (ascending), in one pass over them: the same keys in the same order, values, dtypes and
+        ``_key`` masks (arrays the step's infos hold are written into, as ``_add_info`` does)."""
+        sim, n = self._sim, self.num_envs
+        state = sim.state[robots]
+        p = self.params
+        reset = np.zeros(n, dtype=np.bool_)
+        reset[robots] = True
+        entries: tuple[tuple[str, Any], ...] = (  # the entries of cspr_env.reset_info, over the robots
+            ("reference_name", [sim.references[i].name for i in robots]),  # type: ignore[union-attr]
+            ("position", state[:, :3]),
+            ("motor_angles", state[:, 6:9]),
+            ("motor_speeds", state[:, 9:12]),
+            ("tensions", sim.tensions[robots]),
+            ("tension_min", p.tension_min),
+            ("tension_max", p.tension_max),
+            ("time", 0.0),
+            ("true_params", [sim.true_params[i] for i in robots]),
+        )
+        for key, values in entries:
+            array = infos.get(key)
+            if isinstance(values, list):  # one object per robot
+                if array is None:
+                    array = np.full(n, None, dtype=object)
+                for i, value in zip(robots, values, strict=True):
+                    array[i] = value
+            else:  # rows of an array, or one number for all
+                if array is None:
+                    example = values[0] if isinstance(values, np.ndarray) else values
+                    array = _info_column(example, n)
+                array[robots] = values
+            mask = infos.get(f"_{key}")
+            if mask is None:
+                mask = reset.copy()
+            else:
+                mask[robots] = True
+            infos[key], infos[f"_{key}"] = array, mask
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
@@ -218,10 +260,11 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             if not (isinstance(mask, np.ndarray) and mask.dtype == np.bool_ and mask.shape == (n,) and mask.any()):
                 raise ValueError(f"options['reset_mask'] must be a ({n},) bool array with a True value, got {mask!r}")
         infos: dict[str, Any] = {}
-        for i in np.flatnonzero(mask):
+        robots = np.flatnonzero(mask)
+        for i in robots:
             if seeds[i] is not None:
                 self._rngs[i], _ = seeding.np_random(seeds[i])
-            infos = self._add_info(infos, self._reset_robot(int(i), options), int(i))
+        self._reset_robots(robots, options, infos)
         self._autoreset[mask] = False
         observed = self._sim.observe()
         if self._obs is None or mask.all():
@@ -243,17 +286,13 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
         resetting = np.flatnonzero(self._autoreset) if next_step and self._autoreset.any() else _NONE
         stepped = np.ones(self.num_envs, dtype=bool)
-        reset_infos = []
-        for i in resetting:
-            # The robot also stepped, wastefully: its reset overwrites everything it did.
-            reset_infos.append(self._reset_robot(int(i), None))
-            stepped[i] = False
         if len(resetting):
+            stepped[resetting] = False
             result.out[resetting] = 0.0
             result.flags[resetting] = False
         infos = self._step_infos(result, stepped, len(resetting) > 0)
-        for i, info in zip(resetting, reset_infos, strict=True):
-            infos = self._add_info(infos, info, int(i))
+        if len(resetting):  # the robots also stepped, wastefully: their reset overwrites everything they did
+            self._reset_robots(resetting, None, infos)
         self._obs = self._sim.observe()
         wanted = self._info_keys is None or "observation_clipped" in self._info_keys
         if wanted and stepped.any():  # as the single env's step info: robots that reset have no such entry
@@ -321,6 +360,17 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
 
     def __repr__(self) -> str:
         return f"CSPRVectorEnv(num_envs={self.num_envs})"
+
+
+def _info_column(value: Any, num_envs: int) -> NDArray[Any]:
+    """A new info entry over ``num_envs`` robots for values like ``value``: the array Gymnasium's
+    ``VectorEnv._add_info`` makes for it (zeros of its type or its array's dtype and shape, else
+    an object array of None)."""
+    if type(value) in (int, float, bool) or isinstance(value, np.number):
+        return np.zeros(num_envs, dtype=type(value))
+    if isinstance(value, np.ndarray):
+        return np.zeros((num_envs, *value.shape), dtype=value.dtype)
+    return np.full(num_envs, None, dtype=object)
 
 
 def _read_only(arr: NDArray[Any]) -> NDArray[Any]:
