@@ -203,8 +203,8 @@ class Simulation:
         rngs: Sequence[np.random.Generator | None],
     ) -> None:
         """:meth:`reset_robot` of each robot of ``robots`` (distinct) on its reference and
-        generator, with the same results and draws in the same order (robot after robot), the
-        per-robot numbers written in one pass."""
+        generator: the same results and draws in the same order (robot after robot), in one
+        pass (the shared rows taken for all of them, then their numbers)."""
         cfg = self.config
         robots = [int(i) for i in robots]
         if self._pending is not None:  # the step's observation stands for the others
@@ -217,17 +217,17 @@ class Simulation:
                 if ref is not None:
                     self._table_start[k] = self._tables.start(ref)
                     self._path_start[k] = self._paths.start(ref.path)
-        rows = np.array(robots, dtype=np.int64)
-        self._table_start[rows] = [table.start for table, _ in blocks]  # where they are now
-        self._path_start[rows] = [path.start for _, path in blocks]
-        self._path_vertices[rows] = [reference.path.vertices.shape[0] for reference in references]
-        self._path_hint[rows] = -1
         self._pack_fused_args()  # the tables may have grown
-        n_steps = [max(round(reference.duration / cfg.agent_period), 1) for reference in references]
-        self.n_steps[rows] = n_steps
-        self.step_index[rows] = 0
-        rests = []
-        for k, (i, reference, rng) in enumerate(zip(robots, references, rngs, strict=True)):
+        # robot after robot with plain indexing: for the few robots a step resets, cheaper than
+        # numpy's fancy indexing of each array
+        for (table, path), i, reference, rng in zip(blocks, robots, references, rngs, strict=True):
+            self._table_start[i] = table.start  # where the blocks are now
+            self._path_start[i] = path.start
+            self._path_vertices[i] = reference.path.vertices.shape[0]
+            self._path_hint[i] = -1
+            n_steps = max(round(reference.duration / cfg.agent_period), 1)
+            self.n_steps[i] = n_steps
+            self.step_index[i] = 0
             true = cfg.params
             if cfg.randomization is not None:
                 if rng is None:
@@ -235,21 +235,17 @@ class Simulation:
                 true = randomize_params(cfg.params, cfg.randomization, rng)
                 self.packed[i] = physics.pack_params(true)
             self.true_params[i] = true
-            rest = self._at_rest(blocks[k][0].extra, true, reference.initial_position)
-            rests.append(rest)
-            if self.disturbance is not None:
-                self.disturbance.reset_robot(i, n_steps[k] * cfg.frame_skip, rng)
-            if self.sensors is not None:
-                self.sensors.reset_robot(i, rest[0][physics.S_ANGLE], rest[0][physics.S_SPEED], rng)
-        if all(rest is rests[0] for rest in rests):  # most often: one nominal reference
-            self.state[rows], self.torque[rows], self.tensions[rows] = rests[0]
-        else:
-            self.state[rows], self.torque[rows], self.tensions[rows] = ([rest[j] for rest in rests] for j in range(3))
-        self.slack[rows] = False
-        self.force[rows] = 0.0
-        if self._torque_line is not None:
-            for i in robots:
+            self.state[i], self.torque[i], self.tensions[i] = self._at_rest(
+                table.extra, true, reference.initial_position
+            )
+            self.slack[i] = False
+            self.force[i] = 0.0
+            if self._torque_line is not None:
                 self._torque_line.fill(i, self.torque[i])  # the motors held the mass before the episode
+            if self.disturbance is not None:
+                self.disturbance.reset_robot(i, n_steps * cfg.frame_skip, rng)
+            if self.sensors is not None:
+                self.sensors.reset_robot(i, self.state[i, physics.S_ANGLE], self.state[i, physics.S_SPEED], rng)
 
     def _take_rows(self, i: int, reference: Reference) -> tuple[Any, Any]:
         """Robot i's reference becomes ``reference``: the rows of its table and path acquired (the
