@@ -628,9 +628,10 @@ def test_reset_infos_of_a_step_in_one_pass_are_those_of_each_robot(kwargs: dict[
     _assert_same_bits(outs[0][1], outs[1][1], "reset")
     several = 0
     for t, a in enumerate(actions):
-        if t == 20:  # white box: robots 0, 3 and 5 reach their episode's end (random paths are long)
+        if t in (20, 25):  # white box: robots 0, 3 and 5, then 2 alone, reach their episode's end
+            ending = [0, 3, 5] if t == 20 else [2]  # (random paths are long)
             for e in (batched, per_robot):
-                e._sim.step_index[[0, 3, 5]] = e._sim.n_steps[[0, 3, 5]] - 1
+                e._sim.step_index[ending] = e._sim.n_steps[ending] - 1
         if t == 40:  # robots 1 and 4 start again by themselves
             mask = np.isin(np.arange(num_envs), [1, 4])
             outs = [e.reset(options={"reset_mask": mask}) for e in (batched, per_robot)]
