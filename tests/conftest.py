@@ -3,8 +3,13 @@ before the first test, so that each test's duration measures the test and not th
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 import pytest
+import yaml
 
 from cspr_gym import physics
 from cspr_gym.envs import CSPREnv, CSPRVectorEnv
@@ -34,3 +39,34 @@ def compiled_kernels() -> None:
         vector = CSPRVectorEnv(2, num_threads=threads, reference="hold")
         vector.reset(seed=0)
         vector.step(np.zeros((2, 3), dtype=np.float32))
+
+
+#: The shipped hyperparameter files (train/hyperparams/, installed as cspr_gym.train).
+HYPERPARAMS = Path(__file__).resolve().parent.parent / "train" / "hyperparams"
+
+
+@pytest.fixture
+def small_hyperparams(tmp_path: Path) -> Callable[..., Path]:
+    """``small_hyperparams(name, file=None, **changes)``: train/hyperparams/NAME with its CSPR-v0
+    entries updated by ``changes`` (a tiny budget), written to ``tmp_path / (file or name)``."""
+
+    def write(name: str, file: str | None = None, **changes: Any) -> Path:
+        data = yaml.safe_load((HYPERPARAMS / name).read_text())
+        data["CSPR-v0"].update(changes)
+        path = tmp_path / (file or name)
+        path.write_text(yaml.safe_dump(data))
+        return path
+
+    return write
+
+
+@pytest.fixture
+def policy_weights() -> Callable[[Path], dict[str, np.ndarray]]:
+    """``policy_weights(model_zip)``: the saved PPO policy's parameters as numpy arrays, by name."""
+
+    def load(path: Path) -> dict[str, np.ndarray]:
+        from stable_baselines3 import PPO
+
+        return {k: v.numpy() for k, v in PPO.load(path).policy.state_dict().items()}
+
+    return load

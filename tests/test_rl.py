@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -234,17 +235,19 @@ def test_ppo_is_the_only_algorithm(tmp_path: Path) -> None:
 # --- training smoke run (the same code path as the full run) --------------------------------
 
 
-def _small_hyperparams(tmp_path: Path) -> Path:
-    data = yaml.safe_load((HYPERPARAMS / "ppo.yml").read_text())
-    data["CSPR-v0"].update(n_steps=150, batch_size=100, n_epochs=1, n_envs=2, policy_kwargs="dict(net_arch=[16, 16])")
-    path = tmp_path / "ppo_small.yml"
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
 @pytest.mark.slow
-def test_training_smoke_run_is_complete_and_reproducible(tmp_path: Path) -> None:
-    hp = _small_hyperparams(tmp_path)
+def test_training_smoke_run_is_complete_and_reproducible(
+    tmp_path: Path, small_hyperparams: Callable[..., Path], policy_weights: Callable[[Path], dict[str, Any]]
+) -> None:
+    hp = small_hyperparams(
+        "ppo.yml",
+        "ppo_small.yml",
+        n_steps=150,
+        batch_size=100,
+        n_epochs=1,
+        n_envs=2,
+        policy_kwargs="dict(net_arch=[16, 16])",
+    )
     common: dict[str, Any] = dict(
         algo="ppo",
         seed=3,
@@ -282,11 +285,9 @@ def test_training_smoke_run_is_complete_and_reproducible(tmp_path: Path) -> None
 
     # same seed, same agent
     again = train(Args(**common, out=str(tmp_path / "b")), "test")  # type: ignore[arg-type]
-    from stable_baselines3 import PPO
-
-    pa = PPO.load(out / "final_model.zip").policy.state_dict()
-    pb = PPO.load(again / "final_model.zip").policy.state_dict()
-    assert all(np.array_equal(pa[k].numpy(), pb[k].numpy()) for k in pa)
+    pa = policy_weights(out / "final_model.zip")
+    pb = policy_weights(again / "final_model.zip")
+    assert all(np.array_equal(pa[k], pb[k]) for k in pa)
 
     # resume from a checkpoint
     resumed = train(
@@ -446,12 +447,19 @@ def test_agent_report_covers_the_four_paths_in_both_scenarios(tmp_path: Path) ->
 
 
 @pytest.mark.slow
-def test_native_vec_env_trains_the_same_agent(tmp_path: Path) -> None:
+def test_native_vec_env_trains_the_same_agent(
+    tmp_path: Path, small_hyperparams: Callable[..., Path], policy_weights: Callable[[Path], dict[str, Any]]
+) -> None:
     # one batched simulation (--vec-env native) gives the agent DummyVecEnv's numbers: same weights
-    data = yaml.safe_load((HYPERPARAMS / "ppo-residual.yml").read_text())  # TrainingPaths needs single envs
-    data["CSPR-v0"].update(n_envs=3, n_steps=64, batch_size=64, n_epochs=2, policy_kwargs="dict(net_arch=[16, 16])")
-    hp = tmp_path / "ppo_small.yml"
-    hp.write_text(yaml.safe_dump(data))
+    hp = small_hyperparams(  # ppo-residual.yml: TrainingPaths needs single envs
+        "ppo-residual.yml",
+        "ppo_small.yml",
+        n_envs=3,
+        n_steps=64,
+        batch_size=64,
+        n_epochs=2,
+        policy_kwargs="dict(net_arch=[16, 16])",
+    )
     common: dict[str, Any] = dict(
         algo="ppo",
         seed=5,
@@ -463,11 +471,9 @@ def test_native_vec_env_trains_the_same_agent(tmp_path: Path) -> None:
         checkpoint_freq=10_000,
         progress_bar=False,
     )
-    from stable_baselines3 import PPO
-
     runs = {kind: train(Args(**common, vec_env=kind, out=str(tmp_path / kind)), "test") for kind in ("dummy", "native")}
-    weights = {kind: PPO.load(out / "final_model.zip").policy.state_dict() for kind, out in runs.items()}
-    assert all(np.array_equal(weights["dummy"][k].numpy(), weights["native"][k].numpy()) for k in weights["dummy"])
+    weights = {kind: policy_weights(out / "final_model.zip") for kind, out in runs.items()}
+    assert all(np.array_equal(weights["dummy"][k], weights["native"][k]) for k in weights["dummy"])
     assert list((runs["native"] / "monitor").glob("*.monitor.csv"))
     assert yaml.safe_load((runs["native"] / "config.yml").read_text())["args"]["vec_env"] == "native"
     with pytest.raises(SystemExit) as exc:  # argparse: unknown choice

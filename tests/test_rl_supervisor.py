@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -214,16 +215,13 @@ def test_the_wrapper_holds_decisions_and_its_twin_makes_a_zero_action_free() -> 
 
 
 @pytest.mark.slow
-def test_supervisor_training_is_reproducible(tmp_path: Path) -> None:
+def test_supervisor_training_is_reproducible(
+    tmp_path: Path, small_hyperparams: Callable[..., Path], policy_weights: Callable[[Path], dict[str, Any]]
+) -> None:
     """Same seed, same bytes: a tiny run of ppo-supervisor-gated.yml (gSDE, the gate) twice gives the same weights."""
-    from stable_baselines3 import PPO
-
     from cspr_gym.commands.train import Args, train
 
-    data = yaml.safe_load((HYPERPARAMS / "ppo-supervisor-gated.yml").read_text())
-    data["CSPR-v0"].update(n_steps=64, batch_size=64, n_epochs=1, n_envs=2)
-    hp = tmp_path / "small.yml"
-    hp.write_text(yaml.safe_dump(data))
+    hp = small_hyperparams("ppo-supervisor-gated.yml", "small.yml", n_steps=64, batch_size=64, n_epochs=1, n_envs=2)
     common: dict[str, Any] = dict(
         algo="ppo",
         seed=5,
@@ -236,8 +234,8 @@ def test_supervisor_training_is_reproducible(tmp_path: Path) -> None:
         eval_reward="shaped",
     )
     runs = [train(Args(**common, out=str(tmp_path / name)), "test") for name in ("a", "b")]  # type: ignore[arg-type]
-    pa, pb = (PPO.load(r / "final_model.zip").policy.state_dict() for r in runs)
-    assert all(np.array_equal(pa[k].numpy(), pb[k].numpy()) for k in pa)
+    pa, pb = (policy_weights(r / "final_model.zip") for r in runs)
+    assert all(np.array_equal(pa[k], pb[k]) for k in pa)
     assert (runs[0] / "final_vecnormalize.pkl").read_bytes() == (runs[1] / "final_vecnormalize.pkl").read_bytes()
 
 

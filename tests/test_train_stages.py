@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -14,12 +15,10 @@ from cspr_gym.commands.train import Args, load_stages, train
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "train" / "hyperparams"
 
 
-def _tiny(tmp_path: Path) -> Path:
+def _tiny(tmp_path: Path, small_hyperparams: Callable[..., Path]) -> Path:
     """rl-supervisor's first two stage files at a tiny budget, and a staged file of them (40 + 32 steps)."""
     for name in ("ppo-supervisor-sde.yml", "ppo-supervisor-gated.yml"):
-        data = yaml.safe_load((HYPERPARAMS / name).read_text())
-        data["CSPR-v0"].update(n_steps=16, batch_size=32, n_epochs=1, n_envs=2)
-        (tmp_path / name).write_text(yaml.safe_dump(data))
+        small_hyperparams(name, n_steps=16, batch_size=32, n_epochs=1, n_envs=2)
     staged = tmp_path / "staged.yml"
     stages = [
         {"hyperparams": "ppo-supervisor-sde.yml", "timesteps": 40},
@@ -42,17 +41,13 @@ def _common(**extra: Any) -> dict[str, Any]:
     return {**common, **extra}
 
 
-def _weights(path: Path) -> dict[str, Any]:
-    from stable_baselines3 import PPO
-
-    return {k: v.numpy() for k, v in PPO.load(path).policy.state_dict().items()}
-
-
 @pytest.mark.slow
-def test_a_staged_file_trains_as_its_stages_run_one_after_the_other(tmp_path: Path) -> None:
+def test_a_staged_file_trains_as_its_stages_run_one_after_the_other(
+    tmp_path: Path, small_hyperparams: Callable[..., Path], policy_weights: Callable[[Path], dict[str, Any]]
+) -> None:
     """One command = stage 1, then stage 2 resumed from stage 1's checkpoint at its last step (and its
     VecNormalize): the same weights and statistics to the bit as the two commands run by hand."""
-    staged = _tiny(tmp_path)
+    staged = _tiny(tmp_path, small_hyperparams)
     run = train(Args(**_common(hyperparams=str(staged), out=str(tmp_path / "staged"))), "test")
     first = train(
         Args(
@@ -77,7 +72,7 @@ def test_a_staged_file_trains_as_its_stages_run_one_after_the_other(tmp_path: Pa
         "test",
     )
     for name in ("final_model.zip", "best_model.zip"):
-        a, b = _weights(run / "stage2" / name), _weights(second / name)
+        a, b = policy_weights(run / "stage2" / name), policy_weights(second / name)
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), name
     for name in ("final_vecnormalize.pkl", "vecnormalize.pkl"):
         assert (run / "stage2" / name).read_bytes() == (second / name).read_bytes(), name
@@ -92,8 +87,8 @@ def test_a_staged_file_trains_as_its_stages_run_one_after_the_other(tmp_path: Pa
     assert summary["stages"][1]["start_timesteps"] == 40
 
 
-def test_staged_file_errors(tmp_path: Path) -> None:
-    staged = _tiny(tmp_path)
+def test_staged_file_errors(tmp_path: Path, small_hyperparams: Callable[..., Path]) -> None:
+    staged = _tiny(tmp_path, small_hyperparams)
     with pytest.raises(ValueError, match="--total-timesteps and --resume do not apply"):
         train(Args(hyperparams=str(staged), total_timesteps=10, out=str(tmp_path / "x")), "test")
     bad = tmp_path / "bad.yml"
