@@ -466,10 +466,8 @@ def _normalize_observations(
             squares[j] = squares[j] + x * x
     for j in range(width):
         batch_var = np.float32(np.float64(squares[j]) / n)
-        delta = np.float64(sums[j]) - mean[j]
-        new_mean[j] = mean[j] + delta * n / (count + n)
         m_b = np.float64(np.float32(batch_var * np.float32(n)))
-        new_var[j] = (var[j] * count + m_b + delta * delta * count * n / (count + n)) / (count + n)
+        new_mean[j], new_var[j] = _merged_moments(mean[j], var[j], count, np.float64(sums[j]), m_b, n)
     for j in range(width):
         scale = math.sqrt(new_var[j] + epsilon)
         for i in range(n):
@@ -492,13 +490,23 @@ def _normalize_rewards(
         x = new_returns[i] - batch_mean
         scratch[i] = x * x
     batch_var = _pairwise_sum(scratch[:n]) / n
-    mean, var = moments[0], moments[1]
-    delta = batch_mean - mean
-    new_moments[0] = mean + delta * n / (count + n)
-    new_moments[1] = (var * count + batch_var * n + delta * delta * count * n / (count + n)) / (count + n)
+    new_moments[0], new_moments[1] = _merged_moments(moments[0], moments[1], count, batch_mean, batch_var * n, n)
     scale = math.sqrt(new_moments[1] + epsilon)
     for i in range(n):
         out[i] = np.float32(_clip(np.float64(rewards[i]) / scale, clip))
+
+
+@njit_noalloc
+def _merged_moments(
+    mean: float, var: float, count: float, batch_mean: float, m_b: float, n: int
+) -> tuple[float, float]:
+    """``RunningMeanStd.update_from_moments``: the mean and var of ``count`` samples (``mean``,
+    ``var``) and ``n`` more (``batch_mean``; ``m_b``: their batch var times ``n``, formed as the
+    caller's numpy forms it), in numpy's order of operations."""
+    delta = batch_mean - mean
+    new_mean = mean + delta * n / (count + n)
+    new_var = (var * count + m_b + delta * delta * count * n / (count + n)) / (count + n)
+    return new_mean, new_var
 
 
 @njit_noalloc
