@@ -338,8 +338,8 @@ class CompiledVecNormalize(VecNormalize):
     and rewards) runs in two compiled kernels with numpy's arithmetic operation for operation:
     the same statistics, observations and rewards to the bit, and :meth:`save` writes the bytes
     SB3's ``VecNormalize`` writes (a plain ``VecNormalize`` with the same state, loaded by
-    ``VecNormalize.load``). SB3's step costs some 25 numpy calls on (N, D) arrays; the env side
-    of a PPO learn on the native vector env spends about a third of its time there.
+    ``VecNormalize.load``). SB3's step costs some 25 numpy calls on (N, D) arrays (what that costs
+    a PPO learn: docs/speed.md, training).
 
     The kernels reproduce ``RunningMeanStd.update`` (``numpy.mean`` and ``numpy.var`` along
     the envs: float32 sums of the observations row after row, the returns' float64 sum in
