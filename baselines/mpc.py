@@ -39,8 +39,10 @@ from cspr_gym import physics
 from cspr_gym._numba import njit_noalloc_using
 from cspr_gym.params import RobotParams
 
+from . import tension_rate
 from .base import Controller, FloatArray
 from .boxqp import BOX_QP_SOLVER, _box_qp3, solve_box_qp3
+from .tension_rate import check_fall_ratio, fall_floor
 
 __all__ = [
     "MPC",
@@ -289,19 +291,22 @@ def _govern(obs: FloatArray, layout: NDArray[np.int64], ceiling: FloatArray, pre
 #: Rows of a step's vector scratch (``rows``, (ROWS, 3)).
 R_POS, R_VEL, R_REF, R_REF_VEL, R_REF_ACC, R_FEEDFORWARD, R_PREVIOUS, R_TENSIONS = 0, 1, 2, 3, 4, 5, 6, 7
 R_ACC, R_POS_AHEAD, R_VEL_AHEAD, R_ZERO, R_LENGTHS, R_UNITS = 8, 9, 10, 11, 12, 13
-ROWS = 16
+R_FALL = 16  # the last applied tensions, or the start pose's static ones: the fall limit's T(k-1)
+ROWS = 17
 #: Layout of the memory kept between steps (``memory``, (MEMORY,)).
 M_STATE, M_HAS_STATE, M_TENSIONS, M_HAS_TENSIONS, M_OFFSET = 0, 6, 7, 10, 11
 MEMORY = 14
 #: Layout of ``mode``: feed-forward (1/0), plant-tension guarantee (1/0), look-ahead time (s),
 #: anticipation of the future bounds (1/0), control period (s), T_min, T_max, the margin (N),
-#: the friction allowance (N) and its speed scale (rad/s), the lift schedule (s_0, n).
+#: the friction allowance (N) and its speed scale (rad/s), the lift schedule (s_0, n), the fall
+#: limit's ρ (0: off).
 O_FEEDFORWARD, O_GUARANTEE, O_LOOKAHEAD, O_ANTICIPATE, O_PERIOD = 0, 1, 2, 3, 4
 O_T_MIN, O_T_MAX, O_MARGIN, O_FRICTION_MARGIN, O_FRICTION_SCALE = 5, 6, 7, 8, 9
 O_SCHEDULE = 10  # and 11: the lift schedule's s_0 and exponent n (n = 0: off)
+O_FALL = 12
 
 
-@njit_noalloc_using(physics)
+@njit_noalloc_using(physics, tension_rate)
 def _prepare(
     obs: FloatArray,
     layout: NDArray[np.int64],
@@ -393,7 +398,38 @@ def _prepare(
         w,
         mode[O_SCHEDULE : O_SCHEDULE + 2],
     )
+    if mode[O_FALL] > 0.0:
+        _fall_bounds(rows, memory, prm, mode, bounds, lower, w_id)
     return True
+
+
+@njit_noalloc_using(physics, tension_rate)
+def _fall_bounds(
+    rows: FloatArray,
+    memory: FloatArray,
+    prm: FloatArray,
+    mode: FloatArray,
+    bounds: FloatArray,
+    lower: FloatArray,
+    w_id: FloatArray,
+) -> None:
+    """The fall limit as an input-rate bound in the QP's box: every T(k+j) >= T_min + ρ·(T(k-1) - T_min)
+    (:func:`~.tension_rate.fall_floor`, T(k-1) the last applied tensions, first the static ones of the
+    measured pose within [T_min, T_max]), never above the upper bound; ``lower`` bounds the moves from
+    ``rows[R_PREVIOUS]``. Over N_c > 1 the first period's floor holds for the whole control horizon."""
+    if memory[M_HAS_TENSIONS] > 0.5:
+        for a in range(3):
+            rows[R_FALL, a] = memory[M_TENSIONS + a]
+    else:  # first step: the mass at rest, held by the static tensions (nominal model, Eq. 1)
+        physics._inverse_dynamics_rows(
+            rows[R_POS : R_POS + 1], rows[R_ZERO : R_ZERO + 1], prm, rows[R_FALL : R_FALL + 1], w_id
+        )
+        for a in range(3):
+            rows[R_FALL, a] = min(max(rows[R_FALL, a], mode[O_T_MIN]), mode[O_T_MAX])
+    for k in range(lower.shape[0]):
+        a = k % 3
+        floor = min(fall_floor(rows[R_FALL, a], mode[O_T_MIN], mode[O_FALL]), bounds[1, a])
+        lower[k] = max(lower[k], floor - rows[R_PREVIOUS, a])
 
 
 @njit_noalloc_using(physics)
@@ -519,7 +555,7 @@ def _anticipate(
         linear[i] += rows[R_UNITS + i, 0] * total0 + rows[R_UNITS + i, 1] * total1 + rows[R_UNITS + i, 2] * total2
 
 
-@njit_noalloc_using(physics)
+@njit_noalloc_using(physics, tension_rate)
 def _box_step(
     obs: FloatArray,
     layout: NDArray[np.int64],
@@ -649,6 +685,11 @@ class MPC(Controller):
             the mass needs tensions beyond T_max and the loop through the elastic cables loses
             its margin; the governed reference stays where both are feasible. None (default):
             the reference as it comes.
+        fall_ratio: beyond the paper: ρ in [0, 1) of the fall limit (:mod:`.tension_rate`), an
+            input-rate bound in the QP's box, T(k+j) >= T_min + ρ·(T(k-1) - T_min), T(k-1) the last
+            applied tensions (the start pose's static ones, Eq. 1, at the first step), so that a fast
+            fall does not ring the elastic cables below T_min. Registered in ``mpc-guarantee`` with
+            ρ = 0.5 (docs/controllers.md). 0 (default): no limit, as in the paper.
 
     The QP's scale is irrelevant to its minimizer, so it is normalized to unit-size Hessian
     entries (solver tolerances then mean the same for every backend). A failed solve keeps the
@@ -676,8 +717,11 @@ class MPC(Controller):
         friction_margin: float = 0.0,
         lift_schedule: tuple[float, float] | None = None,
         reference_ceiling: tuple[float, float] | None = None,
+        fall_ratio: float = 0.0,
     ) -> None:
         super().__init__(params, observation_structure)
+        #: ρ of the fall limit (:mod:`.tension_rate`; 0: none, the paper's MPC).
+        self.fall_ratio = check_fall_ratio(fall_ratio)
         n_p = _horizon(prediction_horizon, "prediction_horizon")
         for flag, value in (
             ("preview", preview),
@@ -815,6 +859,7 @@ class MPC(Controller):
                 self.friction_margin,
                 params.coulomb_velocity_scale,
                 *(self.lift_schedule or (0.0, 0.0)),
+                self.fall_ratio,
             ]
         )
         self._saturation_map = np.zeros((3, 3))
@@ -879,6 +924,12 @@ class MPC(Controller):
         if self.feedforward and self.last_feedforward is not None:
             self._memory[M_OFFSET : M_OFFSET + 3] = applied - self.last_feedforward
         self.last_tensions = applied.copy()
+
+    def set_fall_ratio(self, ratio: float) -> None:
+        """Set ρ of the fall limit (:mod:`.tension_rate`; 0: none) for the next steps (a supervisor
+        gives its MPC bases its own)."""
+        self.fall_ratio = check_fall_ratio(ratio)
+        self._mode[O_FALL] = self.fall_ratio
 
     def stats(self) -> dict[str, Any]:
         """Counts of this episode: control steps, failed QP solves, and the solver's name."""

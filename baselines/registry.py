@@ -52,11 +52,18 @@ def _mpc_preview(params: RobotParams, structure: dict[str, slice]) -> PolicyPred
 MPC_LIFT_SCHEDULE = (0.68, 4.0)
 
 
+#: ρ of the fall limit of the controllers that promise the plant's bounds (``mpc-guarantee``, and
+#: ``rl-supervisor`` at deployment): a commanded tension falls by at most half its excess over T_min
+#: per control period, so the elastic cables' ringing stays above T_min (baselines/tension_rate.py;
+#: the choice and its measurements in docs/controllers.md).
+FALL_RATIO = 0.5
+
+
 def _mpc_guarantee(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .mpc import MPC
 
-    # the paper's MPC, Eq. 15 with the plant's motion
-    return MPC(params, structure, tension_guarantee=True, lift_schedule=MPC_LIFT_SCHEDULE)
+    # the paper's MPC, Eq. 15 with the plant's motion, its tensions' fall limited (an input-rate bound)
+    return MPC(params, structure, tension_guarantee=True, lift_schedule=MPC_LIFT_SCHEDULE, fall_ratio=FALL_RATIO)
 
 
 #: ``mpc-ff``'s QP bounds lie this far inside [T_min, T_max] (N): the plant-tension guarantee's
@@ -126,8 +133,9 @@ def _rl_mpc(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor
 def _rl_supervisor(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:
     from .rl import SUPERVISOR_AGENT, RLController
 
-    # baselines/agents/ppo-supervisor: a learned blend of mpc-ff, mpc-guarantee and pid-bounded (docs/rl.md)
-    return RLController(params, structure, SUPERVISOR_AGENT)
+    # baselines/agents/ppo-supervisor: a learned blend of mpc-ff, mpc-guarantee and pid-bounded (docs/rl.md);
+    # the fall limit at deployment only (trained without it: the shipped weights are those of its config.yml)
+    return RLController(params, structure, SUPERVISOR_AGENT, transform_options={"fall_ratio": FALL_RATIO})
 
 
 def _pid_antiwindup(params: RobotParams, structure: dict[str, slice]) -> PolicyPredictor:

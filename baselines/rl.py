@@ -53,7 +53,10 @@ class RLController(Controller):
     directory (``model.zip``, ``vecnormalize.pkl`` if trained with normalization, ``config.yml``),
     ``call_period``: time between two ``predict`` calls (s; default the control period), and
     ``base_only``: run the agent's residual transform with a zero action, without the network (what
-    the agent starts from: the feed-forward for ``rl``, the bounded PD law for ``rl-bounded``).
+    the agent starts from: the feed-forward for ``rl``, the bounded PD law for ``rl-bounded``), and
+    ``transform_options``: options of the action transform at deployment over those of its training
+    wrapper in ``config.yml`` (e.g. ``{"fall_ratio": 0.5}`` for ``rl-supervisor``'s fall limit; only
+    for a wrapper with a ``controller_transform``), the weights as trained.
     """
 
     name = "rl"
@@ -68,8 +71,11 @@ class RLController(Controller):
         agent: str | Path = DEFAULT_AGENT,
         call_period: float | None = None,
         base_only: bool = False,
+        transform_options: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(params, observation_structure)
+        deployment = dict(transform_options or {})
+        used = False
         self.base_only = bool(base_only)
         directory = Path(agent)
         config = read_agent_config(directory)
@@ -110,7 +116,13 @@ class RLController(Controller):
                 transform = getattr(_wrapper_class(name), "controller_transform", None)
                 if not callable(transform):
                     raise ValueError(f"RLController cannot reproduce the training wrapper {name!r}")
-                self.residual = transform(params, observation_structure, **kwargs)
+                self.residual = transform(params, observation_structure, **{**kwargs, **deployment})
+                used = True
+        if deployment and not used:
+            raise ValueError(
+                f"transform_options {sorted(deployment)} need an agent whose training wrapper has a "
+                f"controller_transform; {str(directory)!r} has none"
+            )
         # an agent whose transform needs the reference's preview (an MPC base) was trained with it;
         # any other transform reads none, so a preview in training means an observation we cannot rebuild
         if not hasattr(self.residual, "env_requirements"):

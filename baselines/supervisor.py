@@ -44,6 +44,7 @@ from .mpc import MPC
 from .pid import PID, guaranteed_torques
 from .registry import ENV_REQUIREMENTS, make_controller
 from .residual import MPCResidual, MPCResidualFeedback, checked_inputs
+from .tension_rate import TensionFallLimit
 
 #: The bases a supervisor may blend: registered controllers that expose the tensions they command.
 SUPERVISED = ("mpc-ff", "mpc-guarantee", "pid-bounded", "rl-mpc")
@@ -86,7 +87,11 @@ class MPCSupervisor:
     the mass below the path; switched in once the plan, not yet the reference, reaches that height,
     the mass not yet pulled below the path). ``rl-mpc`` as the
     first base runs its own network every 5 periods (:class:`~cspr_gym.baselines.rl.RLController`),
-    its ``mpc-ff`` continuing from the applied tensions as the other MPCs do.
+    its ``mpc-ff`` continuing from the applied tensions as the other MPCs do. ``fall_ratio`` ρ in
+    [0, 1): the blended tensions may fall by at most (1 - ρ)·(T(k-1) - T_min) per period
+    (:mod:`~cspr_gym.baselines.tension_rate`, for the elastic cables' ringing), applied before Eq. 15,
+    and every MPC base plans within the same limit (its QP's fall bound, ρ replacing the base's own);
+    0 (default, as trained): no limit, the MPC bases unlimited.
 
     Call :meth:`torques` once per control period, in order. A non-finite observation holds the
     last command; a base whose command is not finite restarts and gets no weight this period.
@@ -106,6 +111,7 @@ class MPCSupervisor:
         gate_error: float | None = None,
         gate_hold: float = 0.5,
         high_base: str | None = None,
+        fall_ratio: float = 0.0,
     ) -> None:
         names = tuple(bases)
         if len(names) < 2 or len(set(names)) != len(names) or any(b not in SUPERVISED for b in names):
@@ -149,6 +155,12 @@ class MPCSupervisor:
         self.params = params
         self.structure = dict(observation_structure)
         self.controllers = [make_controller(b, params, observation_structure) for b in names]
+        #: The fall limit of the blended tensions (ρ = 0: none).
+        self.fall_limit = TensionFallLimit(params, fall_ratio)
+        for controller in self.controllers:
+            mpc = _inner_mpc(controller)
+            if mpc is not None:
+                mpc.set_fall_ratio(self.fall_limit.ratio)
         self.action_size = len(names) - 1
         self._tau = float(lookahead) * params.control_period
         self._last = np.zeros(3)
@@ -165,6 +177,7 @@ class MPCSupervisor:
             c.reset()
         self._last = np.zeros(3)
         self._open_for = 0
+        self.fall_limit.reset()
         self.last_weights = blend_weights(np.zeros(self.action_size), len(self.bases))
 
     def gate(self, obs: FloatArray) -> bool:
@@ -222,14 +235,22 @@ class MPCSupervisor:
             weights[int(np.flatnonzero(alive)[0])] = 1.0
         weights /= weights.sum()
         chosen = np.flatnonzero(weights == 1.0)
+        p, v = obs[self.structure["position"]], obs[self.structure["velocity"]]
         if chosen.size == 1:  # one base: its own command, bit for bit
             command, applied = steps[int(chosen[0])]  # type: ignore[misc]
         else:
             applied = sum(w * s[1] for w, s in zip(weights, steps, strict=True) if s is not None and w > 0.0)
-            p, v = obs[self.structure["position"]], obs[self.structure["velocity"]]
             command = guaranteed_torques(applied, p, v, self.params, self._tau)  # Eq. 15, plant motion
+        limited = False
+        if self.fall_limit.ratio > 0.0:
+            bounded = self.fall_limit.apply(applied, p)
+            limited = not np.array_equal(bounded, applied)
+            if limited:  # the blend fell faster than the cables ring down: Eq. 15 of the limited tensions
+                applied = bounded
+                command = guaranteed_torques(applied, p, v, self.params, self._tau)
         if self.bumpless:
-            self._bumpless(obs, applied, steps, weights)
+            # a limited command is no base's own: every base continues from it
+            self._bumpless(obs, applied, steps, np.zeros_like(weights) if limited else weights)
         self.last_weights = weights
         self._last = command
         return command.copy(), np.zeros(3)

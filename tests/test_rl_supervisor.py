@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 import cspr_gym  # noqa: F401
+from cspr_gym.baselines.mpc import MPC
 from cspr_gym.baselines.registry import ENV_REQUIREMENTS, make_controller
 from cspr_gym.baselines.supervisor import MPCSupervisor, MPCSupervisorFeedback, blend_weights
 from cspr_gym.scenarios import make_env
@@ -39,11 +40,14 @@ def test_blend_weights_clip_scale_and_give_the_rest_to_mpc_ff() -> None:
 )
 def test_a_pure_choice_is_that_base_bit_for_bit(action: tuple[float, float], base: str) -> None:
     """A zero (or negative) action is mpc-ff; a weight of 1 is that base's own command, whatever
-    the others (running alongside, bumpless) do; realistic, where mpc-ff's tensions reach its bounds."""
+    the others (running alongside, bumpless) do; realistic, where mpc-ff's tensions reach its bounds.
+    (An MPC base plans within the supervisor's fall limit, none here: mpc-guarantee as trained.)"""
     env = _env()
     u = env.unwrapped
     sup = MPCSupervisor(u.nominal_params, u.observation_structure)
     alone = make_controller(base, u.nominal_params, u.observation_structure)
+    if isinstance(alone, MPC):
+        alone.set_fall_ratio(sup.fall_limit.ratio)
     obs, _ = env.reset(seed=2)
     sup.reset()
     alone.reset()
