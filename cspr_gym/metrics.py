@@ -325,7 +325,8 @@ def tension_stats(
     - at the lower bound: |T_i − T_min| ≤ ``tolerance`` (N); at the upper: |T_i − T_max| ≤ ``tolerance``;
     - outside the bounds: T_i < T_min − ``tolerance`` or T_i > T_max + ``tolerance``
       (so "at" and "outside" never overlap for a cable);
-    - slack: the env flagged the cable slack during the step.
+    - slack: the env flagged the cable slack at the end of the control period (one sample per period:
+      with elastic cables a trough inside a period is not seen, docs/controllers.md's fall limit).
 
     The tolerance (default :data:`BOUND_TOLERANCE_N` = 1e-3 N) applies to the plant's tensions;
     a controller that commands exactly T_min still sees the plant's tensions differ from it by
