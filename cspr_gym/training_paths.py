@@ -27,6 +27,8 @@ exactly with its seed.
 
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 from dataclasses import dataclass, fields
 from typing import Any
@@ -35,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cspr_gym.envs.vector_env import CSPRVectorEnv
 from cspr_gym.params import RobotParams
 from cspr_gym.references import (
     CircleCurve,
@@ -159,6 +162,12 @@ class TrainingPathConfig:
         if self.max_attempts < 1:
             raise ValueError(f"max_attempts must be >= 1, got {self.max_attempts}")
 
+    def family(self, rng: np.random.Generator) -> str:
+        """A family drawn by the weights: ``FAMILIES[rng.choice(6, p=weights / sum(weights))]``, the
+        same draw (one ``rng.random()`` placed in numpy's normalized cumulative weights, as
+        ``Generator.choice`` places it) without ``choice``'s checks of ``p`` at every call."""
+        return FAMILIES[bisect.bisect_right(_draw_tables(self)[0], rng.random())]
+
     @property
     def weights(self) -> tuple[float, ...]:
         """The families' weights, in the order of :data:`FAMILIES`."""
@@ -172,11 +181,34 @@ class TrainingPathConfig:
         )
 
 
+def _draw_tables(cfg: TrainingPathConfig) -> tuple[list[float], tuple[FloatArray, FloatArray]]:
+    """What every draw of ``cfg`` reads, built once per config (:func:`_tables_of`; anew for a
+    config of unhashable values, e.g. a box range given as a list)."""
+    try:
+        return _cached_tables(cfg)
+    except TypeError:
+        return _tables_of(cfg)
+
+
+def _tables_of(cfg: TrainingPathConfig) -> tuple[list[float], tuple[FloatArray, FloatArray]]:
+    """The cumulative weights as ``Generator.choice`` forms them (``p.cumsum()`` divided by its
+    last entry) and the box's corners (read-only: shared by the draws)."""
+    p = np.asarray(cfg.weights) / sum(cfg.weights)
+    cdf = p.cumsum()
+    cdf /= cdf[-1]
+    low, high = cfg.box()
+    low.flags.writeable = high.flags.writeable = False
+    return cdf.tolist(), (low, high)
+
+
+_cached_tables = functools.lru_cache(maxsize=32)(_tables_of)
+
+
 def _spline(
     rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams, times: tuple[float, float]
 ) -> TimedPath:
     """A random spline path, its workspace not checked yet."""
-    lo, hi = cfg.box()
+    lo, hi = _draw_tables(cfg)[1]
     k = int(rng.integers(3, 6))
     waypoints = rng.uniform(lo, hi, size=(k, 3))
     if np.any(np.linalg.norm(np.diff(waypoints, axis=0), axis=1) < 0.05):
@@ -201,7 +233,7 @@ def _fast(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -
 
 
 def _curves(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
-    lo, hi = cfg.box()
+    lo, hi = _draw_tables(cfg)[1]
     size = float(rng.uniform(0.1, 0.45))
     centre = (float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.05, 0.25)), float(rng.uniform(lo[2], hi[2])))
     phase = float(rng.uniform(0.0, 2.0 * math.pi))
@@ -215,7 +247,7 @@ def _curves(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams)
 
 
 def _two_points(rng: np.random.Generator, cfg: TrainingPathConfig, vertical: bool) -> tuple[FloatArray, FloatArray]:
-    lo, hi = cfg.box()
+    lo, hi = _draw_tables(cfg)[1]
     a = rng.uniform(lo, hi)
     if vertical:
         b = a.copy()
@@ -235,7 +267,7 @@ def _steps(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) 
 
 def _moves(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
     n = int(rng.integers(1, 5))
-    lo, hi = cfg.box()
+    lo, hi = _draw_tables(cfg)[1]
     if rng.random() < 0.5:  # vertical up-and-down sequence at one (x, y)
         xy = rng.uniform(lo[:2], hi[:2])
         points = [np.array([*xy, z]) for z in rng.uniform(lo[2], hi[2], size=n + 1)]
@@ -257,7 +289,7 @@ TOP_XY_BOX = ((-0.12, -0.1), (0.12, 0.2))
 
 
 def _top(rng: np.random.Generator, cfg: TrainingPathConfig, prm: RobotParams) -> Reference:
-    lo, hi = cfg.box()
+    lo, hi = _draw_tables(cfg)[1]
     cycles = int(rng.integers(1, 3))
     xy = rng.uniform(TOP_XY_BOX[0], TOP_XY_BOX[1])
     points = [np.array([*xy, rng.uniform(-0.9, lo[2] + 0.9 * (hi[2] - lo[2]))])]
@@ -285,8 +317,7 @@ def sample_training_path(
     path redrawn until it lies inside the workspace (and, for ``smooth``, is feasible)."""
     prm = params or RobotParams()
     cfg = config or TrainingPathConfig()
-    weights = np.asarray(cfg.weights) / sum(cfg.weights)
-    family = FAMILIES[int(rng.choice(len(FAMILIES), p=weights))]
+    family = cfg.family(rng)
     for _ in range(cfg.max_attempts):
         try:
             return family, _DRAW[family](rng, cfg, prm)
@@ -402,7 +433,9 @@ class VectorTrainingPaths(gym.vector.VectorWrapper):
         nominal = getattr(self.env.unwrapped, "nominal_params", None)
         obs: Any = None
         infos: dict[str, Any] = {}
-        for i in np.flatnonzero(self._mask(opts)):
+        robots = np.flatnonzero(self._mask(opts)).tolist()
+        alone = len(robots) == 1 and type(self.env) is CSPRVectorEnv  # its reset infos hold robot i's entries only
+        for i in robots:
             rng = self._rngs[i]
             if seeds[i] is not None or rng is None:
                 rng = self._rngs[i] = np.random.default_rng(seeds[i])
@@ -412,7 +445,10 @@ class VectorTrainingPaths(gym.vector.VectorWrapper):
             only = [s if k == i else None for k, s in enumerate(seeds)]
             # a seed per robot, as the vector env takes them
             obs, robot_infos = self.env.reset(seed=only, options={"reference": reference, "reset_mask": one})  # type: ignore[arg-type]
-            _merge_row(infos, robot_infos, int(i))
+            if alone:  # in new arrays: what the merge would copy
+                infos = robot_infos
+            else:
+                _merge_row(infos, robot_infos, i)
         families = np.full(self.num_envs, None, dtype=object)
         families[:] = self.families
         infos["training_family"] = families

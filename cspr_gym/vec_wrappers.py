@@ -173,20 +173,23 @@ class VecAliveBonus(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step and add the bonus or the penalty."""
         obs, rewards, dones, infos = self.venv.step_wait()
+        rewards = np.asarray(rewards)
+        if not dones.any():  # the bonus for every robot: the float64 sums of numpy's broadcast
+            return obs, rewards + np.float64(self.bonus), dones, infos
         extra = np.full(len(infos), self.bonus)
         for i in np.flatnonzero(dones):
             if not infos[i].get("TimeLimit.truncated", False):  # terminated, not truncated
                 extra[i] = -self.termination_penalty
-        return obs, np.asarray(rewards) + extra, dones, infos
+        return obs, rewards + extra, dones, infos
 
 
-def _info_column(infos: list[dict[str, Any]], key: str) -> list[Any]:
-    """Each robot's ``info[key]``; ValueError if the base env left it out."""
+def _info_pairs(infos: list[dict[str, Any]], first: str, second: str) -> list[tuple[Any, Any]]:
+    """Each robot's ``(info[first], info[second])``; ValueError if the base env left one out."""
     try:
-        return [info[key] for info in infos]
-    except KeyError:
+        return [(info[first], info[second]) for info in infos]
+    except KeyError as exc:
         raise ValueError(
-            f"the wrapped VecEnv gives no info[{key!r}]: build CSPRVecEnv with info_keys including it "
+            f"the wrapped VecEnv gives no info[{exc.args[0]!r}]: build CSPRVecEnv with info_keys including it "
             "(cspr train's make_envs does)"
         ) from None
 
@@ -209,12 +212,11 @@ class VecLogTrackingReward(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step; swap each robot's tracking term (math.log1p, as the single wrapper: the same bits)."""
         obs, rewards, dones, infos = self.venv.step_wait()
-        errors = [float(e) for e in _info_column(infos, "tracking_error")]
-        tracking = [float(t) for t in _info_column(infos, "reward_tracking")]
-        weight, scale = self.weight, self.scale
+        terms = _info_pairs(infos, "tracking_error", "reward_tracking")
+        weight, scale, log1p, isfinite = self.weight, self.scale, math.log1p, math.isfinite
         shaped = [
-            r - t - weight * math.log1p(e / scale) if math.isfinite(e) else r
-            for r, t, e in zip(np.asarray(rewards, dtype=np.float64).tolist(), tracking, errors, strict=True)
+            r - float(t) - weight * log1p(float(e) / scale) if isfinite(e) else r
+            for r, (e, t) in zip(np.asarray(rewards, dtype=np.float64).tolist(), terms, strict=True)
         ]
         return obs, np.array(shaped), dones, infos
 
@@ -237,10 +239,15 @@ class VecPlantBoundsCost(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step and charge each robot's plant bound violation and slack."""
         obs, rewards, dones, infos = self.venv.step_wait()
-        cost = np.array(_info_column(infos, "cost"), dtype=np.float64)
-        slack = np.array(_info_column(infos, "slack")).reshape(len(infos), -1).any(axis=-1).astype(np.float64)
-        charge = self.weight * cost + self.slack_penalty * slack
-        return obs, np.asarray(rewards, dtype=np.float64) - charge, dones, infos
+        terms = _info_pairs(infos, "cost", "slack")
+        slack = cast(list[bool], np.array([s for _, s in terms]).reshape(len(infos), -1).any(axis=-1).tolist())
+        weight, penalty = self.weight, self.slack_penalty
+        # numpy's float64 arithmetic on Python floats, robot by robot: r - (w·cost + p·slack)
+        shaped = [
+            r - (weight * float(c) + penalty * (1.0 if slacked else 0.0))
+            for r, (c, _), slacked in zip(np.asarray(rewards, dtype=np.float64).tolist(), terms, slack, strict=True)
+        ]
+        return obs, np.array(shaped), dones, infos
 
 
 class VecFloat32Rewards(VecEnvWrapper):
@@ -385,10 +392,12 @@ class CompiledVecNormalize(VecNormalize):
         )  # fmt: skip
         self.returns = returns
         ret_rms.mean, ret_rms.var, ret_rms.count = stats[0], stats[1], n + ret_rms.count
-        for idx in np.flatnonzero(dones):
-            if "terminal_observation" in infos[idx]:
-                infos[idx]["terminal_observation"] = self.normalize_obs(infos[idx]["terminal_observation"])
-        self.returns[dones] = 0
+        ended = np.flatnonzero(dones)
+        if len(ended):
+            for idx in ended:
+                if "terminal_observation" in infos[idx]:
+                    infos[idx]["terminal_observation"] = self.normalize_obs(infos[idx]["terminal_observation"])
+            self.returns[dones] = 0
         return normalized, scaled, dones, infos
 
     def _compiled_form(self, obs: object, rewards: object) -> bool:
@@ -410,7 +419,8 @@ class CompiledVecNormalize(VecNormalize):
             and isinstance(self.obs_rms.mean, np.ndarray)
             and self.obs_rms.mean.shape == (obs.shape[1],)
             and self.obs_rms.mean.dtype == self.obs_rms.var.dtype == np.float64
-            and np.shape(self.ret_rms.mean) == np.shape(self.ret_rms.var) == ()
+            and _scalar(self.ret_rms.mean)
+            and _scalar(self.ret_rms.var)
         )
 
     def _numpy_step(self, obs: Any, rewards: Any, dones: Any, infos: Any) -> VecEnvStepReturn:
@@ -427,6 +437,11 @@ class CompiledVecNormalize(VecNormalize):
         plain.__dict__.update(self.__dict__)
         with open(save_path, "wb") as file_handler:
             pickle.dump(plain, file_handler)
+
+
+def _scalar(value: object) -> bool:
+    """Whether ``numpy.shape(value) == ()`` (a float, as the statistics of the returns mostly are, at once)."""
+    return type(value) in (float, np.float64) or np.shape(value) == ()  # type: ignore[call-overload]
 
 
 class _Returns:

@@ -104,6 +104,23 @@ def test_family_weights_and_seeds() -> None:
         validation_paths(0, 0)
 
 
+@pytest.mark.parametrize(
+    "weights",
+    [{}, {"top": 0.3}, {"smooth": 0, "fast": 1e-9, "curves": 0, "steps": 3, "moves": 0.7}, {"top": 1, "moves": 0}],
+)
+def test_family_draw_is_generator_choice(weights: dict[str, float]) -> None:
+    # the same family and the same generator state after as rng.choice(6, p=weights / sum), which
+    # sample_training_path called before (a cumulative sum or a comparison done otherwise fails)
+    cfg = TrainingPathConfig(**weights)
+    p = np.asarray(cfg.weights) / sum(cfg.weights)
+    for seed in range(3000):
+        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+        assert cfg.family(a) == FAMILIES[int(b.choice(len(FAMILIES), p=p))]
+        assert a.bit_generator.state == b.bit_generator.state
+    unhashable = TrainingPathConfig(x_range=[-0.3, 0.3])  # type: ignore[arg-type]  # e.g. from a YAML list
+    assert sample_training_path(np.random.default_rng(2), PARAMS, unhashable)[0] in FAMILIES
+
+
 def test_selection_and_test_seeds_are_disjoint_from_the_leaderboards() -> None:
     from cspr_gym import references
     from cspr_gym.commands import leaderboard

@@ -150,6 +150,32 @@ def test_vector_training_paths_draw_each_robots_own_paths() -> None:
     assert list(infos["reference_name"]) == ["hold"] * 3
 
 
+def test_vector_training_paths_one_robots_reset_infos_are_the_merged_ones() -> None:
+    # a reset of one robot returns the vector env's reset infos as they are: the same keys, order,
+    # dtypes, values and masks as merging that robot's row into new arrays (as for several robots)
+    from cspr_gym.envs import CSPRVectorEnv
+    from cspr_gym.training_paths import VectorTrainingPaths, _merge_row, sample_training_path
+
+    kwargs = {"reference": "random", **scenario_env_kwargs("randomized")}
+    env, twin = (VectorTrainingPaths(CSPRVectorEnv(3, **kwargs)) for _ in range(2))
+    env.reset(seed=5)
+    twin.reset(seed=5)
+    one = np.array([False, True, False])
+    _, infos = env.reset(options={"reset_mask": one})
+    rng = twin._rngs[1]
+    assert rng is not None
+    family, reference = sample_training_path(rng, twin.unwrapped.nominal_params, twin.config)  # type: ignore[attr-defined]
+    options = {"reference": reference, "reset_mask": one}
+    _, robot_infos = twin.env.reset(seed=[None, None, None], options=options)  # type: ignore[arg-type]
+    merged: dict[str, Any] = {}
+    _merge_row(merged, robot_infos, 1)
+    assert infos.pop("training_family")[1] == family and infos.pop("_training_family").tolist() == one.tolist()
+    assert list(infos) == list(merged) and "true_params" in merged and "reference_name" in merged
+    for key, value in merged.items():
+        assert infos[key].dtype == value.dtype and infos[key].shape == value.shape, key
+        assert infos[key].tolist() == value.tolist(), key
+
+
 def test_training_paths_must_come_first_in_the_native_chain() -> None:
     late = [{"cspr_gym.wrappers.AliveBonus": {}}, {"cspr_gym.training_paths.TrainingPaths": {}}]
     with pytest.raises(ValueError, match="must come first"):
