@@ -14,6 +14,7 @@ from cspr_gym import physics
 from cspr_gym.envs import CSPREnv, CSPRVectorEnv
 from cspr_gym.envs.simulation import MAX_THREADS, PARALLEL_MIN_ROBOTS, Simulation
 from cspr_gym.envs.threads import usable_cpus
+from cspr_gym.envs.vector_env import RESET_INFO_NAMES
 from cspr_gym.params import RobotParams
 from cspr_gym.references import Hold, make_reference
 from cspr_gym.scenarios import scenario_env_kwargs
@@ -626,6 +627,7 @@ def test_reset_infos_of_a_step_in_one_pass_are_those_of_each_robot(kwargs: dict[
     actions[:, :3] *= 0.05  # half the robots stay in the workspace
     outs = [e.reset(seed=5) for e in (batched, per_robot)]
     _assert_same_bits(outs[0][1], outs[1][1], "reset")
+    assert {k for k in outs[0][1] if not k.startswith("_")} == RESET_INFO_NAMES  # the masks resets write into
     several = 0
     for t, a in enumerate(actions):
         if t in (20, 25):  # white box: robots 0, 3 and 5, then 2 alone, reach their episode's end

@@ -43,6 +43,12 @@ _COLUMNS = {name: ("out", column) for name, column in _FLOAT_COLUMNS} | {
     name: ("flags", sl) for name, sl in INFO_FLAG_VECTORS
 }
 _NONE = np.zeros(0, dtype=np.int64)  # no robot
+#: The entries of a robot's reset info (:meth:`CSPRVectorEnv._add_reset_infos`): a step's entries
+#: of these names are written into when robots reset in it, so they need masks of their own.
+RESET_INFO_NAMES = frozenset(
+    ("reference_name", "position", "motor_angles", "motor_speeds", "tensions", "tension_min", "tension_max", "time",
+     "true_params")
+)  # fmt: skip
 
 
 class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[Any]]):
@@ -312,10 +318,10 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             infos = self._all_step_infos(result, separate_masks)
         else:
             infos = self._some_step_infos(result, separate_masks, self._info_keys)
-        if separate_masks:  # resets will add to some masks
-            infos.update({f"_{name}": stepped.copy() for name in list(infos)})
-        else:  # one shared read-only mask
-            stepped.flags.writeable = False
+        stepped.flags.writeable = False  # one shared read-only mask, except where resets add to it
+        if separate_masks:
+            infos.update({f"_{name}": stepped.copy() if name in RESET_INFO_NAMES else stepped for name in list(infos)})
+        else:
             infos.update(dict.fromkeys([f"_{name}" for name in infos], stepped))
         return infos
 
