@@ -993,19 +993,40 @@ class RandomPathConfig:
 FEASIBILITY_MARGIN = 1e-6
 
 
+#: :func:`is_feasible` looks at every this many times first.
+FEASIBILITY_STRIDE = 8
+
+
+def _compiled_tension_range(reference: Reference, times: FloatArray, params: RobotParams) -> tuple[float, float] | None:
+    """The least and the largest inverse-dynamics tension (N) over ``times`` (s), from the
+    compiled motion of a :class:`TimedPath` on a spline (numpy's ``min`` and ``max``: NaN if one
+    is); None for other references."""
+    motion = reference.motion_rows(times) if isinstance(reference, TimedPath) else None
+    if motion is None:
+        return None
+    tensions = np.empty_like(motion[0])
+    physics._inverse_dynamics_rows(*motion, physics._packed(params), tensions, np.empty((8, 3)))
+    return float(tensions.min()), float(tensions.max())
+
+
 def is_feasible(reference: Reference, params: RobotParams, margin: float = 0.0, dt: float = 5e-3) -> bool:
     """True if the inverse-dynamics tensions of the reference stay within the bounds (± margin)."""
     times = np.arange(0.0, reference.duration + dt, dt)
     low, high = params.tension_min + margin, params.tension_max - margin
-    motion = reference.motion_rows(times) if isinstance(reference, TimedPath) else None
-    if motion is not None:  # decided by the compiled motion where its tensions are clearly in or out
-        tensions = np.empty_like(motion[0])
-        physics._inverse_dynamics_rows(*motion, physics._packed(params), tensions, np.empty((8, 3)))
-        least, most = float(tensions.min()), float(tensions.max())
-        if least >= low + FEASIBILITY_MARGIN and most <= high - FEASIBILITY_MARGIN:
-            return True
+    # decided by the compiled motion where its tensions are clearly in or out; every
+    # FEASIBILITY_STRIDE-th time first: the rows of those times are rows of all times (each row is
+    # computed alone), so a tension clearly out among them decides as all of them would, at a
+    # fraction of the cost (most drawn splines are rejected, their tensions out over long stretches)
+    for sample in (times[::FEASIBILITY_STRIDE], times):
+        extremes = _compiled_tension_range(reference, sample, params)
+        if extremes is None:
+            break
+        least, most = extremes
         if least < low - FEASIBILITY_MARGIN or most > high + FEASIBILITY_MARGIN:
             return False
+        if sample is times:
+            if least >= low + FEASIBILITY_MARGIN and most <= high - FEASIBILITY_MARGIN:
+                return True
     p, _, a = reference.sample(times)
     try:
         t = inverse_dynamics_tensions(p, a, params)

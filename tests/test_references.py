@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import pickle
+from typing import Any
 
 import numpy as np
 import pytest
@@ -236,6 +237,39 @@ def test_workspace_check_skips_the_positions_only_where_the_box_is_inside(monkey
         except ValueError:
             passed = False
         assert passed == inside, offset
+
+
+def _feasible_over_all_times(ref: Any, margin: float) -> bool:
+    """is_feasible as it decided before the strided first look: the compiled tensions at every time."""
+    times = np.arange(0.0, ref.duration + 5e-3, 5e-3)
+    low, high = PARAMS.tension_min + margin, PARAMS.tension_max - margin
+    t = inverse_dynamics_tensions(*ref.motion_rows(times), PARAMS)
+    least, most = float(t.min()), float(t.max())
+    if least >= low + R.FEASIBILITY_MARGIN and most <= high - R.FEASIBILITY_MARGIN:
+        return True
+    if least < low - R.FEASIBILITY_MARGIN or most > high + R.FEASIBILITY_MARGIN:
+        return False
+    p, _, a = ref.sample(times)
+    t = inverse_dynamics_tensions(p, a, PARAMS)
+    return bool(np.all(t >= low) and np.all(t <= high))
+
+
+def test_feasibility_looks_at_every_stride_th_time_first_and_decides_as_over_all() -> None:
+    rng = np.random.default_rng(3)
+    decided = []
+    for k in range(150):  # training-like splines, most of them infeasible
+        waypoints = rng.uniform([-0.35, -0.25, -1.3], [0.35, 0.45, -0.4], (3 + k % 3, 3))
+        ref = R.TimedPath(R.SplineCurve(waypoints), float(rng.uniform(1.5, 6.0)), name="s", check_workspace=False)
+        times = np.arange(0.0, ref.duration + 5e-3, 5e-3)
+        every, strided = ref.motion_rows(times), ref.motion_rows(times[:: R.FEASIBILITY_STRIDE])
+        for x, y in zip(every, strided, strict=True):  # each time's row is computed alone: the same bits
+            assert x[:: R.FEASIBILITY_STRIDE].tobytes() == y.tobytes()
+        t_every, t_strided = (inverse_dynamics_tensions(*m, PARAMS) for m in (every, strided))
+        assert t_every[:: R.FEASIBILITY_STRIDE].tobytes() == t_strided.tobytes()
+        for margin in (0.0, 2.0, 6.0):
+            decided.append(R.is_feasible(ref, PARAMS, margin))
+            assert decided[-1] == _feasible_over_all_times(ref, margin), (k, margin)
+    assert 0.2 < np.mean(decided) < 0.8  # both decisions were compared
 
 
 def test_feasibility_decides_as_numpys_tensions() -> None:
