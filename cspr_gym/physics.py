@@ -1232,10 +1232,13 @@ def _derivative_block(
     lo: int,
     w: FloatArray,
     geometry: bool,
+    matrix: bool = False,
 ) -> None:
     """:func:`_derivative_rows` of every lane: the derivative of state rows ``xr`` into rows
     ``dr`` with the candidates of row ``Z_CANDIDATE``, the tensions left in rows ``Z_TENSION``.
-    ``rigid``: some lane has rigid cables; ``packed``/``lo``: the lanes' parameters (friction)."""
+    ``rigid``: some lane has rigid cables; ``packed``/``lo``: the lanes' parameters (friction).
+    ``geometry``: the geometry of the position is in ``z`` already; ``matrix``: and the LCP's
+    matrix K of it too (the cable enforcement's, at the same position: the same numbers)."""
     if not geometry:
         _geometry_block(z, xr, nb)
     for i in range(3):  # C_m - friction (_friction: viscous in lanes, then the Coulomb lanes' own)
@@ -1258,7 +1261,8 @@ def _derivative_block(
                 ug = ux[b] * gx[b] + uy[b] * gy[b] + uz[b] * gz[b]
                 centripetal = (v2 - uv * uv) / length[b]
                 rhs[b] = r[b] * tau[b] / j_m[b] + ug + centripetal
-        _matrix_block(z, nb)
+        if not matrix:
+            _matrix_block(z, nb)
         _lcp_block(z, nb, Z_CANDIDATE, Z_TENSION, w)
     for b in range(nb):
         if z[Z_RIGID, b] != 0.0:
@@ -1452,7 +1456,8 @@ def step_block(
             if k == 0:  # later sub-steps: the cable enforcement left the geometry
                 _geometry_block(z, Z_X, nb)
             _candidates_block(z, nb)
-            _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, packed, lo, w, True)
+            # a later sub-step: the cable enforcement (rigid lanes) left K at this position too
+            _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, packed, lo, w, True, k > 0)
         _carry(z, nb, h / 6.0, True)
         _add_stage(z, nb, Z_PROBE, Z_K1, 0.5 * h)
         _derivative_block(z, Z_PROBE, Z_K2, nb, rigid, coulomb, packed, lo, w, False)
@@ -1473,4 +1478,4 @@ def step_block(
         else:
             _geometry_block(z, Z_X, nb)
     _candidates_block(z, nb)
-    _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, packed, lo, w, True)
+    _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, packed, lo, w, True, True)

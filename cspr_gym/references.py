@@ -49,6 +49,8 @@ _GROUP_ROWS = _FAN * _FIELDS // 4
 #: float of padding), so that its 16 segments are computed in SIMD lanes from plain loads.
 _SPAN = _CHUNK + 1
 _CHUNK_ROWS = (3 * _SPAN + 3) // 4
+#: The lowest set bit of each mask of 8 capsules (the loops visit the nodes not pruned by it).
+_LOWEST_BIT = np.array([(k & -k).bit_length() - 1 for k in range(1 << _FAN)], dtype=np.int64)
 
 
 @njit_noalloc
@@ -164,22 +166,31 @@ def polyline_distance(
     best_bits = _chunk_bits(px, py, pz, v, base, n_seg, c_seed)
     best = math.sqrt(bits_float(best_bits))
     nearest = c_seed
+    # The seed's own group of middle nodes and of chunks are tested first, against the seed's
+    # distance: their addresses are known, so these tests and the top nodes' run at once
+    # instead of each waiting for the test above it. (Tested later, against what was found
+    # on the way, they could only prune more: never a nearer chunk.)
+    m_seed, t_seed = c_seed // _FAN, c_seed // (_FAN * _FAN)
+    own_mids = _near_capsules(px, py, pz, v, mids + size * t_seed, min(n_mids - _FAN * t_seed, _FAN), best)
+    own_chunks = _near_capsules(px, py, pz, v, chunks + size * m_seed, min(n_chunks - _FAN * m_seed, _FAN), best)
+    own_chunks &= ~(1 << (c_seed - _FAN * m_seed))  # the seed is done
     for tg in range((n_tops + _FAN - 1) // _FAN):
         near_tops = _near_capsules(px, py, pz, v, tops + size * tg, min(n_tops - _FAN * tg, _FAN), best)
-        for kt in range(_FAN):
-            if not (near_tops >> kt) & 1:
-                continue
-            t = _FAN * tg + kt
-            near_mids = _near_capsules(px, py, pz, v, mids + size * t, min(n_mids - _FAN * t, _FAN), best)
-            for km in range(_FAN):
-                if not (near_mids >> km) & 1:
-                    continue
-                m = _FAN * t + km
-                near = _near_capsules(px, py, pz, v, chunks + size * m, min(n_chunks - _FAN * m, _FAN), best)
-                for kc in range(_FAN):
-                    c = _FAN * m + kc
-                    if not (near >> kc) & 1 or c == c_seed:
-                        continue
+        while near_tops:  # the nodes not pruned, in order: the lowest bit, then clear it
+            t = _FAN * tg + _LOWEST_BIT[near_tops]
+            near_tops &= near_tops - 1
+            near_mids = own_mids
+            if t != t_seed:
+                near_mids = _near_capsules(px, py, pz, v, mids + size * t, min(n_mids - _FAN * t, _FAN), best)
+            while near_mids:
+                m = _FAN * t + _LOWEST_BIT[near_mids]
+                near_mids &= near_mids - 1
+                near = own_chunks
+                if m != m_seed:
+                    near = _near_capsules(px, py, pz, v, chunks + size * m, min(n_chunks - _FAN * m, _FAN), best)
+                while near:
+                    c = _FAN * m + _LOWEST_BIT[near]
+                    near &= near - 1
                     bits = _chunk_bits(px, py, pz, v, base, n_seg, c)
                     if bits < best_bits:
                         best_bits = bits

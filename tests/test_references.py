@@ -474,6 +474,63 @@ def test_polyline_distance_is_the_brute_force_bit_for_bit(n_vertices: int) -> No
     assert R.polyline_distance(*points[0], rows, 7, n_vertices, -1)[0] == expected[0]
 
 
+def _segment_distances2(point: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Squared distance to each segment with the search's arithmetic (numpy's elementwise IEEE
+    operations in the scalar code's order: the same bits)."""
+    a, b = vertices[:-1], vertices[1:] - vertices[:-1]
+    w = point[None, :] - a
+    bb = b[:, 0] * b[:, 0] + b[:, 1] * b[:, 1] + b[:, 2] * b[:, 2]
+    dot = w[:, 0] * b[:, 0] + w[:, 1] * b[:, 1] + w[:, 2] * b[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tt = np.where(bb > 0.0, dot / np.where(bb > 0.0, bb, 1.0), 0.0)
+    tt = np.minimum(np.maximum(tt, 0.0), 1.0)
+    e = w - tt[:, None] * b
+    return e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2]
+
+
+def _retraced_circle(n_vertices: int) -> np.ndarray:
+    """A circle gone round twice, vertex for vertex (n_vertices // 2 a multiple of 16): every
+    chunk has a twin with the same vertices, so every distance is a tie of two chunks."""
+    turn = np.linspace(0.0, 2.0 * np.pi, n_vertices // 2, endpoint=False)
+    loop = np.stack([0.4 * np.cos(turn), 0.4 * np.sin(turn), np.full_like(turn, -0.5)], axis=1)
+    return np.concatenate([loop, loop, loop[:1]])
+
+
+# the nearest chunk the search returns (the env's hint for the next step) is the seed if it is
+# among the nearest, else the first of the nearest: checked with ties (a retraced path, 9 top
+# nodes), degenerate capsules (a path that stays at one point; zero-length segments; a
+# straight run, whose capsules have radius 0) and points on the path
+@pytest.mark.parametrize("case", ["retraced", "one point", "straight with repeats"])
+def test_polyline_distance_nearest_chunk_is_the_first_nearest(case: str) -> None:
+    rng = np.random.default_rng(7)
+    if case == "retraced":
+        vertices = _retraced_circle(2 * 4608)
+    elif case == "one point":
+        vertices = np.tile([[0.1, -0.2, -0.6]], (300, 1))
+    else:
+        vertices = np.repeat(np.linspace([-0.5, 0.0, -0.5], [0.5, 0.0, -0.5], 150), 3, axis=0)
+    n_vertices = vertices.shape[0]
+    n_chunks = -(-(n_vertices - 1) // 16)
+    packed = R.Polyline(vertices).packed
+    points = np.concatenate(
+        [vertices[rng.integers(0, n_vertices, 6)], rng.uniform(-0.6, 0.6, (10, 3)) + [0.0, 0.0, -0.5], [[0, 0, -0.5]]]
+    )
+    for p in points:
+        d2 = _segment_distances2(p, vertices)
+        per_chunk = np.array([d2[16 * c : 16 * c + 16].min() for c in range(n_chunks)])
+        smallest = per_chunk.min()
+        nearest = np.flatnonzero(per_chunk == smallest)
+        for hint in (-1, 0, n_chunks - 1, int(nearest[-1]), *rng.integers(0, n_chunks, 4).tolist()):
+            d, got = R.polyline_distance(p[0], p[1], p[2], packed, 0, n_vertices, hint)
+            assert d == math.sqrt(smallest)
+            if hint >= 0:
+                assert got == (hint if per_chunk[hint] == smallest else nearest[0])
+            else:
+                assert got in nearest
+        if case == "retraced":
+            assert len(nearest) >= 2  # the ties this case is for
+
+
 def test_contour_distance_of_the_circle_is_radial() -> None:
     ref = R.make_reference("circle")
     rng = np.random.default_rng(3)
