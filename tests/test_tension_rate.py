@@ -12,6 +12,7 @@ import pytest
 import cspr_gym  # noqa: F401
 from cspr_gym import physics
 from cspr_gym.baselines.mpc import MPC
+from cspr_gym.baselines.pid import guaranteed_torques
 from cspr_gym.baselines.registry import ENV_REQUIREMENTS, FALL_RATIO, MPC_LIFT_SCHEDULE, make_controller
 from cspr_gym.baselines.rl import DEFAULT_AGENT, RLController
 from cspr_gym.baselines.supervisor import MPCSupervisor
@@ -138,12 +139,18 @@ def test_a_supervisor_limits_its_blend_and_its_mpc_bases_plan_within_it() -> Non
     obs, _ = env.reset(seed=0)
     sup.reset()
     previous = None
+    s = u.observation_structure
     for k in range(60):
         command, _ = sup.torques(obs, np.array([0.5, 0.5]) if k % 3 else np.zeros(2))
         applied = sup.fall_limit.previous
         assert applied is not None
         if previous is not None:
             assert np.all(applied >= T_MIN + 0.5 * (previous - T_MIN) - 1e-9)
+        if k % 3:  # a blend: Eq. 15 of the limited tensions is what the plant gets
+            p, v = (np.asarray(obs[s[name]], dtype=np.float64) for name in ("position", "velocity"))
+            np.testing.assert_array_equal(command, guaranteed_torques(applied, p, v, u.nominal_params, sup._tau))
+        for mpc in (c for c in sup.controllers if isinstance(c, MPC)):  # bumpless from the limited tensions
+            np.testing.assert_array_equal(mpc.last_tensions, applied)
         previous = applied.copy()
         obs, *_ = env.step(command.astype(np.float32))
 
