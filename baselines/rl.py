@@ -74,6 +74,10 @@ class RLController(Controller):
         transform_options: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(params, observation_structure)
+        if transform_options is not None and not (
+            isinstance(transform_options, dict) and all(isinstance(k, str) for k in transform_options)
+        ):
+            raise ValueError(f"transform_options must be a dict of option names to values, got {transform_options!r}")
         deployment = dict(transform_options or {})
         used = False
         self.base_only = bool(base_only)
@@ -116,7 +120,12 @@ class RLController(Controller):
                 transform = getattr(_wrapper_class(name), "controller_transform", None)
                 if not callable(transform):
                     raise ValueError(f"RLController cannot reproduce the training wrapper {name!r}")
-                self.residual = transform(params, observation_structure, **{**kwargs, **deployment})
+                try:
+                    self.residual = transform(params, observation_structure, **{**kwargs, **deployment})
+                except TypeError as exc:  # an option the transform does not take
+                    if not deployment:
+                        raise
+                    raise ValueError(f"transform_options {sorted(deployment)} do not fit {name!r}: {exc}") from exc
                 used = True
         if deployment and not used:
             raise ValueError(

@@ -14,7 +14,7 @@ from cspr_gym import physics
 from cspr_gym.baselines.mpc import MPC
 from cspr_gym.baselines.pid import guaranteed_torques
 from cspr_gym.baselines.registry import ENV_REQUIREMENTS, FALL_RATIO, MPC_LIFT_SCHEDULE, make_controller
-from cspr_gym.baselines.rl import DEFAULT_AGENT, RLController
+from cspr_gym.baselines.rl import DEFAULT_AGENT, SUPERVISOR_AGENT, RLController
 from cspr_gym.baselines.supervisor import MPCSupervisor
 from cspr_gym.baselines.tension_rate import (
     TensionFallLimit,
@@ -159,6 +159,11 @@ def test_transform_options_need_an_agent_with_a_controller_transform() -> None:
     structure = make_env("step").unwrapped.observation_structure
     with pytest.raises(ValueError, match="transform_options \\['fall_ratio'\\] need an agent"):
         RLController(PARAMS, structure, DEFAULT_AGENT, transform_options={"fall_ratio": 0.5})
+    supervisor = make_env("step", **ENV_REQUIREMENTS["mpc-ff"]).unwrapped.observation_structure
+    with pytest.raises(ValueError, match=r"transform_options \['fall_rate'\] do not fit .*fall_rate"):
+        RLController(PARAMS, supervisor, SUPERVISOR_AGENT, transform_options={"fall_rate": 0.5})
+    with pytest.raises(ValueError, match="transform_options must be a dict"):
+        RLController(PARAMS, supervisor, SUPERVISOR_AGENT, transform_options=0.5)  # type: ignore[arg-type]
 
 
 def _lowest_tensions_inside_periods(name: str, periods: int, fall: float | None = None) -> list[float]:
