@@ -551,10 +551,15 @@ def test_one_call_step_writes_every_result_entry() -> None:
         np.testing.assert_array_equal(x, y)
 
 
-def test_after_autoresets_only_the_reset_robots_are_observed_anew() -> None:
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"sensors": scenario_env_kwargs("realistic")["sensors"]}],
+    ids=["state", "encoders"],  # the kept compiled observe; numba's dispatch (readings change layout)
+)
+def test_after_autoresets_only_the_reset_robots_are_observed_anew(kwargs: dict[str, Any]) -> None:
     # a step's observation stands for the robots that did not reset; those that did are observed
     # anew: the same bits as observing every robot again
-    env = CSPRVectorEnv(6, reference=SHORT, preview_steps=2)
+    env = CSPRVectorEnv(6, reference=SHORT, preview_steps=2, **kwargs)
     env.reset(seed=3)
     resets = 0
     for a in _actions(80, 6, seed=5):
@@ -671,3 +676,26 @@ def test_reset_robots_at_once_is_reset_robot_after_robot() -> None:
     np.testing.assert_array_equal(one_by_one.disturbance._table, at_once.disturbance._table)
     for x, y in zip(one_by_one.step(np.ones((5, 3))).out, at_once.step(np.ones((5, 3))).out, strict=True):
         np.testing.assert_array_equal(x, y)
+
+
+def test_returned_arrays_never_change_under_a_caller_who_keeps_them() -> None:
+    # Gymnasium users keep observations and infos: a later step (with resets or without) must not
+    # write into anything an earlier step returned, shared masks included (they are read-only)
+    env = CSPRVectorEnv(4, reference=SHORT)
+    env.reset(seed=2)
+    kept = []
+    for t, a in enumerate(_actions(70, 4, seed=3)):
+        out = env.step(a)
+        copies = (out[0].copy(), out[1].copy(), out[2].copy(), out[3].copy(), {k: v.copy() for k, v in out[4].items()})
+        kept.append((t, out, copies))
+    resets = [t for t, out, _ in kept if "_reference_name" in out[4]]
+    plain = [t for t, out, _ in kept if "_reference_name" not in out[4] and out[4]]
+    assert resets and plain  # both kinds of step were kept
+    for t, out, copies in kept:
+        for a, b in zip(out[:4], copies[:4], strict=True):
+            np.testing.assert_array_equal(a, b, err_msg=f"step {t}")
+        _assert_infos_equal(out[4], copies[4], f"kept step {t}")
+        for key, value in out[4].items():
+            if key.startswith("_") and not value.flags.writeable:  # a mask shared by entries or steps
+                with pytest.raises(ValueError, match="read-only"):
+                    value[0] = not value[0]

@@ -130,6 +130,7 @@ class Simulation:
         self._tension_bounds = (p.tension_min, p.tension_max)
         self._entries: dict[np.dtype[Any], Callable[..., bool]] = {}  # step_robots by action dtype
         self._spares: list[tuple[FloatArray, NDArray[np.bool_], NDArray[np.float32]]] = []  # step_one's arrays
+        self._observe_entry: Callable[..., None] | None = None  # observe's compiled form (_observe_stale)
 
     def _bind_views(self) -> None:
         """The robots' arrays as views of the packed buffers (again after unpickling: pickle copies views)."""
@@ -165,7 +166,7 @@ class Simulation:
     _VIEWS = (
         "state", "torque", "_previous", "force", "tensions", "packed", "nominal_packed", "_pose", "step_index",
         "n_steps", "_table_start", "_path_start", "_path_vertices", "_path_hint", "_bounds", "_weights",
-        "_fused_args", "_entries", "_spares",
+        "_fused_args", "_entries", "_spares", "_observe_entry",
     )  # fmt: skip
 
     def __getstate__(self) -> dict[str, Any]:
@@ -177,6 +178,7 @@ class Simulation:
         self._pack_fused_args()
         self._entries = {}
         self._spares = []
+        self._observe_entry = None
 
     # --- episodes -------------------------------------------------------------------------
     def _reference_table(self, reference: Reference) -> FloatArray:
@@ -296,21 +298,36 @@ class Simulation:
             self._clipped = None
             self._pending = None
             if self._stale:  # robots reset since: only theirs anew (the same numbers as for all)
-                clipped = np.empty(self.num_envs, dtype=np.bool_)
-                flags = self._clipped_flags.reshape(self.num_envs, N_STEP_FLAGS)
-                for i in self._stale:
-                    self._observe_into(obs, clipped, i)
-                    flags[i, _CLIPPED] = clipped[i]
-                self._stale = []
+                self._observe_stale(obs)
             return obs
         obs = np.empty((self.num_envs, self._obs_high.shape[0]), dtype=np.float32)
         self._clipped = np.empty(self.num_envs, dtype=np.bool_)
-        self._observe_into(obs, self._clipped)
+        self._for_robots(observe, *self._observe_args(obs, self._clipped))
         return obs
 
-    def _observe_into(self, obs: NDArray[np.float32], clipped: NDArray[np.bool_], robot: int | None = None) -> None:
-        """The observe kernel into ``obs`` and ``clipped``: for every robot (in the step's
-        threads), or for ``robot`` only."""
+    def _observe_stale(self, obs: NDArray[np.float32]) -> None:
+        """The observation of each robot reset since the step into ``obs``, its flag into the
+        step's flags: one kernel call a robot, numba's dispatch only for the first call of the
+        simulation when the angles are the state's (then the arguments' types never change;
+        the encoders' readings may be a new array of another layout at every step)."""
+        clipped = np.empty(self.num_envs, dtype=np.bool_)
+        flags = self._clipped_flags.reshape(self.num_envs, N_STEP_FLAGS)
+        args = self._observe_args(obs, clipped)
+        kernel = self._observe_entry
+        for i in self._stale:
+            if kernel is None:
+                dispatch: Callable[..., None] = observe
+                dispatch(i, i + 1, 0, *args)
+                if self.sensors is None:
+                    kernel = self._observe_entry = compiled_entry(dispatch, i, i + 1, 0, *args)
+            else:
+                kernel(i, i + 1, 0, *args)
+            flags[i, _CLIPPED] = clipped[i]
+        self._stale = []
+
+    def _observe_args(self, obs: NDArray[np.float32], clipped: NDArray[np.bool_]) -> tuple[Any, ...]:
+        """The arguments of the observe kernel after the robot range and thread, into ``obs``
+        and ``clipped``."""
         cfg = self.config
         if self.sensors is None:
             angles = self.state[:, physics.S_ANGLE]
@@ -335,11 +352,7 @@ class Simulation:
             obs,
             clipped,
         )
-        if robot is None:
-            self._for_robots(observe, *args)
-        else:
-            kernel: Callable[..., None] = observe
-            kernel(robot, robot + 1, 0, *args)
+        return args
 
     @property
     def observation_clipped(self) -> NDArray[np.bool_]:

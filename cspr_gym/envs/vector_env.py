@@ -36,13 +36,14 @@ from cspr_gym.references import Reference
 _REWARD = STEP_FLOATS["reward"].start
 _TERMINATED = STEP_FLAGS["terminated"].start
 _TRUNCATED = STEP_FLAGS["truncated"].start
-_ENDED = (STEP_FLAGS["left_workspace"].start, STEP_FLAGS["non_finite"].start)
+_LEFT_WORKSPACE, _NON_FINITE = STEP_FLAGS["left_workspace"].start, STEP_FLAGS["non_finite"].start
 _AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
 _FLOAT_COLUMNS = [*INFO_FLOAT_SCALARS, *INFO_FLOAT_VECTORS]
 _COLUMNS = {name: ("out", column) for name, column in _FLOAT_COLUMNS} | {
     name: ("flags", sl) for name, sl in INFO_FLAG_VECTORS
 }
 _NONE = np.zeros(0, dtype=np.int64)  # no robot
+_MASK_NAMES = {name: f"_{name}" for name in INFO_NAMES}
 #: The entries of a robot's reset info (:meth:`CSPRVectorEnv._add_reset_infos`): a step's entries
 #: of these names are written into when robots reset in it, so they need masks of their own.
 RESET_INFO_NAMES = frozenset(
@@ -145,6 +146,7 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             _read_only(np.full(self.num_envs, self.params.tension_max)),
         )
         self._no_reasons = _read_only(np.full(self.num_envs, None, dtype=object))
+        self._everyone = _read_only(np.ones(self.num_envs, dtype=bool))  # the mask of a step without resets
         self._info_keys: tuple[str, ...] | None = None
         self.info_keys = info_keys
 
@@ -291,17 +293,21 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         result = self._sim.step(actions)
         next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
         resetting = np.flatnonzero(self._autoreset) if next_step and self._autoreset.any() else _NONE
-        stepped = np.ones(self.num_envs, dtype=bool)
         if len(resetting):
+            stepped = np.ones(self.num_envs, dtype=bool)
             stepped[resetting] = False
             result.out[resetting] = 0.0
             result.flags[resetting] = False
-        infos = self._step_infos(result, stepped, len(resetting) > 0)
+            stepped.flags.writeable = False  # one shared read-only mask, except where resets add to it
+            any_stepped = bool(stepped.any())
+        else:
+            stepped, any_stepped = self._everyone, True
+        infos = self._step_infos(result, stepped, len(resetting) > 0) if any_stepped else {}
         if len(resetting):  # the robots also stepped, wastefully: their reset overwrites everything they did
             self._reset_robots(resetting, None, infos)
         self._obs = self._sim.observe()
         wanted = self._info_keys is None or "observation_clipped" in self._info_keys
-        if wanted and stepped.any():  # as the single env's step info: robots that reset have no such entry
+        if wanted and any_stepped:  # as the single env's step info: robots that reset have no such entry
             infos["observation_clipped"] = self._sim.observation_clipped & stepped
             infos["_observation_clipped"] = stepped.copy()
         rewards = result.out[:, _REWARD].copy()
@@ -311,18 +317,16 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         return self._obs.copy(), rewards, terminated, truncated, infos
 
     def _step_infos(self, result: StepResult, stepped: NDArray[np.bool_], separate_masks: bool) -> dict[str, Any]:
-        """The step's info entries of the robots that stepped, each with its ``_key`` mask."""
-        if not stepped.any():
-            return {}
+        """The step's info entries of the robots that stepped (some: ``stepped``, read-only),
+        each with its ``_key`` mask."""
         if self._info_keys is None:
             infos = self._all_step_infos(result, separate_masks)
         else:
             infos = self._some_step_infos(result, separate_masks, self._info_keys)
-        stepped.flags.writeable = False  # one shared read-only mask, except where resets add to it
         if separate_masks:
             infos.update({f"_{name}": stepped.copy() if name in RESET_INFO_NAMES else stepped for name in list(infos)})
         else:
-            infos.update(dict.fromkeys([f"_{name}" for name in infos], stepped))
+            infos.update(dict.fromkeys([_MASK_NAMES[name] for name in infos], stepped))
         return infos
 
     def _all_step_infos(self, result: StepResult, separate_masks: bool) -> dict[str, Any]:
@@ -356,10 +360,10 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
     def _reasons(self, result: StepResult) -> NDArray[Any]:
         """Each robot's ``termination_reason`` of this step (None where its episode goes on)."""
         flags = result.flags
-        ended = flags[:, _ENDED[0]] | flags[:, _ENDED[1]]
+        ended = flags[:, _NON_FINITE] | flags[:, _LEFT_WORKSPACE]
         if not ended.any():
             return self._no_reasons
-        reasons = np.full(self.num_envs, None, dtype=object)
+        reasons = self._no_reasons.copy()  # writeable
         for i in np.flatnonzero(ended):
             reasons[i] = termination_reason(result, int(i))
         return reasons
