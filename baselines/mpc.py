@@ -957,7 +957,8 @@ class MPC(Controller):
         reference: FloatArray,
         previous_tensions: FloatArray,
     ) -> qpsolvers.Problem:
-        """The QP of Eq. 13 in ΔT_{N_c} (N), as ``½xᵀPx + qᵀx`` with the tension bounds.
+        """The QP of Eq. 13 in ΔT_{N_c} (N), as ``½xᵀPx + qᵀx`` with the tension bounds (not the fall
+        limit's input-rate bound, ``fall_ratio``, which :meth:`predict` adds from the last applied tensions).
 
         ``state`` is χ(k) (9,), ``position`` the pose for B_d(p) (m), ``reference`` r(k) (3,) held
         over the horizon (Eq. 14) or one reference per predicted sample ``(N_p, 3)``, and
