@@ -432,7 +432,7 @@ def _fall_bounds(
         lower[k] = max(lower[k], floor - rows[R_PREVIOUS, a])
 
 
-@njit_noalloc_using(physics)
+@njit_noalloc_using(physics, tension_rate)
 def _finish(
     moves: FloatArray,
     solved: bool,
@@ -446,7 +446,8 @@ def _finish(
 ) -> float:
     """The tensions T(k) = previous + ΔT(k) into ``rows[R_TENSIONS]``, the memory, and Eq. 15 into
     ``torques`` (1, 3) (N·m). Returns :func:`_first_move`'s violation (N), or -1 for a failed solve
-    (then the previous tensions, projected on the bounds, are applied).
+    (then the previous tensions, projected on the bounds and raised to the fall limit's floor if
+    ``fall_ratio`` > 0, are applied).
 
     Eq. 15 takes the motor motion of the reference (paper), or, with the plant-tension guarantee,
     the motion the nominal model predicts for the mass under T(k): p̈ = g - V(p)·T(k)/m (Eq. 1)
@@ -457,6 +458,9 @@ def _finish(
     if violation < 0.0:
         for a in range(3):
             tensions[a] = min(max(rows[R_PREVIOUS, a], bounds[0, a]), bounds[1, a])
+            if mode[O_FALL] > 0.0:  # the fallback falls no faster than a solved step (rows[R_FALL]: T(k-1))
+                floor = min(fall_floor(rows[R_FALL, a], mode[O_T_MIN], mode[O_FALL]), bounds[1, a])
+                tensions[a] = max(tensions[a], floor)
     for a in range(3):
         memory[M_TENSIONS + a] = tensions[a]
         if mode[O_FEEDFORWARD] > 0.5:

@@ -214,3 +214,57 @@ def test_the_realistic_step_keeps_every_cable_taut_and_above_t_min_inside_its_fi
     for name in ("mpc-guarantee", "rl-supervisor"):
         assert min(_lowest_tensions_inside_periods(name, 30)) >= T_MIN, name
     assert FALL_RATIO == 0.5
+
+
+def test_a_failed_solve_falls_no_faster_than_the_fall_limit() -> None:
+    """A failed QP applies the previous tensions projected on the bounds; with ``fall_ratio`` they are
+    raised to the floor too. On the nominal step, ``mpc-ff``'s previous tensions T_ff(k) + δ(k-1) at
+    one period lie below the floor of T(k-1): break the solver there and the fallback must hold it."""
+    import qpsolvers
+
+    from cspr_gym.baselines.mpc import R_FALL, R_PREVIOUS
+
+    def run(broken_at: int | None) -> tuple[MPC, list[np.ndarray], list[float]]:
+        env = make_env("step", **ENV_REQUIREMENTS["mpc-ff"])
+        u = env.unwrapped
+        mpc = MPC(
+            u.nominal_params,
+            u.observation_structure,
+            feedforward=True,
+            tension_guarantee=True,
+            fall_ratio=0.5,
+            solver="daqp",
+            prediction_horizon=90,
+        )
+        obs, _ = env.reset(seed=0)
+        applied, margins = [], []
+        original = qpsolvers.solve_problem
+        try:
+            for k in range(250):
+                if k == broken_at:
+                    qpsolvers.solve_problem = _raise_solver_error
+                torque = mpc.control_observation(obs.astype(np.float64)).copy()
+                qpsolvers.solve_problem = original
+                previous = np.clip(mpc._rows[R_PREVIOUS], mpc._bounds[0], mpc._bounds[1])
+                margins.append(float(np.min(previous - (T_MIN + 0.5 * (mpc._rows[R_FALL] - T_MIN)))))
+                applied.append(np.asarray(mpc.last_tensions, dtype=np.float64).copy())
+                if k == broken_at:
+                    return mpc, applied, margins
+                obs, *_ = env.step(torque.astype(np.float32))
+        finally:
+            qpsolvers.solve_problem = original
+        return mpc, applied, margins
+
+    _, _, margins = run(None)
+    k = int(np.argmin(margins))
+    assert margins[k] < -1e-4, "the step no longer has a period whose fallback would fall through the floor"
+    mpc, applied, _ = run(k)
+    assert mpc.last_solve_failed
+    floor = T_MIN + 0.5 * (applied[k - 1] - T_MIN)
+    assert np.all(applied[k] >= floor - 1e-12)
+
+
+def _raise_solver_error(*_: object, **__: object) -> None:
+    import qpsolvers
+
+    raise qpsolvers.SolverError("forced failure")
