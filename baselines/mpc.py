@@ -428,8 +428,14 @@ def _fall_bounds(
             rows[R_FALL, a] = min(max(rows[R_FALL, a], mode[O_T_MIN]), mode[O_T_MAX])
     for k in range(lower.shape[0]):
         a = k % 3
-        floor = min(fall_floor(rows[R_FALL, a], mode[O_T_MIN], mode[O_FALL]), bounds[1, a])
-        lower[k] = max(lower[k], floor - rows[R_PREVIOUS, a])
+        lower[k] = max(lower[k], _fall_floor_of(rows, mode, bounds, a) - rows[R_PREVIOUS, a])
+
+
+@njit_noalloc_using(tension_rate, inline=True)
+def _fall_floor_of(rows: FloatArray, mode: FloatArray, bounds: FloatArray, a: int) -> float:
+    """Cable a's fall floor this period (N): :func:`~.tension_rate.fall_floor` of T(k-1) (``rows[R_FALL]``),
+    never above its upper bound."""
+    return min(fall_floor(rows[R_FALL, a], mode[O_T_MIN], mode[O_FALL]), bounds[1, a])
 
 
 @njit_noalloc_using(physics, tension_rate)
@@ -458,9 +464,8 @@ def _finish(
     if violation < 0.0:
         for a in range(3):
             tensions[a] = min(max(rows[R_PREVIOUS, a], bounds[0, a]), bounds[1, a])
-            if mode[O_FALL] > 0.0:  # the fallback falls no faster than a solved step (rows[R_FALL]: T(k-1))
-                floor = min(fall_floor(rows[R_FALL, a], mode[O_T_MIN], mode[O_FALL]), bounds[1, a])
-                tensions[a] = max(tensions[a], floor)
+            if mode[O_FALL] > 0.0:  # the fallback falls no faster than a solved step
+                tensions[a] = max(tensions[a], _fall_floor_of(rows, mode, bounds, a))
     for a in range(3):
         memory[M_TENSIONS + a] = tensions[a]
         if mode[O_FEEDFORWARD] > 0.5:
