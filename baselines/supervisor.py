@@ -236,18 +236,19 @@ class MPCSupervisor:
         weights /= weights.sum()
         chosen = np.flatnonzero(weights == 1.0)
         p, v = obs[self.structure["position"]], obs[self.structure["velocity"]]
+        command: FloatArray | None = None
         if chosen.size == 1:  # one base: its own command, bit for bit
             command, applied = steps[int(chosen[0])]  # type: ignore[misc]
         else:
             applied = sum(w * s[1] for w, s in zip(weights, steps, strict=True) if s is not None and w > 0.0)
-            command = guaranteed_torques(applied, p, v, self.params, self._tau)  # Eq. 15, plant motion
         limited = False
         if self.fall_limit.ratio > 0.0:
             bounded = self.fall_limit.apply(applied, p)
             limited = not np.array_equal(bounded, applied)
             if limited:  # the blend fell faster than the cables ring down: Eq. 15 of the limited tensions
-                applied = bounded
-                command = guaranteed_torques(applied, p, v, self.params, self._tau)
+                applied, command = bounded, None
+        if command is None:
+            command = guaranteed_torques(applied, p, v, self.params, self._tau)  # Eq. 15, plant motion
         if self.bumpless:
             # a limited command is no base's own: every base continues from it
             self._bumpless(obs, applied, steps, np.zeros_like(weights) if limited else weights)
