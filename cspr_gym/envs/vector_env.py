@@ -324,7 +324,9 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         else:
             infos = self._some_step_infos(result, separate_masks, self._info_keys)
         if separate_masks:
-            infos.update({f"_{name}": stepped.copy() if name in RESET_INFO_NAMES else stepped for name in list(infos)})
+            infos.update(
+                {_MASK_NAMES[name]: stepped.copy() if name in RESET_INFO_NAMES else stepped for name in list(infos)}
+            )
         else:
             infos.update(dict.fromkeys([_MASK_NAMES[name] for name in infos], stepped))
         return infos
