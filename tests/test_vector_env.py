@@ -614,20 +614,27 @@ def _assert_same_bits(a: dict[str, Any], b: dict[str, Any], where: object) -> No
             assert x.tobytes() == y.tobytes(), (where, key, x, y)
 
 
+_RANDOMIZED_ONLY = {k: scenario_env_kwargs("randomized")[k] for k in ("params", "nominal_params", "randomization")}
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [
         {"reference": "random", "preview_steps": 2},
         {"reference": SHORT, "info_keys": ("cost", "tensions", "termination_reason")},
         {"reference": SHORT, **scenario_env_kwargs("randomized")},
+        {"reference": SHORT, "preview_steps": 1, **_RANDOMIZED_ONLY},
     ],
-    ids=["random", "some-info-keys", "randomized"],
+    ids=["random", "some-info-keys", "randomized", "randomized-no-hooks"],
 )
 def test_reset_infos_of_a_step_in_one_pass_are_those_of_each_robot(kwargs: dict[str, Any]) -> None:
     # several robots reset in one step (autoreset and reset_mask), at different times: their
-    # infos, built in one pass, have the keys, order, dtypes, values and masks of _add_info's
+    # infos, built in one pass, have the keys, order, dtypes, values and masks of _add_info's;
+    # and the compiled reset of their rows (without per-period hooks) is the Python one, robot
+    # after robot, to the bit (the state, the packed buffers, the step's results, the observation)
     num_envs = 6
     batched, per_robot = CSPRVectorEnv(num_envs, **kwargs), _PerRobotResetInfos(num_envs, **kwargs)
+    per_robot._sim.compiled_resets = False
     actions = _actions(90, num_envs, seed=3, scale=8.0)
     actions[:, :3] *= 0.05  # half the robots stay in the workspace
     outs = [e.reset(seed=5) for e in (batched, per_robot)]
@@ -648,9 +655,13 @@ def test_reset_infos_of_a_step_in_one_pass_are_those_of_each_robot(kwargs: dict[
         for x, y in zip(flags_b, flags_p, strict=True):
             assert x.tobytes() == y.tobytes()
         _assert_same_bits(infos_b, infos_p, t)
+        for name in ("_floats", "_ints", "slack"):
+            assert getattr(batched._sim, name).tobytes() == getattr(per_robot._sim, name).tobytes(), (t, name)
         several += 2 <= int(infos_b.get("_reference_name", np.zeros(1)).sum()) < num_envs
     assert several >= 1  # a step where some robots (not all) reset together
     np.testing.assert_array_equal(batched.state, per_robot.state)
+    assert (batched._sim._reset_entry is not None) == (not batched._sim._hooks)  # the compiled reset ran
+    assert per_robot._sim._reset_entry is None
 
 
 def test_reset_robots_at_once_is_reset_robot_after_robot() -> None:

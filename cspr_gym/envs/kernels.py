@@ -589,6 +589,118 @@ def step_robots(
     return True
 
 
+@njit_noalloc
+def reset_result_row(n: int, state: FloatArray, tensions: FloatArray, out: FloatArray, flags: BoolArray) -> None:
+    """Robot n's row of a step's results ``out`` (N, N_STEP_FLOATS) and ``flags`` (N,
+    N_STEP_FLAGS) as a robot just reset reads: 0 and False, except the entries of its reset
+    info (position, motor angles and speeds, tensions, from ``state`` and ``tensions``; time 0)."""
+    for c in range(out.shape[1]):
+        out[n, c] = 0.0
+    for c in range(flags.shape[1]):
+        flags[n, c] = False
+    for a in range(3):
+        out[n, _POSITION + a] = state[n, a]
+        out[n, _ANGLES + a] = state[n, 6 + a]
+        out[n, _SPEEDS + a] = state[n, 9 + a]
+        out[n, _TENSIONS + a] = tensions[n, a]
+
+
+#: The columns of a reset robot's row of ``reset_robots``' ``starts``: where its reference
+#: table and path start in the shared rows, the path's vertices, the episode's agent steps.
+R_TABLE_START, R_PATH_START, R_PATH_VERTICES, R_N_STEPS = range(4)
+#: The columns of a reset robot's row of ``reset_robots``' ``at_rest``: its state, holding
+#: torques and static tensions.
+R_STATE, R_TORQUE, R_TENSIONS = 0, physics.N_STATE, physics.N_STATE + 3
+N_AT_REST = physics.N_STATE + 6
+
+
+@njit_noalloc_using(physics, references, layout)
+def reset_robots(
+    robots: NDArray[np.int64],
+    starts: NDArray[np.int64],
+    at_rest: FloatArray,
+    floats: FloatArray,
+    ints: NDArray[np.int64],
+    slack: BoolArray,
+    tables: FloatArray,
+    high: NDArray[np.float32],
+    work: FloatArray,
+    stages: FloatArray,
+    out: FloatArray,
+    flags: BoolArray,
+    obs: NDArray[np.float32],
+) -> None:
+    """Start a new episode of each robot ``robots[j]`` at rest: its rows of the packed buffers
+    (``floats``, ``ints``, ``slack``; see :data:`FLOAT_BLOCKS`) from ``starts[j]`` (the ``R_*``
+    columns) and ``at_rest[j]`` (state, holding torques, static tensions), the clock at 0, no
+    external force, no slack cable, no nearest chunk of the path known.
+
+    With a step's results ``out`` (N, N_STEP_FLOATS) and ``flags`` (N, N_STEP_FLAGS) (else
+    arrays of 0 rows), the robot's rows there become a reset robot's (:func:`reset_result_row`);
+    with an observation ``obs`` (N, D) (else 0 rows), the robot is observed into it with the
+    true encoder readings (:func:`observe`), its clipped flag into the ``observation_clipped``
+    column of ``flags``."""
+    m = (ints.shape[0] - N_SHARED_INTS) // len(INT_BLOCKS)
+    o = float_block_start(m, B_STATE)
+    state = floats[o : o + m * physics.N_STATE].reshape((m, physics.N_STATE))
+    o = float_block_start(m, B_TORQUE)
+    torque = floats[o : o + 3 * m].reshape((m, 3))
+    o = float_block_start(m, B_FORCE)
+    force = floats[o : o + 3 * m].reshape((m, 3))
+    o = float_block_start(m, B_TENSIONS)
+    tensions = floats[o : o + 3 * m].reshape((m, 3))
+    o = float_block_start(m, B_NOMINAL)
+    nominal = floats[o : o + physics.N_PARAMS * m].reshape((m, physics.N_PARAMS))
+    o = float_block_start(m, B_POSITION)
+    position = floats[o : o + 3 * m].reshape((m, 3))
+    o = float_block_start(m, B_VELOCITY)
+    velocity = floats[o : o + 3 * m].reshape((m, 3))
+    step_index = ints[N_SHARED_INTS + m * I_STEP_INDEX : N_SHARED_INTS + m * (I_STEP_INDEX + 1)]
+    n_steps = ints[N_SHARED_INTS + m * I_N_STEPS : N_SHARED_INTS + m * (I_N_STEPS + 1)]
+    table_start = ints[N_SHARED_INTS + m * I_TABLE_START : N_SHARED_INTS + m * (I_TABLE_START + 1)]
+    path_start = ints[N_SHARED_INTS + m * I_PATH_START : N_SHARED_INTS + m * (I_PATH_START + 1)]
+    path_vertices = ints[N_SHARED_INTS + m * I_PATH_VERTICES : N_SHARED_INTS + m * (I_PATH_VERTICES + 1)]
+    path_hint = ints[N_SHARED_INTS + m * I_PATH_HINT : N_SHARED_INTS + m * (I_PATH_HINT + 1)]
+    for j in range(robots.shape[0]):
+        n = robots[j]
+        table_start[n] = starts[j, R_TABLE_START]
+        path_start[n] = starts[j, R_PATH_START]
+        path_vertices[n] = starts[j, R_PATH_VERTICES]
+        path_hint[n] = -1
+        n_steps[n] = starts[j, R_N_STEPS]
+        step_index[n] = 0
+        for c in range(physics.N_STATE):
+            state[n, c] = at_rest[j, R_STATE + c]
+        for a in range(3):
+            torque[n, a] = at_rest[j, R_TORQUE + a]
+            tensions[n, a] = at_rest[j, R_TENSIONS + a]
+            slack[n, a] = False
+            force[n, a] = 0.0
+        if out.shape[0] > 0:
+            reset_result_row(n, state, tensions, out, flags)
+        if obs.shape[0] > 0:
+            observe(
+                n,
+                n + 1,
+                0,
+                state[:, 6:9],
+                state[:, 9:12],
+                nominal,
+                step_index,
+                tables,
+                table_start,
+                ints[S_PREVIEW_STEPS],
+                ints[S_PREVIEW_STRIDE],
+                high,
+                position,
+                velocity,
+                work,
+                stages,
+                obs,
+                flags[:, _CLIPPED],
+            )
+
+
 def compiled_entry(kernel: Callable[..., Any], *args: Any) -> Callable[..., Any]:
     """The compiled form of ``kernel`` that a call with ``args`` ran, to call it again without
     numba's dispatch: that checks the type of every argument at every call, a large part of a

@@ -131,6 +131,13 @@ class Simulation:
         self._entries: dict[np.dtype[Any], Callable[..., bool]] = {}  # step_robots by action dtype
         self._spares: list[tuple[FloatArray, NDArray[np.bool_], NDArray[np.float32]]] = []  # step_one's arrays
         self._observe_entry: Callable[..., None] | None = None  # observe's compiled form (_observe_stale)
+        self._reset_entry: Callable[..., None] | None = None  # kernels.reset_robots' compiled form
+        # what reset_robots passes for no step results and no observation
+        self._no_rows = (
+            np.zeros((0, N_STEP_FLOATS)),
+            np.zeros((0, N_STEP_FLAGS), dtype=np.bool_),
+            np.zeros((0, self._obs_high.shape[0]), dtype=np.float32),
+        )
 
     def _bind_views(self) -> None:
         """The robots' arrays as views of the packed buffers (again after unpickling: pickle copies views)."""
@@ -166,7 +173,7 @@ class Simulation:
     _VIEWS = (
         "state", "torque", "_previous", "force", "tensions", "packed", "nominal_packed", "_pose", "step_index",
         "n_steps", "_table_start", "_path_start", "_path_vertices", "_path_hint", "_bounds", "_weights",
-        "_fused_args", "_entries", "_spares", "_observe_entry",
+        "_fused_args", "_entries", "_spares", "_observe_entry", "_reset_entry",
     )  # fmt: skip
 
     def __getstate__(self) -> dict[str, Any]:
@@ -179,6 +186,7 @@ class Simulation:
         self._entries = {}
         self._spares = []
         self._observe_entry = None
+        self._reset_entry = None
 
     # --- episodes -------------------------------------------------------------------------
     def _reference_table(self, reference: Reference) -> FloatArray:
@@ -203,14 +211,54 @@ class Simulation:
         robots: Sequence[int] | NDArray[np.int64],
         references: Sequence[Reference],
         rngs: Sequence[np.random.Generator | None],
+        result: StepResult | None = None,
     ) -> None:
         """:meth:`reset_robot` of each robot of ``robots`` (distinct) on its reference and
         generator: the same results and draws in the same order (robot after robot), in one
-        pass (the shared rows taken for all of them, then their numbers)."""
+        pass (the shared rows taken for all of them, then their numbers).
+
+        ``result`` (the step that just ran): the robots' rows there become those of a robot
+        just reset (0 and False, except the entries of its reset info: position, motor angles
+        and speeds, tensions; see ``kernels.reset_result_row``). Without per-period hooks
+        (delays, disturbances, sensors) one compiled call writes every robot's numbers, and
+        observes them into the step's pending observation; with them, :meth:`_reset_in_python`.
+        """
         cfg = self.config
-        robots = [int(i) for i in robots]
-        if self._pending is not None:  # the step's observation stands for the others
-            self._stale.extend(robots)
+        index = np.array(robots, dtype=np.int64)  # a new C-ordered array: the kept compiled form reads it
+        each: list[int] = index.tolist()
+        blocks = self._take_all_rows(each, references)
+        if self._hooks or not self.compiled_resets:
+            self._reset_in_python(blocks, each, references, rngs, result)
+            return
+        starts, rows = [], []
+        for (table, path), i, reference, rng in zip(blocks, each, references, rngs, strict=True):
+            true = cfg.params if cfg.randomization is None else self._randomized(i, rng)
+            self.true_params[i] = true
+            n_steps = max(round(reference.duration / cfg.agent_period), 1)
+            starts.append((table.start, path.start, reference.path.vertices.shape[0], n_steps))  # kernels.R_*
+            rows.append(self._at_rest_row(table.extra, true, reference.initial_position))
+        out, flags = (result.out, result.flags) if result is not None else self._no_rows[:2]
+        obs = self._no_rows[2]
+        if self._pending is not None:  # the step's observation stands for the others; these anew
+            obs, marks = self._pending
+            flags = marks.reshape(self.num_envs, N_STEP_FLAGS)
+        kernel = self._reset_entry
+        args = (index, np.array(starts, dtype=np.int64), np.array(rows), self._floats, self._ints, self.slack,
+                self._tables.data, self._obs_high, self._work, self._stages, out, flags, obs)  # fmt: skip
+        if kernel is None:  # numba's dispatch once, then its compiled form (the arguments' types never change)
+            dispatch: Callable[..., None] = kernels.reset_robots
+            dispatch(*args)
+            self._reset_entry = compiled_entry(dispatch, *args)
+        else:
+            kernel(*args)
+
+    #: Whether :meth:`reset_robots` writes the robots' numbers in one compiled call when it can
+    #: (False: robot after robot in Python, as with per-period hooks; the same numbers).
+    compiled_resets = True
+
+    def _take_all_rows(self, robots: list[int], references: Sequence[Reference]) -> list[tuple[Any, Any]]:
+        """The blocks of the robots' new references (:meth:`_take_rows`), every robot's starts
+        updated if blocks moved, and the kernels' arguments with the shared rows as they are now."""
         blocks = [self._take_rows(i, reference) for i, reference in zip(robots, references, strict=True)]
         layout = (self._tables.version, self._paths.version)
         if layout != self._layout:  # blocks moved: every robot's start
@@ -220,6 +268,31 @@ class Simulation:
                     self._table_start[k] = self._tables.start(ref)
                     self._path_start[k] = self._paths.start(ref.path)
         self._pack_fused_args()  # the tables may have grown
+        return blocks
+
+    def _randomized(self, i: int, rng: np.random.Generator | None) -> RobotParams:
+        """A randomized true robot for robot i's new episode, drawn from ``rng`` (its packed row set)."""
+        cfg = self.config
+        if rng is None:
+            raise ValueError("domain randomization needs a random generator: pass rng (the env's np_random)")
+        assert cfg.randomization is not None
+        true = randomize_params(cfg.params, cfg.randomization, rng)
+        self.packed[i] = physics.pack_params(true)
+        return true
+
+    def _reset_in_python(
+        self,
+        blocks: list[tuple[Any, Any]],
+        robots: list[int],
+        references: Sequence[Reference],
+        rngs: Sequence[np.random.Generator | None],
+        result: StepResult | None,
+    ) -> None:
+        """:meth:`reset_robots` robot after robot (the per-period hooks draw from each robot's
+        generator after its randomization), the observations left to :meth:`observe`."""
+        cfg = self.config
+        if self._pending is not None:  # the step's observation stands for the others
+            self._stale.extend(robots)
         # robot after robot with plain indexing: for the few robots a step resets, cheaper than
         # numpy's fancy indexing of each array
         for (table, path), i, reference, rng in zip(blocks, robots, references, rngs, strict=True):
@@ -230,12 +303,7 @@ class Simulation:
             n_steps = max(round(reference.duration / cfg.agent_period), 1)
             self.n_steps[i] = n_steps
             self.step_index[i] = 0
-            true = cfg.params
-            if cfg.randomization is not None:
-                if rng is None:
-                    raise ValueError("domain randomization needs a random generator: pass rng (the env's np_random)")
-                true = randomize_params(cfg.params, cfg.randomization, rng)
-                self.packed[i] = physics.pack_params(true)
+            true = cfg.params if cfg.randomization is None else self._randomized(i, rng)
             self.true_params[i] = true
             self.state[i], self.torque[i], self.tensions[i] = self._at_rest(
                 table.extra, true, reference.initial_position
@@ -248,6 +316,8 @@ class Simulation:
                 self.disturbance.reset_robot(i, n_steps * cfg.frame_skip, rng)
             if self.sensors is not None:
                 self.sensors.reset_robot(i, self.state[i, physics.S_ANGLE], self.state[i, physics.S_SPEED], rng)
+            if result is not None:
+                kernels.reset_result_row(i, self.state, self.tensions, result.out, result.flags)
 
     def _take_rows(self, i: int, reference: Reference) -> tuple[Any, Any]:
         """Robot i's reference becomes ``reference``: the rows of its table and path acquired (the
@@ -281,6 +351,17 @@ class Simulation:
             if nominal:
                 kept["at_rest"] = at_rest
         return at_rest
+
+    def _at_rest_row(self, kept: dict[str, Any], true: RobotParams, start: FloatArray) -> FloatArray:
+        """:meth:`_at_rest` as one row (state, holding torques, static tensions: the
+        ``kernels.R_*`` columns), kept in ``kept`` for the nominal robot."""
+        nominal = true is self.config.params
+        row = kept.get("at_rest_row") if nominal else None
+        if row is None:
+            row = np.concatenate(self._at_rest(kept, true, start))
+            if nominal:
+                kept["at_rest_row"] = row
+        return row
 
     # --- what the controller sees ---------------------------------------------------------
     def reference_now(self) -> FloatArray:

@@ -27,7 +27,6 @@ from cspr_gym.envs.layout import (
     STEP_FLAGS,
     STEP_FLOATS,
     StepResult,
-    termination_reason,
 )
 from cspr_gym.envs.simulation import Simulation
 from cspr_gym.envs.threads import ThreadChoice
@@ -36,7 +35,7 @@ from cspr_gym.references import Reference
 _REWARD = STEP_FLOATS["reward"].start
 _TERMINATED = STEP_FLAGS["terminated"].start
 _TRUNCATED = STEP_FLAGS["truncated"].start
-_LEFT_WORKSPACE, _NON_FINITE = STEP_FLAGS["left_workspace"].start, STEP_FLAGS["non_finite"].start
+_NON_FINITE = STEP_FLAGS["non_finite"].start
 _AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
 _FLOAT_COLUMNS = [*INFO_FLOAT_SCALARS, *INFO_FLOAT_VECTORS]
 _COLUMNS = {name: ("out", column) for name, column in _FLOAT_COLUMNS} | {
@@ -44,12 +43,17 @@ _COLUMNS = {name: ("out", column) for name, column in _FLOAT_COLUMNS} | {
 }
 _NONE = np.zeros(0, dtype=np.int64)  # no robot
 _MASK_NAMES = {name: f"_{name}" for name in INFO_NAMES}
-#: The entries of a robot's reset info (:meth:`CSPRVectorEnv._add_reset_infos`): a step's entries
-#: of these names are written into when robots reset in it, so they need masks of their own.
-RESET_INFO_NAMES = frozenset(
-    ("reference_name", "position", "motor_angles", "motor_speeds", "tensions", "tension_min", "tension_max", "time",
-     "true_params")
+#: The entries of ``cspr_env.reset_info``, in its order; those that are numbers for all robots,
+#: and the state's columns of those that are its rows.
+_RESET_INFO_ORDER = (
+    "reference_name", "position", "motor_angles", "motor_speeds", "tensions", "tension_min", "tension_max", "time",
+    "true_params",
 )  # fmt: skip
+_RESET_NUMBERS = frozenset(("tension_min", "tension_max", "time"))
+_RESET_STATE_COLUMNS = {"position": slice(0, 3), "motor_angles": slice(6, 9), "motor_speeds": slice(9, 12)}
+#: The entries of a robot's reset info (:meth:`CSPRVectorEnv._add_reset_infos`): a step's entries
+#: of these names hold the values of the robots reset in it too, so they need masks of their own.
+RESET_INFO_NAMES = frozenset(_RESET_INFO_ORDER)
 
 
 class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[Any]]):
@@ -147,6 +151,7 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         )
         self._no_reasons = _read_only(np.full(self.num_envs, None, dtype=object))
         self._everyone = _read_only(np.ones(self.num_envs, dtype=bool))  # the mask of a step without resets
+        self._nobody = _read_only(np.zeros(self.num_envs, dtype=bool))  # copied, cheaper than np.zeros
         self._info_keys: tuple[str, ...] | None = None
         self.info_keys = info_keys
 
@@ -197,52 +202,51 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             self._rngs[i] = rng
         return rng
 
-    def _reset_robots(self, robots: NDArray[np.int64], options: dict[str, Any] | None, infos: dict[str, Any]) -> None:
-        """Start a new episode of each robot of ``robots`` (ascending) and add their reset infos
-        to ``infos``."""
-        rngs = [self._rng(int(i)) for i in robots]
+    def _reset_robots(
+        self, robots: NDArray[np.int64], options: dict[str, Any] | None, result: StepResult | None = None
+    ) -> None:
+        """Start a new episode of each robot of ``robots`` (ascending); ``result``: the step they
+        did not take (their rows become a reset robot's, see ``Simulation.reset_robots``)."""
+        rngs = [self._rng(i) for i in robots.tolist()]
         references = [episode_reference(self.default_reference, options, rng, self.params) for rng in rngs]
-        self._sim.reset_robots(robots, references, rngs)
-        self._add_reset_infos(infos, robots)
+        self._sim.reset_robots(robots, references, rngs, result)
 
     def _add_reset_infos(self, infos: dict[str, Any], robots: NDArray[np.int64]) -> None:
         """Gymnasium's ``_add_info(infos, reset_info(sim, i), i)`` for each robot i of ``robots``
         (ascending), in one pass over them: the same keys in the same order, values, dtypes and
-        ``_key`` masks (arrays the step's infos hold are written into, as ``_add_info`` does)."""
-        sim, n = self._sim, self.num_envs
-        state = sim.state[robots]
-        p = self.params
-        reset = np.zeros(n, dtype=np.bool_)
+        ``_key`` masks. An entry ``infos`` has already is a step's entry that holds the reset
+        robots' values and covers them in its mask (:meth:`_step_infos` of a step with resets):
+        it is left as it is, where ``_add_info`` would write the same values into it."""
+        n = self.num_envs
+        reset = self._nobody.copy()
         reset[robots] = True
-        entries: tuple[tuple[str, Any], ...] = (  # the entries of cspr_env.reset_info, over the robots
-            ("reference_name", [sim.references[i].name for i in robots]),  # type: ignore[union-attr]
-            ("position", state[:, :3]),
-            ("motor_angles", state[:, 6:9]),
-            ("motor_speeds", state[:, 9:12]),
-            ("tensions", sim.tensions[robots]),
-            ("tension_min", p.tension_min),
-            ("tension_max", p.tension_max),
-            ("time", 0.0),
-            ("true_params", [sim.true_params[i] for i in robots]),
-        )
-        for key, values in entries:
-            array = infos.get(key)
+        for key in _RESET_INFO_ORDER:
+            if key in infos:
+                continue
+            values = self._reset_values(key, robots)
             if isinstance(values, list):  # one object per robot
-                if array is None:
-                    array = np.full(n, None, dtype=object)
-                for i, value in zip(robots, values, strict=True):
+                array = np.empty(n, dtype=object)  # None for every robot
+                for i, value in zip(robots.tolist(), values, strict=True):
                     array[i] = value
             else:  # rows of an array, or one number for all
-                if array is None:
-                    example = values[0] if isinstance(values, np.ndarray) else values
-                    array = _info_column(example, n)
+                example = values[0] if isinstance(values, np.ndarray) else values
+                array = _info_column(example, n)
                 array[robots] = values
-            mask = infos.get(f"_{key}")
-            if mask is None:
-                mask = reset.copy()
-            else:
-                mask[robots] = True
-            infos[key], infos[f"_{key}"] = array, mask
+            infos[key], infos[f"_{key}"] = array, reset.copy()
+
+    def _reset_values(self, key: str, robots: NDArray[np.int64]) -> Any:
+        """The values of reset info entry ``key`` (``cspr_env.reset_info``) of ``robots``: a
+        list of objects, an array of their rows, or one number for all."""
+        sim, p = self._sim, self.params
+        if key == "reference_name":
+            return [sim.references[i].name for i in robots.tolist()]  # type: ignore[union-attr]
+        if key == "true_params":
+            return [sim.true_params[i] for i in robots.tolist()]
+        if key in _RESET_NUMBERS:
+            return {"tension_min": p.tension_min, "tension_max": p.tension_max, "time": 0.0}[key]
+        if key == "tensions":
+            return sim.tensions[robots]
+        return sim.state[robots][:, _RESET_STATE_COLUMNS[key]]
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
@@ -272,7 +276,8 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         for i in robots:
             if seeds[i] is not None:
                 self._rngs[i], _ = seeding.np_random(seeds[i])
-        self._reset_robots(robots, options, infos)
+        self._reset_robots(robots, options)
+        self._add_reset_infos(infos, robots)
         self._autoreset[mask] = False
         observed = self._sim.observe()
         if self._obs is None or mask.all():
@@ -291,47 +296,57 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
         result = self._sim.step(actions)
-        next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
-        resetting = np.flatnonzero(self._autoreset) if next_step and self._autoreset.any() else _NONE
+        next_step = self.autoreset_mode is AutoresetMode.NEXT_STEP
+        resetting = self._autoreset.nonzero()[0] if next_step else _NONE  # np.flatnonzero without its Python
         if len(resetting):
-            stepped = np.ones(self.num_envs, dtype=bool)
+            # the robots also stepped, wastefully: their reset overwrites everything they did,
+            # their rows of the step's results included
+            self._reset_robots(resetting, None, result)
+            stepped = self._everyone.copy()
             stepped[resetting] = False
-            result.out[resetting] = 0.0
-            result.flags[resetting] = False
             stepped.flags.writeable = False  # one shared read-only mask, except where resets add to it
-            any_stepped = bool(stepped.any())
+            any_stepped = len(resetting) < self.num_envs
         else:
             stepped, any_stepped = self._everyone, True
-        infos = self._step_infos(result, stepped, len(resetting) > 0) if any_stepped else {}
-        if len(resetting):  # the robots also stepped, wastefully: their reset overwrites everything they did
-            self._reset_robots(resetting, None, infos)
+        flags = result.flags
+        terminated = flags[:, _TERMINATED].copy()
+        truncated = flags[:, _TRUNCATED].copy()
+        infos = self._step_infos(result, stepped, terminated, len(resetting) > 0) if any_stepped else {}
+        if len(resetting):
+            self._add_reset_infos(infos, resetting)
         self._obs = self._sim.observe()
         wanted = self._info_keys is None or "observation_clipped" in self._info_keys
         if wanted and any_stepped:  # as the single env's step info: robots that reset have no such entry
             infos["observation_clipped"] = self._sim.observation_clipped & stepped
             infos["_observation_clipped"] = stepped.copy()
         rewards = result.out[:, _REWARD].copy()
-        terminated = result.flags[:, _TERMINATED].copy()
-        truncated = result.flags[:, _TRUNCATED].copy()
         self._autoreset = terminated | truncated
         return self._obs.copy(), rewards, terminated, truncated, infos
 
-    def _step_infos(self, result: StepResult, stepped: NDArray[np.bool_], separate_masks: bool) -> dict[str, Any]:
+    def _step_infos(
+        self, result: StepResult, stepped: NDArray[np.bool_], terminated: NDArray[np.bool_], resets: bool
+    ) -> dict[str, Any]:
         """The step's info entries of the robots that stepped (some: ``stepped``, read-only),
-        each with its ``_key`` mask."""
+        each with its ``_key`` mask. In a step with ``resets`` (the robots that did not step),
+        an entry that is also a reset info entry holds the reset robots' values too (the
+        simulation wrote them into the step's result; the tension bounds are the same numbers),
+        and its mask covers every robot (its own array, as Gymnasium's ``_add_info`` makes it)."""
         if self._info_keys is None:
-            infos = self._all_step_infos(result, separate_masks)
+            infos = self._all_step_infos(result, resets, terminated)
         else:
-            infos = self._some_step_infos(result, separate_masks, self._info_keys)
-        if separate_masks:
+            infos = self._some_step_infos(result, resets, terminated, self._info_keys)
+        if resets:
+            everyone = self._everyone
             infos.update(
-                {_MASK_NAMES[name]: stepped.copy() if name in RESET_INFO_NAMES else stepped for name in list(infos)}
+                {_MASK_NAMES[name]: everyone.copy() if name in RESET_INFO_NAMES else stepped for name in list(infos)}
             )
         else:
             infos.update(dict.fromkeys([_MASK_NAMES[name] for name in infos], stepped))
         return infos
 
-    def _all_step_infos(self, result: StepResult, separate_masks: bool) -> dict[str, Any]:
+    def _all_step_infos(
+        self, result: StepResult, separate_masks: bool, terminated: NDArray[np.bool_]
+    ) -> dict[str, Any]:
         """Every step entry, without masks (see :meth:`_step_infos`)."""
         out, flags = result.out, result.flags
         infos: dict[str, Any] = {name: out[:, column] for name, column in _FLOAT_COLUMNS}
@@ -340,10 +355,12 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             infos["tension_min"], infos["tension_max"] = (bound.copy() for bound in self._tension_bounds)
         else:
             infos["tension_min"], infos["tension_max"] = self._tension_bounds
-        infos["termination_reason"] = self._reasons(result)
+        infos["termination_reason"] = self._reasons(result, terminated)
         return infos
 
-    def _some_step_infos(self, result: StepResult, separate_masks: bool, keys: tuple[str, ...]) -> dict[str, Any]:
+    def _some_step_infos(
+        self, result: StepResult, separate_masks: bool, terminated: NDArray[np.bool_], keys: tuple[str, ...]
+    ) -> dict[str, Any]:
         """The step entries ``keys`` (``observation_clipped`` aside: :meth:`step` adds it), the
         same arrays as :meth:`_all_step_infos` gives them."""
         arrays = {"out": result.out, "flags": result.flags}
@@ -356,18 +373,20 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
                 bound = self._tension_bounds[name == "tension_max"]
                 infos[name] = bound.copy() if separate_masks else bound
             elif name == "termination_reason":
-                infos[name] = self._reasons(result)
+                infos[name] = self._reasons(result, terminated)
         return infos
 
-    def _reasons(self, result: StepResult) -> NDArray[Any]:
-        """Each robot's ``termination_reason`` of this step (None where its episode goes on)."""
-        flags = result.flags
-        ended = flags[:, _NON_FINITE] | flags[:, _LEFT_WORKSPACE]
-        if not ended.any():
+    def _reasons(self, result: StepResult, terminated: NDArray[np.bool_]) -> NDArray[Any]:
+        """Each robot's ``termination_reason`` of this step (None where its episode goes on),
+        from its ``terminated`` flag: an episode terminates exactly when the state is not
+        finite or has left the workspace (``kernels.evaluate``)."""
+        ended = terminated.nonzero()[0].tolist()
+        if not ended:
             return self._no_reasons
-        reasons = self._no_reasons.copy()  # writeable
-        for i in np.flatnonzero(ended):
-            reasons[i] = termination_reason(result, int(i))
+        reasons = np.empty(self.num_envs, dtype=object)  # None for every robot
+        non_finite = result.flags[:, _NON_FINITE]
+        for i in ended:
+            reasons[i] = "non_finite_state" if non_finite[i] else "left_workspace"
         return reasons
 
     def __repr__(self) -> str:
