@@ -141,6 +141,24 @@ def test_next_step_autoreset_returns_the_reset_and_ignores_the_action() -> None:
     np.testing.assert_allclose(infos["time"], env.dt)
 
 
+def test_termination_reasons_are_the_single_envs() -> None:
+    # white box: robot 0's state is made non-finite, robot 1 is put below the workspace, robot 2
+    # goes on; the vector env reads the reasons from the terminated flags, the single env from
+    # the non-finite and left-workspace flags
+    env = CSPRVectorEnv(3, reference=SHORT)
+    singles = [CSPREnv(reference=SHORT) for _ in range(3)]
+    env.reset(seed=0)
+    for i, single in enumerate(singles):
+        single.reset(seed=i)
+    env._sim.state[0, 0] = singles[0]._sim.state[0, 0] = np.nan
+    env._sim.state[1, 2] = singles[1]._sim.state[0, 2] = -3.0  # m, below the workspace
+    actions = _actions(1, 3, seed=0, scale=0.1)[0]
+    _, _, terminated, _, infos = env.step(actions)
+    reasons = [single.step(a)[4]["termination_reason"] for single, a in zip(singles, actions, strict=True)]
+    assert list(infos["termination_reason"]) == reasons == ["non_finite_state", "left_workspace", None]
+    assert list(terminated) == [True, True, False] and infos["_termination_reason"].all()
+
+
 def test_mixed_step_gives_each_robot_its_entries() -> None:
     env = CSPRVectorEnv(2, reference=SHORT)
     sync = SyncVectorEnv([lambda: CSPREnv(reference=SHORT) for _ in range(2)])

@@ -174,12 +174,3 @@ assert STEP_FLOATS["reward"].start % 3 == 0 and N_FLOAT_ROWS == _SCALARS + 3
 assert [*STEP_FLAGS][-5:] == ["terminated", "truncated", "left_workspace", "non_finite", "observation_clipped"]
 assert STEP_FLAGS["terminated"].start % 3 == 0 and N_FLAG_ROWS == _MARKS + 2
 assert all(sl.start % 3 == 0 for _, sl in INFO_FLOAT_VECTORS + INFO_FLAG_VECTORS), "vectors are whole rows of 3"
-
-
-def termination_reason(result: StepResult, i: int) -> str | None:
-    """Why robot i's episode terminated at this step: ``"non_finite_state"``, ``"left_workspace"`` or None."""
-    if result.flags[i, STEP_FLAGS["non_finite"].start]:
-        return "non_finite_state"
-    if result.flags[i, STEP_FLAGS["left_workspace"].start]:
-        return "left_workspace"
-    return None
