@@ -13,6 +13,9 @@ in :data:`SCENARIOS`.
   values and the reasons are in :data:`REALISTIC_REASONS` and in docs/scenarios.md.
 * ``randomized``: ``realistic`` with the true robot drawn at every reset from ranges that contain
   the ``realistic`` robot (domain randomization for RL training).
+* ``randomized-dynamics``: ``randomized`` with the kinematics exact (drum radii and anchors as in
+  Table 1, as ``realistic`` has them): the dynamics drawn at every reset, for training agents whose
+  lever is below the millimetre errors that calibration errors cause (docs/rl.md).
 """
 
 from __future__ import annotations
@@ -150,6 +153,10 @@ RANDOMIZED_RANGES = RandomizationConfig(
     anchor_offset=0.005,  # [0] m: frame built and measured to ±5 mm
     cable_stiffness_scale=(1.0, 2.5),  # [1] × 2e5 N/m; softer destabilizes encoder-speed feedback
 )
+#: Ranges of ``randomized-dynamics``: ``randomized``'s dynamics, the kinematics exact as in ``realistic``
+#: (±1 % of drum radius puts the pose mm off after a 0.3 m change of cable length, ten times the
+#: cables' stretch, the error that separates the best controllers on the smooth realistic paths).
+DYNAMICS_RANGES = dataclasses.replace(RANDOMIZED_RANGES, drum_radius_scale=None, anchor_offset=0.0)
 
 #: Every named scenario: add a new one here.
 SCENARIOS: dict[str, Scenario] = {
@@ -173,6 +180,14 @@ SCENARIOS: dict[str, Scenario] = {
             sensors=_REALISTIC_SENSORS,
             disturbances=_REALISTIC_DISTURBANCES,
             randomization=RANDOMIZED_RANGES,
+        ),
+        Scenario(
+            name="randomized-dynamics",
+            description="randomized with the kinematics exact: drum radii and anchors as realistic has them",
+            params=_REALISTIC_PARAMS.replace(mass=_PAPER.mass, viscous_friction=_PAPER.viscous_friction),
+            sensors=_REALISTIC_SENSORS,
+            disturbances=_REALISTIC_DISTURBANCES,
+            randomization=DYNAMICS_RANGES,
         ),
     )
 }

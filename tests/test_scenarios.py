@@ -58,13 +58,13 @@ def test_nominal_scenario_is_bit_identical_to_the_plain_env() -> None:
 
 
 def test_scenarios_are_defined_in_one_place_and_unknown_names_fail() -> None:
-    assert set(SCENARIOS) >= {"nominal", "realistic", "randomized"}
+    assert set(SCENARIOS) >= {"nominal", "realistic", "randomized", "randomized-dynamics"}
     for name, scenario in SCENARIOS.items():
         assert scenario.name == name and scenario.description
         assert scenario_env_kwargs(name) == scenario.env_kwargs()
         assert isinstance(scenario.simulation_config(frame_skip=2), SimulationConfig)
     with pytest.raises(
-        ValueError, match=r"unknown scenario 'ideal'; expected one of \['nominal', 'randomized', 'realistic'"
+        ValueError, match=r"unknown scenario 'ideal'; expected one of \['nominal', 'randomized', 'randomized-dynamics', 'realistic'"
     ):
         get_scenario("ideal")
     with pytest.raises(ValueError, match="unknown scenario"):
@@ -219,6 +219,20 @@ def test_same_seed_same_randomized_robot_different_seeds_differ() -> None:
         # The drawn robot is the one simulated: it starts at its own static tensions.
         np.testing.assert_allclose(info["tensions"], physics.static_tensions((0.0, 0.0, -0.5), t), rtol=1e-9)
     assert env_a.unwrapped.nominal_params == RobotParams()  # type: ignore[attr-defined]
+
+
+def test_randomized_dynamics_draws_the_dynamics_of_randomized_with_the_kinematics_exact() -> None:
+    rnd, dyn = get_scenario("randomized"), get_scenario("randomized-dynamics")
+    assert dyn.params == rnd.params and dyn.sensors == rnd.sensors and dyn.disturbances == rnd.disturbances
+    assert dyn.randomization.drum_radius_scale is None and dyn.randomization.anchor_offset == 0.0
+    kept = ("mass_scale", "motor_inertia_scale", "viscous_friction", "coulomb_friction", "cable_stiffness_scale")
+    assert all(getattr(dyn.randomization, k) == getattr(rnd.randomization, k) for k in kept)
+    env = make_env("hold", "randomized-dynamics")
+    robots = [env.reset(seed=seed)[1]["true_params"] for seed in range(4)]
+    base = dyn.params
+    for t in robots:
+        assert t.drum_radius == base.drum_radius and np.array_equal(t.anchor_array, base.anchor_array)
+    assert len({t.mass for t in robots}) == 4 and len({t.cable_stiffness for t in robots}) == 4
 
 
 def test_randomize_params_draws_only_what_is_asked() -> None:

@@ -89,7 +89,8 @@ class Args:
     out: str | None = None
     """output directory (default: runs/<algo>-<scenario>-seed<seed>)"""
     scenario: str = "nominal"
-    """named scenario of the training world (nominal, realistic, randomized; see cspr_gym.scenarios)"""
+    """named scenario of the training world (nominal, realistic, randomized, randomized-dynamics;
+    see cspr_gym.scenarios)"""
     resume: str | None = None
     """continue training from this model .zip (its VecNormalize .pkl is looked up beside it)"""
     n_envs: int | None = None

@@ -203,7 +203,7 @@ class CSPREnv(ConfigView, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     - `randomization`: a `RandomizationConfig`: ranges of the true robot's mass, motor inertias,
       frictions, drum radii, anchors and cable stiffness, drawn at every reset from `np_random`.
     - `scenario`: a name of `cspr_gym.scenarios.SCENARIOS` (`nominal`, `realistic`,
-      `randomized`) that sets the six options above at once, e.g.
+      `randomized`, `randomized-dynamics`) that sets the six options above at once, e.g.
       `gym.make("CSPR-v0", scenario="realistic")` (and so rl-zoo's `env_kwargs`); passing it
       together with any of them is a `ValueError`.
     - `preview_steps`, `preview_stride`: future reference positions in the observation.
