@@ -64,7 +64,8 @@ def test_scenarios_are_defined_in_one_place_and_unknown_names_fail() -> None:
         assert scenario_env_kwargs(name) == scenario.env_kwargs()
         assert isinstance(scenario.simulation_config(frame_skip=2), SimulationConfig)
     with pytest.raises(
-        ValueError, match=r"unknown scenario 'ideal'; expected one of \['nominal', 'randomized', 'randomized-dynamics', 'realistic'"
+        ValueError,
+        match=r"unknown scenario 'ideal'; expected one of \['nominal', 'randomized', 'randomized-dynamics', 'real",
     ):
         get_scenario("ideal")
     with pytest.raises(ValueError, match="unknown scenario"):
