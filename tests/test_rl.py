@@ -634,7 +634,7 @@ def test_rl_mpc_agent_files_are_present_and_loadable() -> None:
         assert (MPC_AGENT / name).is_file(), name
     assert (MPC_AGENT / "learning_curve.png").is_file()
     config = yaml.safe_load((MPC_AGENT / "config.yml").read_text())
-    assert config["args"]["seed"] == 13 and config["scenario"] == "randomized"
+    assert config["args"]["seed"] == 13 and config["scenario"] == "randomized-dynamics"
     assert config["hyperparams"]["policy"] == "cspr_gym.baselines.residual:ZeroMeanPolicy"
     names = [name for name, _ in wrapper_specs(config["env_wrapper"])]
     assert names[:2] == ["cspr_gym.training_paths.TrainingPaths", "cspr_gym.baselines.residual.MPCResidualFeedback"]

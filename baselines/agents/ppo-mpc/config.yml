@@ -2,10 +2,10 @@ env_id: CSPR-v0
 args:
   algo: ppo
   seed: 13
-  total_timesteps: 150000
+  total_timesteps: 300000
   hyperparams: train/hyperparams/ppo-mpc.yml
-  out: runs/ppo-mpc-seed13b
-  scenario: randomized
+  out: /work/wt/rl-runs/ppo-mpc-dyn-seed13
+  scenario: randomized-dynamics
   resume: null
   n_envs: null
   vec_env: dummy
@@ -74,9 +74,9 @@ hyperparams:
   clip_range: 0.2
   ent_coef: 0.0
   policy_kwargs: dict(log_std_init=-1.5, net_arch=dict(pi=[64, 64], vf=[128, 128]))
-total_timesteps: 150000
+total_timesteps: 300000
 n_envs: 8
-scenario: randomized
+scenario: randomized-dynamics
 env_kwargs:
   reference: random
   frame_skip: 1
