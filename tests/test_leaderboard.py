@@ -291,7 +291,18 @@ def test_ratios_have_a_floor_and_the_overall_score_weighs_families_equally() -> 
     assert [s.controller for s in overall] == ["a", "b", "d", "c"]
     assert overall[0].score == pytest.approx(math.sqrt(math.sqrt(2.0) * 1.0))
     tiny = aggregate([_result("x", "p", "f", 1e-9), _result("y", "p", "f", 5e-6), _result("z", "p", "f", 2e-5)])
-    assert [s.score for s in rank(tiny, "nominal")] == pytest.approx([1.0, 1.0, 2.0])  # below 10 µm: a tie
+    standings = rank(tiny, "nominal")
+    assert [s.score for s in standings] == pytest.approx([1.0, 1.0, 2.0])  # below 10 µm: a tie
+    assert [(s.controller, s.rank) for s in standings] == [("x", 1), ("y", 1), ("z", 3)]  # a tie shares its rank
+    # the same ratios on two paths of two families: tied overall too, the third keeps its position
+    twice = aggregate(
+        [
+            _result(c, p, f, rms)
+            for c, rms in (("y", 2e-3), ("x", 2e-3), ("z", 1e-3))
+            for p, f in (("p", "f"), ("q", "g"))
+        ]
+    )
+    assert [(s.controller, s.rank) for s in rank_overall(twice, "nominal")] == [("z", 1), ("x", 2), ("y", 2)]
 
 
 def test_a_controller_that_stops_short_of_the_path_does_not_win_on_contour_error() -> None:

@@ -560,7 +560,8 @@ def rank(
 
     Paths in ``steps`` (the step responses, ranked by their own table) are left out. A controller
     that failed or ended early on any episode ranks below every controller that finished all,
-    then by paths finished; finishers rank by score, then by mean contour RMS, then by name.
+    then by paths finished; finishers rank by score, and finishers with the same score share a rank
+    (competition ranking, 1, 1, 3: listed by name, the name decides nothing).
     """
     wanted = None if families is None else set(families)
     skip = set(steps)
@@ -585,8 +586,9 @@ def rank(
         score = float(np.exp(np.mean(np.log(np.maximum(ratios, 1e-12))))) if ratios else None
         entries.append((c, finished, len(mine), score, mine))
     entries.sort(key=lambda e: (not e[1], -e[2], math.inf if e[3] is None else e[3], e[0]))
+    ranks = _shared_ranks([(e[3] if e[1] else None) for e in entries])
     out = []
-    for k, (c, finished, n_done, score, mine) in enumerate(entries, 1):
+    for k, (c, finished, n_done, score, mine) in zip(ranks, entries, strict=True):
 
         def mean(key: str, these: list[dict[str, Any]] = mine, ok: bool = finished) -> float | None:
             vals = [r[f"{key}_mean"] for r in these]
@@ -639,12 +641,23 @@ def rank_overall(rows: list[dict[str, Any]], scenario: str, steps: Iterable[str]
         # finishers by the overall score; the others keep their order over all paths (rank())
         key=lambda s: (not s.finished, scores[s.controller] or math.inf, s.rank),
     )
+    ranks = _shared_ranks([scores[s.controller] if s.finished else None for s in order])
     return [
         Standing(
             **{**s.__dict__, "rank": k, "score": scores[s.controller], "family_scores": family_scores[s.controller]}
         )
-        for k, s in enumerate(order, 1)
+        for k, s in zip(ranks, order, strict=True)
     ]
+
+
+def _shared_ranks(scores: list[float | None]) -> list[int]:
+    """Ranks of standings already in order: a score equal to the one before (not None) shares its
+    rank, every other standing gets its position (1-based)."""
+    ranks: list[int] = []
+    for k, score in enumerate(scores, 1):
+        tied = k > 1 and score is not None and score == scores[k - 2]
+        ranks.append(ranks[-1] if tied else k)
+    return ranks
 
 
 # --- provenance and output ---------------------------------------------------------------------
