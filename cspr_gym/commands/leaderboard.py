@@ -766,7 +766,7 @@ def markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
         "and no single path dominates. The path error is the larger of the contour RMS (how far the mass "
         "strays from the path) and the coverage RMS (how far the path's points are from where the mass "
         "went: a mass that stops short of a part of the path has no contour error there, but a coverage "
-        "error). Overall: geometric mean of the family scores. A controller that "
+        "error). Overall: geometric mean of the family scores; equal scores share a rank. A controller that "
         "failed or ended early on any episode of a table ranks below every one that finished, and its "
         "means show `–` (in a family, its score on the paths it finished follows in brackets). Bound "
         "columns are means per path of the plant's tensions (violation: Σ over the cables of "
