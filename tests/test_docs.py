@@ -41,9 +41,10 @@ def links(path: Path) -> list[str]:
 
 
 def anchors(path: Path) -> set[str]:
-    """GitHub's anchors of a Markdown file's headings (lower case, punctuation dropped, spaces → '-')."""
+    """GitHub's anchors of a Markdown file's headings (lower case, punctuation dropped, spaces → '-');
+    a heading's code spans count as its text, as on GitHub."""
     out = set()
-    for heading in _HEADING.findall(_prose(path.read_text(encoding="utf-8"))):
+    for heading in _HEADING.findall(_FENCE.sub("", path.read_text(encoding="utf-8"))):
         text = re.sub(r"[`*_]", "", re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", heading))
         out.add(re.sub(r"[^\w\- ]", "", text.strip().lower()).replace(" ", "-"))
     return out
