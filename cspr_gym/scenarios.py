@@ -158,6 +158,15 @@ RANDOMIZED_RANGES = RandomizationConfig(
 #: cables' stretch, the error that separates the best controllers on the smooth realistic paths).
 DYNAMICS_RANGES = dataclasses.replace(RANDOMIZED_RANGES, drum_radius_scale=None, anchor_offset=0.0)
 
+_RANDOMIZED = Scenario(
+    name="randomized",
+    description="realistic with the true robot drawn at every reset (domain randomization)",
+    params=_REALISTIC_PARAMS.replace(mass=_PAPER.mass, viscous_friction=_PAPER.viscous_friction),
+    sensors=_REALISTIC_SENSORS,
+    disturbances=_REALISTIC_DISTURBANCES,
+    randomization=RANDOMIZED_RANGES,
+)
+
 #: Every named scenario: add a new one here.
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
@@ -173,20 +182,11 @@ SCENARIOS: dict[str, Scenario] = {
             sensors=_REALISTIC_SENSORS,
             disturbances=_REALISTIC_DISTURBANCES,
         ),
-        Scenario(
-            name="randomized",
-            description="realistic with the true robot drawn at every reset (domain randomization)",
-            params=_REALISTIC_PARAMS.replace(mass=_PAPER.mass, viscous_friction=_PAPER.viscous_friction),
-            sensors=_REALISTIC_SENSORS,
-            disturbances=_REALISTIC_DISTURBANCES,
-            randomization=RANDOMIZED_RANGES,
-        ),
-        Scenario(
+        _RANDOMIZED,
+        dataclasses.replace(
+            _RANDOMIZED,
             name="randomized-dynamics",
             description="randomized with the kinematics exact: drum radii and anchors as realistic has them",
-            params=_REALISTIC_PARAMS.replace(mass=_PAPER.mass, viscous_friction=_PAPER.viscous_friction),
-            sensors=_REALISTIC_SENSORS,
-            disturbances=_REALISTIC_DISTURBANCES,
             randomization=DYNAMICS_RANGES,
         ),
     )
