@@ -340,6 +340,9 @@ class Reference(ABC):
     line: tuple[FloatArray, FloatArray] | None = None
     #: The workspace the reference was last found inside (:meth:`check_inside`).
     _inside_of: Workspace | None = None
+    #: Whether an env keeps this reference's tables (its sampled table, its packed path) once no
+    #: robot tracks it any more, for episodes that come back to it (a pool of training paths).
+    keep_rows: bool = False
 
     @abstractmethod
     def sample(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:

@@ -30,13 +30,14 @@ from __future__ import annotations
 import bisect
 import functools
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cspr_gym import physics
 from cspr_gym.envs.vector_env import CSPRVectorEnv
 from cspr_gym.params import RobotParams
 from cspr_gym.references import (
@@ -148,6 +149,13 @@ class TrainingPathConfig:
     y_range: tuple[float, float] = (-0.25, 0.45)
     z_range: tuple[float, float] = (-1.3, -0.4)
     max_attempts: int = 100
+    #: 0 (the default): a new path drawn at every reset. K > 0: every reset takes one of a pool of
+    #: K paths of this distribution drawn once, path after path, from ``default_rng(pool_seed)``
+    #: (:func:`training_path_pool`), the one taken drawn from the robot's generator; the envs keep a
+    #: pooled path's tables, so a reset on it builds nothing (docs/environment.md).
+    pool: int = 0
+    #: The seed of the pool's paths (with ``pool`` > 0).
+    pool_seed: int = 0
 
     def __post_init__(self) -> None:
         weights = self.weights
@@ -161,6 +169,10 @@ class TrainingPathConfig:
                 raise ValueError(f"{name} must be (low, high) with low < high (m), got {getattr(self, name)!r}")
         if self.max_attempts < 1:
             raise ValueError(f"max_attempts must be >= 1, got {self.max_attempts}")
+        for name in ("pool", "pool_seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
 
     def family(self, rng: np.random.Generator) -> str:
         """A family drawn by the weights: ``FAMILIES[rng.choice(6, p=weights / sum(weights))]``, the
@@ -317,6 +329,9 @@ def sample_training_path(
     path redrawn until it lies inside the workspace (and, for ``smooth``, is feasible)."""
     prm = params or RobotParams()
     cfg = config or TrainingPathConfig()
+    if cfg.pool:
+        pool = training_path_pool(cfg, prm)
+        return pool[int(rng.integers(len(pool)))]
     family = cfg.family(rng)
     for _ in range(cfg.max_attempts):
         try:
@@ -326,6 +341,43 @@ def sample_training_path(
     raise ValueError(f"no {family} training path inside the workspace in {cfg.max_attempts} attempts")
 
 
+def training_path_pool(config: TrainingPathConfig, params: RobotParams | None = None) -> tuple[tuple[str, Reference], ...]:
+    """The pool of ``config.pool`` training paths: ``(family, reference)`` pairs drawn one after
+    another by :func:`sample_training_path` from ``default_rng(config.pool_seed)`` (with the
+    config's weights and box), built once per config and robot in a process and shared by every
+    env of it. Its references keep their rows in the envs (``Reference.keep_rows``)."""
+    if config.pool < 1:
+        raise ValueError(f"a pool needs config.pool >= 1, got {config.pool}")
+    prm = params or RobotParams()
+    seen = _POOL_OF.get((id(config), id(prm)))
+    if seen is not None and seen[0] is config and seen[1] is prm:  # the objects of the last call
+        return seen[2]
+    key = (repr(config), physics.pack_params(prm).tobytes())  # a config of lists (from YAML) has no hash
+    pool = _POOLS.get(key)
+    if pool is None:
+        fresh = replace(config, pool=0)
+        rng = np.random.default_rng(config.pool_seed)
+        pool = tuple(sample_training_path(rng, prm, fresh) for _ in range(config.pool))
+        for _, ref in pool:
+            ref.keep_rows = True
+        if len(_POOLS) >= _POOLS_KEPT:
+            _POOLS.pop(next(iter(_POOLS)))
+        _POOLS[key] = pool
+    if len(_POOL_OF) >= 64:
+        _POOL_OF.clear()
+    _POOL_OF[(id(config), id(prm))] = (config, prm, pool)
+    return pool
+
+
+#: The pools built in this process (:func:`training_path_pool`), the oldest dropped beyond
+#: :data:`_POOLS_KEPT`.
+_POOLS: dict[tuple[str, bytes], tuple[tuple[str, Reference], ...]] = {}
+_POOLS_KEPT = 4
+#: The pool of a (config, robot) pair of objects by their ids, the objects kept with it (their ids
+#: stay theirs): what a reset finds without hashing the config and packing the robot.
+_POOL_OF: dict[tuple[int, int], tuple[TrainingPathConfig, RobotParams, tuple[tuple[str, Reference], ...]]] = {}
+
+
 def validation_paths(
     first_seed: int, count: int, params: RobotParams | None = None, config: TrainingPathConfig | None = None
 ) -> list[Reference]:
@@ -333,9 +385,10 @@ def validation_paths(
     and named ``validation-<seed>-<family>``: a fixed selection set of the same kind as training."""
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
+    fresh = None if config is None else replace(config, pool=0)  # drawn anew, never from a pool
     out = []
     for k in range(count):
-        family, ref = sample_training_path(np.random.default_rng(first_seed + k), params, config)
+        family, ref = sample_training_path(np.random.default_rng(first_seed + k), params, fresh)
         ref.name = f"validation-{first_seed + k}-{family}"
         out.append(ref)
     return out
@@ -355,7 +408,7 @@ def _path_config(weights: dict[str, float]) -> TrainingPathConfig:
     known = {f.name for f in fields(TrainingPathConfig)}
     unknown = sorted(set(weights) - known)
     if unknown:
-        raise ValueError(f"unknown TrainingPaths arguments {unknown}; expected family weights {list(FAMILIES)}")
+        raise ValueError(f"unknown TrainingPaths arguments {unknown}; expected some of {sorted(known)}")
     return TrainingPathConfig(**weights)  # type: ignore[arg-type]
 
 

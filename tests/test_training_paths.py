@@ -27,7 +27,9 @@ from cspr_gym.training_paths import (
     TrainingPathConfig,
     TrainingPaths,
     evaluation_wrappers,
+    VectorTrainingPaths,
     sample_training_path,
+    training_path_pool,
     validation_paths,
 )
 
@@ -156,6 +158,84 @@ def test_training_paths_wrapper_repeats_with_the_seed_and_keeps_a_given_referenc
     assert evaluation_wrappers(spec) == [{"cspr_gym.wrappers.AliveBonus": {"bonus": 1.0}}]
 
 
+# --- a pool of paths -------------------------------------------------------------------------
+
+
+def test_a_pool_is_the_first_paths_of_its_seed_taken_by_the_robots_generator() -> None:
+    cfg = TrainingPathConfig(steps=1.0, pool=5, pool_seed=11)
+    pool = training_path_pool(cfg, PARAMS)
+    rng = np.random.default_rng(11)
+    fresh = [sample_training_path(rng, PARAMS, TrainingPathConfig(steps=1.0)) for _ in range(5)]
+    assert [f for f, _ in pool] == [f for f, _ in fresh]
+    for (_, a), (_, b) in zip(pool, fresh, strict=True):
+        assert a.name == b.name
+        np.testing.assert_array_equal(a.path.vertices, b.path.vertices)
+        np.testing.assert_array_equal(a.sample(np.linspace(0.0, a.duration, 50))[0], b.sample(np.linspace(0.0, b.duration, 50))[0])
+    assert all(ref.keep_rows for _, ref in pool) and not fresh[0][1].keep_rows
+    # one pool per config and robot in a process, whichever objects ask for it
+    assert training_path_pool(TrainingPathConfig(steps=1.0, pool=5, pool_seed=11), RobotParams()) is pool
+    assert training_path_pool(TrainingPathConfig(steps=1.0, pool=5, pool_seed=12), PARAMS) is not pool
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    picks = [sample_training_path(a, PARAMS, cfg) for _ in range(30)]
+    assert [pool.index(p) for p in picks] == [int(b.integers(5)) for _ in range(30)]
+    assert a.bit_generator.state == b.bit_generator.state
+    assert len({id(p) for p in picks}) == 5
+    # selection paths are drawn anew, never from the pool
+    names = [r.name for r in validation_paths(VALIDATION_SEED, 2, PARAMS, cfg)]
+    assert names == [r.name for r in validation_paths(VALIDATION_SEED, 2, PARAMS, TrainingPathConfig(steps=1.0))]
+    for bad in (-1, 1.5, True, "8"):
+        with pytest.raises(ValueError, match="pool must be an integer >= 0"):
+            TrainingPathConfig(pool=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="pool_seed must be an integer >= 0"):
+        TrainingPathConfig(pool_seed=-3)
+
+
+def test_the_vector_env_keeps_a_pooled_paths_rows_and_the_episodes_stay_the_same() -> None:
+    from cspr_gym.envs import CSPRVectorEnv
+
+    weights = {"smooth": 0.0, "fast": 0.0, "curves": 0.0, "steps": 1.0, "moves": 1.0, "pool": 3, "pool_seed": 2}
+    env = VectorTrainingPaths(CSPRVectorEnv(3, reference="random", frame_skip=5), **weights)
+    sim = env.unwrapped._sim  # type: ignore[attr-defined]
+    built: list[object] = []
+    table_of = sim._reference_table
+    sim._reference_table = lambda ref: built.append(ref) or table_of(ref)
+    env.reset(seed=4)
+    first = list(env.unwrapped.references)  # type: ignore[attr-defined]
+    pool = [ref for _, ref in training_path_pool(env.config, env.unwrapped.nominal_params)]  # type: ignore[attr-defined]
+    seen = []
+    for k in range(12):
+        mask = np.zeros(3, dtype=bool)
+        mask[k % 3] = True
+        env.reset(options={"reset_mask": mask})
+        seen.append(env.unwrapped.references[k % 3])  # type: ignore[attr-defined]
+    assert all(any(r is p for p in pool) for r in seen) and len({id(r) for r in seen}) == 3
+    assert len(built) == 3 and {id(r) for r in built} == {id(p) for p in pool}  # each table built once, then kept
+    for ref in pool:  # its rows stay where they are, whoever tracks it now
+        start = sim._tables.start(ref)
+        np.testing.assert_array_equal(sim._tables.data[start : start + 5], sim._reference_table(ref)[:5])
+    # robot 1 draws what a TrainingPaths around one env reset with seed 4 + 1 draws, from the same pool
+    single = TrainingPaths(_env(reference="random", frame_skip=5), **weights)
+    single.reset(seed=5)
+    theirs = [single.unwrapped.reference]  # type: ignore[attr-defined]
+    for _ in range(4):
+        single.reset()
+        theirs.append(single.unwrapped.reference)  # type: ignore[attr-defined]
+    assert [pool.index(r) for r in theirs] == [pool.index(r) for r in [first[1], *seen[1::3]]]
+    # a pooled path's episode is the one of the same path drawn anew
+    fresh_path = sample_training_path(np.random.default_rng(2), PARAMS, TrainingPathConfig(**{**weights, "pool": 0}))[1]
+    runs = []
+    for ref, vec in ((pool[0], env.unwrapped), (fresh_path, CSPRVectorEnv(3, reference="random", frame_skip=5))):
+        obs, _ = vec.reset(seed=1, options={"reference": ref})  # type: ignore[attr-defined]
+        rows = [obs]
+        for _ in range(20):
+            obs, reward, *_ = vec.step(np.full((3, 3), 0.1, dtype=np.float32))  # type: ignore[attr-defined]
+            rows += [obs, reward]
+        runs.append(rows)
+    assert fresh_path.name == pool[0].name and fresh_path is not pool[0]
+    for x, y in zip(runs[0], runs[1], strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
 # --- bounded action ---------------------------------------------------------------------------
 
 
@@ -272,8 +352,10 @@ def test_log_tracking_reward_swaps_the_tracking_term() -> None:
 def test_bench_times_a_training_path_on_reset() -> None:
     from cspr_gym.commands import bench
 
-    draw, reset = bench.training_path_us(3, 1, seed=0)
-    assert draw > 0 and reset > 0
+    draw, reset, set_up = bench.training_path_us(3, 1, seed=0)
+    assert draw > 0 and reset > 0 and set_up == 0.0
+    draw, reset, set_up = bench.training_path_us(3, 1, seed=0, pool=2)
+    assert draw > 0 and reset > 0 and set_up > 0.0
     record = {
         "machine": {"cpu_count": 2, "load_average_before": [1.0], "load_average_after": [1.0]},
         **{"env_steps_per_s": 1e5, "env_step_us": 10.0, "pendulum_steps_per_s": 1e5, "pendulum_step_us": 10.0},

@@ -52,6 +52,8 @@ BUDGET_S = RobotParams().control_period
 #: The hyperparameter file of the training measurement: the shipped ``rl-bounded`` agent's
 #: (baselines/agents/ppo-bounded), the default of ``cspr train``.
 TRAIN_HYPERPARAMS = "ppo.yml"
+#: The pool of the pooled training-path measurement (``TrainingPaths(pool=...)``).
+POOL_SIZE = 256
 #: The targets the report prints next to each figure: (comparison, value).
 TARGETS: dict[str, tuple[str, float]] = {
     "env_vs_pendulum": (">=", 1.5),
@@ -61,6 +63,8 @@ TARGETS: dict[str, tuple[str, float]] = {
     "train_env_share": ("<=", 0.2),
     # issue 15: a random path on reset (drawn, a robot reset on it) costs "a few" CSPR-v0 steps
     "train_path_vs_env_step": ("<=", 5.0),
+    # the same with the paths from a pool (TrainingPaths(pool=POOL_SIZE)), the issue's other way
+    "train_pool_vs_env_step": ("<=", 5.0),
     "mpc_step_median_us": ("<=", 15.0),
     "mpc_step_p99_us": ("<=", 60.0),
 }
@@ -268,26 +272,30 @@ def train_steps_per_s(
     return best_rate, share
 
 
-def training_path_us(count: int, repeats: int, seed: int) -> tuple[float, float]:
+def training_path_us(count: int, repeats: int, seed: int, pool: int = 0) -> tuple[float, float, float]:
     """Wall time (µs) per random training path of the shipped agent's file (the family weights of
     its ``TrainingPaths``): drawing it (:func:`cspr_gym.training_paths.sample_training_path`) and
     resetting one robot of the native vector env on it; best of ``repeats`` over the ``count``
-    paths of ``default_rng(seed)``."""
+    paths of ``default_rng(seed)``. With ``pool`` > 0 the paths come from a pool of that many
+    (``TrainingPaths(pool=...)``), built and every one of its paths once reset on before the
+    timing: the third number is that set-up (s), 0 without a pool."""
     from cspr_gym.commands.train import HYPERPARAMS_DIR, load_hyperparams
     from cspr_gym.envs import CSPRVectorEnv
-    from cspr_gym.training_paths import TrainingPathConfig, sample_training_path
+    from cspr_gym.training_paths import TrainingPathConfig, sample_training_path, training_path_pool
     from cspr_gym.wrappers import wrapper_specs
 
     hp = load_hyperparams(HYPERPARAMS_DIR / TRAIN_HYPERPARAMS)
     weights = dict(wrapper_specs(hp.get("env_wrapper"))).get("cspr_gym.training_paths.TrainingPaths", {})
-    config = TrainingPathConfig(**weights)
+    config = TrainingPathConfig(**{**weights, "pool": pool})
     env = CSPRVectorEnv(2, **{"reference": "random", **dict(hp.get("env_kwargs") or {})})
     env.reset(seed=seed)
     params = env.nominal_params
     one = np.array([True, False])
-    env.reset(
-        options={"reference": sample_training_path(np.random.default_rng(seed), params, config)[1], "reset_mask": one}
-    )
+    t0 = time.perf_counter()
+    first = [ref for _, ref in training_path_pool(config, params)] if pool else []
+    for path in first or [sample_training_path(np.random.default_rng(seed), params, config)[1]]:
+        env.reset(options={"reference": path, "reset_mask": one})
+    set_up = time.perf_counter() - t0 if pool else 0.0
     draw, reset = float("inf"), float("inf")
     for _ in range(repeats):
         rng = np.random.default_rng(seed)
@@ -299,7 +307,7 @@ def training_path_us(count: int, repeats: int, seed: int) -> tuple[float, float]
             env.reset(options={"reference": path, "reset_mask": one})
         reset = min(reset, time.perf_counter() - t0)
     env.close()
-    return 1e6 * draw / count, 1e6 * reset / count
+    return 1e6 * draw / count, 1e6 * reset / count, set_up
 
 
 def controller_step_times(name: str, reference: str, max_steps: int | None, seed: int) -> np.ndarray:
@@ -392,11 +400,17 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             rate, env_share = max((rate, env_share), one)
             one = train_steps_per_s("Pendulum-v1", train_timesteps, 1, args.seed)
             pendulum, pendulum_share = max((pendulum, pendulum_share), one)
-        draw, reset = training_path_us(100, repeats, args.seed)
+        draw, reset, _ = training_path_us(100, repeats, args.seed)
+        pool_draw, pool_reset, pool_set_up = training_path_us(1000, repeats, args.seed, pool=POOL_SIZE)
         record.update(
             train_path_draw_us=draw,
             train_path_reset_us=reset,
             train_path_vs_env_step=(draw + reset) / record["env_step_us"],
+            train_pool_size=POOL_SIZE,
+            train_pool_set_up_s=pool_set_up,
+            train_pool_draw_us=pool_draw,
+            train_pool_reset_us=pool_reset,
+            train_pool_vs_env_step=(pool_draw + pool_reset) / record["env_step_us"],
             train_steps_per_s=rate,
             pendulum_train_steps_per_s=pendulum,
             train_vs_pendulum=rate / pendulum,
@@ -479,6 +493,13 @@ def format_report(record: dict[str, Any]) -> str:
             f"{record['train_path_reset_us']:,.0f} µs to reset a robot on it "
             f"(= {record['train_path_vs_env_step']:.0f} CSPR-v0 steps)"
             + _target("train_path_vs_env_step", record["train_path_vs_env_step"])
+        )
+    if "train_pool_draw_us" in record:
+        lines.append(
+            f"... from a pool of {record['train_pool_size']:<4} {record['train_pool_draw_us']:>8,.1f} µs to draw, "
+            f"{record['train_pool_reset_us']:,.1f} µs to reset (= {record['train_pool_vs_env_step']:.1f} CSPR-v0 "
+            f"steps; the pool built once in {record['train_pool_set_up_s']:.2f} s)"
+            + _target("train_pool_vs_env_step", record["train_pool_vs_env_step"])
         )
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")

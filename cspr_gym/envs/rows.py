@@ -39,8 +39,9 @@ class SharedRows:
         #: Increases whenever blocks move.
         self.version = 0
 
-    def acquire(self, key: object, build: Callable[[], FloatArray]) -> _Block:
-        """One more user of ``key``'s rows; they are built (``build()``, (rows, width)) if new."""
+    def acquire(self, key: object, build: Callable[[], FloatArray], keep: bool = False) -> _Block:
+        """One more user of ``key``'s rows; they are built (``build()``, (rows, width)) if new,
+        and kept for as long as ``data`` lives if ``keep`` (a user that never releases them)."""
         block = self._blocks.get(id(key))
         if block is None:
             rows = np.asarray(build(), dtype=np.float64)
@@ -55,6 +56,7 @@ class SharedRows:
                 start = self._end
                 self._end += rows.shape[0]
             block = _Block(key, start, rows.shape[0])
+            block.users = int(keep)
             self.data[start : start + rows.shape[0]] = rows
             self._live += rows.shape[0]
             self._blocks[id(key)] = block

@@ -267,7 +267,9 @@ class Simulation:
                 if ref is not None:
                     self._table_start[k] = self._tables.start(ref)
                     self._path_start[k] = self._paths.start(ref.path)
-        self._pack_fused_args()  # the tables may have grown
+        args = self._fused_args
+        if args[3] is not self._tables.data or args[4] is not self._paths.data:  # the tables grew
+            self._pack_fused_args()
         return blocks
 
     def _randomized(self, i: int, rng: np.random.Generator | None) -> RobotParams:
@@ -325,8 +327,9 @@ class Simulation:
         old = self.references[i]
         if old is reference:
             return self._tables.block(reference), self._paths.block(reference.path)
-        table = self._tables.acquire(reference, lambda: self._reference_table(reference))
-        path = self._paths.acquire(reference.path, lambda: reference.path.packed)
+        keep = reference.keep_rows
+        table = self._tables.acquire(reference, lambda: self._reference_table(reference), keep)
+        path = self._paths.acquire(reference.path, lambda: reference.path.packed, keep)
         if old is not None:
             self._tables.release(old)
             self._paths.release(old.path)

@@ -218,35 +218,33 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         robots' values and covers them in its mask (:meth:`_step_infos` of a step with resets):
         it is left as it is, where ``_add_info`` would write the same values into it."""
         n = self.num_envs
+        sim, p = self._sim, self.params
+        each = robots.tolist()
         reset = self._nobody.copy()
         reset[robots] = True
         for key in _RESET_INFO_ORDER:
             if key in infos:
                 continue
-            values = self._reset_values(key, robots)
-            if isinstance(values, list):  # one object per robot
+            if key == "reference_name" or key == "true_params":  # one object per robot
                 array = np.empty(n, dtype=object)  # None for every robot
-                for i, value in zip(robots.tolist(), values, strict=True):
-                    array[i] = value
-            else:  # rows of an array, or one number for all
-                example = values[0] if isinstance(values, np.ndarray) else values
-                array = _info_column(example, n)
-                array[robots] = values
+                if key == "reference_name":
+                    for i in each:
+                        array[i] = sim.references[i].name  # type: ignore[union-attr]
+                else:
+                    for i in each:
+                        array[i] = sim.true_params[i]
+            elif key in _RESET_NUMBERS:  # one number for all
+                value = p.tension_min if key == "tension_min" else p.tension_max if key == "tension_max" else 0.0
+                array = _info_column(value, n)
+                array[robots] = value
+            else:  # rows of (N, 3) float64 columns
+                rows = sim.tensions if key == "tensions" else sim.state[:, _RESET_STATE_COLUMNS[key]]
+                array = np.zeros((n, 3))
+                if len(each) == 1:
+                    array[each[0]] = rows[each[0]]
+                else:
+                    array[robots] = rows[robots]
             infos[key], infos[f"_{key}"] = array, reset.copy()
-
-    def _reset_values(self, key: str, robots: NDArray[np.int64]) -> Any:
-        """The values of reset info entry ``key`` (``cspr_env.reset_info``) of ``robots``: a
-        list of objects, an array of their rows, or one number for all."""
-        sim, p = self._sim, self.params
-        if key == "reference_name":
-            return [sim.references[i].name for i in robots.tolist()]  # type: ignore[union-attr]
-        if key == "true_params":
-            return [sim.true_params[i] for i in robots.tolist()]
-        if key in _RESET_NUMBERS:
-            return {"tension_min": p.tension_min, "tension_max": p.tension_max, "time": 0.0}[key]
-        if key == "tensions":
-            return sim.tensions[robots]
-        return sim.state[robots][:, _RESET_STATE_COLUMNS[key]]
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
@@ -266,25 +264,32 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             seeds = list(seed)
         else:
             raise ValueError(f"seed must be None, an int or a list of {n} seeds, got {seed!r}")
-        mask = np.ones(n, dtype=bool)
         if options is not None and "reset_mask" in options:
             mask = options["reset_mask"]
-            if not (isinstance(mask, np.ndarray) and mask.dtype == np.bool_ and mask.shape == (n,) and mask.any()):
+            if not (isinstance(mask, np.ndarray) and mask.dtype == np.bool_ and mask.shape == (n,)):
                 raise ValueError(f"options['reset_mask'] must be a ({n},) bool array with a True value, got {mask!r}")
+            robots = mask.nonzero()[0]  # np.flatnonzero without its Python
+            if not len(robots):
+                raise ValueError(f"options['reset_mask'] must be a ({n},) bool array with a True value, got {mask!r}")
+        else:
+            robots = np.arange(n)
         infos: dict[str, Any] = {}
-        robots = np.flatnonzero(mask)
-        for i in robots:
-            if seeds[i] is not None:
-                self._rngs[i], _ = seeding.np_random(seeds[i])
+        if seed is not None:
+            for i in robots.tolist():
+                if seeds[i] is not None:
+                    self._rngs[i], _ = seeding.np_random(seeds[i])
         self._reset_robots(robots, options)
         self._add_reset_infos(infos, robots)
-        self._autoreset[mask] = False
+        self._autoreset[robots] = False
         observed = self._sim.observe()
-        if self._obs is None or mask.all():
+        if self._obs is None or len(robots) == n:
             self._obs = observed
         else:
             self._obs = self._obs.copy()
-            self._obs[mask] = observed[mask]
+            if len(robots) == 1:
+                self._obs[robots[0]] = observed[robots[0]]
+            else:
+                self._obs[robots] = observed[robots]
         return self._obs.copy(), infos
 
     def step(
