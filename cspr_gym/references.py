@@ -360,7 +360,7 @@ class Reference(ABC):
         passed check is remembered for that workspace: the env's check of a path that was
         checked when it was drawn costs nothing.
         """
-        if self._inside_of == workspace:
+        if self._inside_of is workspace or self._inside_of == workspace:
             return
         low, high = workspace.low, workspace.high
         timed = None

@@ -341,7 +341,9 @@ def sample_training_path(
     raise ValueError(f"no {family} training path inside the workspace in {cfg.max_attempts} attempts")
 
 
-def training_path_pool(config: TrainingPathConfig, params: RobotParams | None = None) -> tuple[tuple[str, Reference], ...]:
+def training_path_pool(
+    config: TrainingPathConfig, params: RobotParams | None = None
+) -> tuple[tuple[str, Reference], ...]:
     """The pool of ``config.pool`` training paths: ``(family, reference)`` pairs drawn one after
     another by :func:`sample_training_path` from ``default_rng(config.pool_seed)`` (with the
     config's weights and box), built once per config and robot in a process and shared by every

@@ -26,8 +26,8 @@ from cspr_gym.training_paths import (
     MoveSequence,
     TrainingPathConfig,
     TrainingPaths,
-    evaluation_wrappers,
     VectorTrainingPaths,
+    evaluation_wrappers,
     sample_training_path,
     training_path_pool,
     validation_paths,
@@ -170,7 +170,9 @@ def test_a_pool_is_the_first_paths_of_its_seed_taken_by_the_robots_generator() -
     for (_, a), (_, b) in zip(pool, fresh, strict=True):
         assert a.name == b.name
         np.testing.assert_array_equal(a.path.vertices, b.path.vertices)
-        np.testing.assert_array_equal(a.sample(np.linspace(0.0, a.duration, 50))[0], b.sample(np.linspace(0.0, b.duration, 50))[0])
+        np.testing.assert_array_equal(
+            a.sample(np.linspace(0.0, a.duration, 50))[0], b.sample(np.linspace(0.0, b.duration, 50))[0]
+        )
     assert all(ref.keep_rows for _, ref in pool) and not fresh[0][1].keep_rows
     # one pool per config and robot in a process, whichever objects ask for it
     assert training_path_pool(TrainingPathConfig(steps=1.0, pool=5, pool_seed=11), RobotParams()) is pool

@@ -51,6 +51,7 @@ _RESET_INFO_ORDER = (
 )  # fmt: skip
 _RESET_NUMBERS = frozenset(("tension_min", "tension_max", "time"))
 _RESET_STATE_COLUMNS = {"position": slice(0, 3), "motor_angles": slice(6, 9), "motor_speeds": slice(9, 12)}
+_RESET_COLUMN_NAMES = ("position", "motor_angles", "motor_speeds", "tensions")
 #: The entries of a robot's reset info (:meth:`CSPRVectorEnv._add_reset_infos`): a step's entries
 #: of these names hold the values of the robots reset in it too, so they need masks of their own.
 RESET_INFO_NAMES = frozenset(_RESET_INFO_ORDER)
@@ -220,9 +221,13 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         n = self.num_envs
         sim, p = self._sim, self.params
         each = robots.tolist()
-        reset = self._nobody.copy()
-        reset[robots] = True
-        for key in _RESET_INFO_ORDER:
+        # the new entries are rows of two new arrays (one numpy call each instead of one an entry):
+        # their masks, and the (N, 3) float64 columns
+        at: int | NDArray[np.int64] = each[0] if len(each) == 1 else robots  # an int indexes faster
+        masks = np.zeros((len(_RESET_INFO_ORDER), n), dtype=bool)
+        masks[:, at] = True
+        columns = np.zeros((len(_RESET_COLUMN_NAMES), n, 3))
+        for k, key in enumerate(_RESET_INFO_ORDER):
             if key in infos:
                 continue
             if key == "reference_name" or key == "true_params":  # one object per robot
@@ -236,15 +241,12 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             elif key in _RESET_NUMBERS:  # one number for all
                 value = p.tension_min if key == "tension_min" else p.tension_max if key == "tension_max" else 0.0
                 array = _info_column(value, n)
-                array[robots] = value
+                array[at] = value
             else:  # rows of (N, 3) float64 columns
                 rows = sim.tensions if key == "tensions" else sim.state[:, _RESET_STATE_COLUMNS[key]]
-                array = np.zeros((n, 3))
-                if len(each) == 1:
-                    array[each[0]] = rows[each[0]]
-                else:
-                    array[robots] = rows[robots]
-            infos[key], infos[f"_{key}"] = array, reset.copy()
+                array = columns[_RESET_COLUMN_NAMES.index(key)]
+                array[at] = rows[at]
+            infos[key], infos[f"_{key}"] = array, masks[k]
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
