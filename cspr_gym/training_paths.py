@@ -455,8 +455,9 @@ class VectorTrainingPaths(gym.vector.VectorWrapper):
     gives robot i ``s + i``, as the vector env seeds it), so robot i draws the paths that a
     :class:`TrainingPaths` around a single env reset with that seed draws, autoresets included.
     ``infos["training_family"]`` (with its mask) names the families of the robots that reset.
-    Each robot that resets is reset on its own, with its own path (autoresets are rare: one per
-    episode). Arguments: those of :class:`TrainingPaths`.
+    The robots that reset are reset in one call of a :class:`~cspr_gym.envs.CSPRVectorEnv`, each
+    on its own path (``options={"reference": [...]}``); around another vector env, one after another.
+    Arguments: those of :class:`TrainingPaths`.
     """
 
     def __init__(self, env: gym.vector.VectorEnv[Any, Any, Any], **weights: float) -> None:
@@ -489,26 +490,37 @@ class VectorTrainingPaths(gym.vector.VectorWrapper):
         obs: Any = None
         infos: dict[str, Any] = {}
         robots = np.flatnonzero(self._mask(opts)).tolist()
-        alone = len(robots) == 1 and type(self.env) is CSPRVectorEnv  # its reset infos hold robot i's entries only
+        if type(self.env) is CSPRVectorEnv:  # every robot on its own path in one reset
+            references: list[Reference | None] = [None] * self.num_envs
+            for i in robots:
+                references[i] = self._draw(i, seeds[i], nominal)
+            mask = self._mask(opts)
+            obs, infos = self.env.reset(seed=seeds, options={"reference": references, "reset_mask": mask})  # type: ignore[arg-type]
+            return obs, self._with_families(infos, mask)
         for i in robots:
-            rng = self._rngs[i]
-            if seeds[i] is not None or rng is None:
-                rng = self._rngs[i] = np.random.default_rng(seeds[i])
-            self.families[i], reference = sample_training_path(rng, nominal, self.config)
+            reference = self._draw(i, seeds[i], nominal)
             one = np.zeros(self.num_envs, dtype=bool)
             one[i] = True
             only = [s if k == i else None for k, s in enumerate(seeds)]
             # a seed per robot, as the vector env takes them
             obs, robot_infos = self.env.reset(seed=only, options={"reference": reference, "reset_mask": one})  # type: ignore[arg-type]
-            if alone:  # in new arrays: what the merge would copy
-                infos = robot_infos
-            else:
-                _merge_row(infos, robot_infos, i)
+            _merge_row(infos, robot_infos, i)
+        return obs, self._with_families(infos, self._mask(opts))
+
+    def _draw(self, i: int, seed: int | None, nominal: Any) -> Reference:
+        """Robot i's next training path (its generator seeded with ``seed`` if given or new)."""
+        rng = self._rngs[i]
+        if seed is not None or rng is None:
+            rng = self._rngs[i] = np.random.default_rng(seed)
+        self.families[i], reference = sample_training_path(rng, nominal, self.config)
+        return reference
+
+    def _with_families(self, infos: dict[str, Any], mask: NDArray[np.bool_]) -> dict[str, Any]:
         families = np.full(self.num_envs, None, dtype=object)
         families[:] = self.families
         infos["training_family"] = families
-        infos["_training_family"] = self._mask(opts).copy()
-        return obs, infos
+        infos["_training_family"] = mask.copy()
+        return infos
 
     def _mask(self, options: dict[str, Any]) -> NDArray[np.bool_]:
         mask = options.get("reset_mask")

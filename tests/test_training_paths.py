@@ -358,6 +358,8 @@ def test_bench_times_a_training_path_on_reset() -> None:
     assert draw > 0 and reset > 0 and set_up == 0.0
     draw, reset, set_up = bench.training_path_us(3, 1, seed=0, pool=2)
     assert draw > 0 and reset > 0 and set_up > 0.0
+    rate, resets = bench.training_paths_vector_steps_per_s(3, 2, 1, 0, pool=2)
+    assert rate > 0 and resets >= 0
     record = {
         "machine": {"cpu_count": 2, "load_average_before": [1.0], "load_average_after": [1.0]},
         **{"env_steps_per_s": 1e5, "env_step_us": 10.0, "pendulum_steps_per_s": 1e5, "pendulum_step_us": 10.0},

@@ -707,6 +707,35 @@ def test_reset_robots_at_once_is_reset_robot_after_robot() -> None:
         np.testing.assert_array_equal(x, y)
 
 
+def test_a_list_of_references_resets_each_robot_on_its_own_path_in_one_call() -> None:
+    # options["reference"] as a list: robot i on entry i (None where it is not reset), the same
+    # bits as resetting the robots one after another on their own references
+    kwargs = {"reference": SHORT, **scenario_env_kwargs("randomized")}
+    at_once, one_by_one = CSPRVectorEnv(4, **kwargs), CSPRVectorEnv(4, **kwargs)
+    for e in (at_once, one_by_one):
+        e.reset(seed=3)
+    references = [make_reference("random-1"), None, "line", "random"]
+    mask = np.array([True, False, True, True])
+    obs, infos = at_once.reset(seed=[None, None, 7, None], options={"reference": references, "reset_mask": mask})
+    for i in (0, 2, 3):
+        alone = np.arange(4) == i
+        seeds = [7 if k == i == 2 else None for k in range(4)]
+        obs_1, infos_1 = one_by_one.reset(seed=seeds, options={"reference": references[i], "reset_mask": alone})
+        assert infos["reference_name"][i] == infos_1["reference_name"][i]
+        np.testing.assert_array_equal(infos["position"][i], infos_1["position"][i])
+    assert obs.tobytes() == obs_1.tobytes() and infos["_reference_name"].tolist() == mask.tolist()
+    assert [r.name for r in at_once.references] == [r.name for r in one_by_one.references]  # type: ignore[union-attr]
+    assert at_once.references[0].name == "random-1" and at_once.references[2].name == "line"  # type: ignore[union-attr]
+    for name in ("_floats", "_ints", "slack"):
+        assert getattr(at_once._sim, name).tobytes() == getattr(one_by_one._sim, name).tobytes(), name
+    actions = np.full((4, 3), 0.2, dtype=np.float32)
+    assert at_once.step(actions)[0].tobytes() == one_by_one.step(actions)[0].tobytes()
+    with pytest.raises(
+        ValueError, match=r"options\['reference'\] as a list needs one reference per robot \(4\), got 2"
+    ):
+        at_once.reset(options={"reference": ["line", "circle"]})
+
+
 def test_returned_arrays_never_change_under_a_caller_who_keeps_them() -> None:
     # Gymnasium users keep observations and infos: a later step (with resets or without) must not
     # write into anything an earlier step returned, shared masks included (they are read-only)

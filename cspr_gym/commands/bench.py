@@ -54,6 +54,8 @@ BUDGET_S = RobotParams().control_period
 TRAIN_HYPERPARAMS = "ppo.yml"
 #: The pool of the pooled training-path measurement (``TrainingPaths(pool=...)``).
 POOL_SIZE = 256
+#: Steps of the training envs before their measurement (``--paths-vector-size``).
+PATHS_WARM_UP = 600
 #: The targets the report prints next to each figure: (comparison, value).
 TARGETS: dict[str, tuple[str, float]] = {
     "env_vs_pendulum": (">=", 1.5),
@@ -97,6 +99,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         default=8192,
         help="env-steps of each PPO learn (CSPR-v0 and Pendulum-v1), rounded up to whole rollouts; "
         "0 skips the training measurement (default: 8192, two rollouts)",
+    )
+    p.add_argument(
+        "--paths-vector-size",
+        type=int,
+        default=0,
+        help="also step the native SB3 training envs of N robots on random training paths, new ones and "
+        "from a pool (TrainingPaths and the shipped agent's bounded PD law at zero action), 400 steps "
+        "after 600; 0 skips it (default)",
     )
     p.add_argument(
         "--train-vec-env",
@@ -310,6 +320,45 @@ def training_path_us(count: int, repeats: int, seed: int, pool: int = 0) -> tupl
     return 1e6 * draw / count, 1e6 * reset / count, set_up
 
 
+def training_paths_vector_steps_per_s(
+    num_envs: int, steps: int, repeats: int, seed: int, pool: int
+) -> tuple[float, float]:
+    """Robot-steps/s (physics steps) of the native SB3 envs of ``cspr train --vec-env native`` with
+    ``num_envs`` robots, the shipped agent's ``TrainingPaths`` (with ``pool``) and its bounded PD law
+    (``BoundedResidualFeedback``) at zero action, so that the robots track their paths and reset
+    at their ends; best of ``repeats`` runs of ``steps`` steps after :data:`PATHS_WARM_UP` (by
+    then the episodes end at their steady rate: they last ~2-10 s, 200-1,000 steps). Also the
+    resets a step of the best run."""
+    from cspr_gym.commands.train import HYPERPARAMS_DIR, load_hyperparams, make_envs
+    from cspr_gym.wrappers import wrapper_specs
+
+    hp = load_hyperparams(HYPERPARAMS_DIR / TRAIN_HYPERPARAMS)
+    specs = dict(wrapper_specs(hp.get("env_wrapper")))
+    weights = specs["cspr_gym.training_paths.TrainingPaths"]
+    law = specs["cspr_gym.bounded_residual.BoundedResidualFeedback"]
+    env_kwargs = {"reference": "random", **dict(hp.get("env_kwargs") or {})}
+    wrappers = [
+        {"cspr_gym.training_paths.TrainingPaths": {**weights, "pool": pool}},
+        {"cspr_gym.bounded_residual.BoundedResidualFeedback": law},
+    ]
+    best, resets = 0.0, 0.0
+    for _ in range(repeats):
+        venv = make_envs(env_kwargs, wrappers, num_envs, seed, None, None, "native")
+        venv.reset()
+        action = np.zeros((num_envs, 3), dtype=np.float32)
+        for _ in range(PATHS_WARM_UP):
+            venv.step(action)
+        ended = 0
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            ended += int(venv.step(action)[2].sum())
+        rate = steps * num_envs * int(env_kwargs.get("frame_skip", 1)) / (time.perf_counter() - t0)
+        if rate > best:
+            best, resets = rate, ended / steps
+        venv.close()
+    return best, resets
+
+
 def controller_step_times(name: str, reference: str, max_steps: int | None, seed: int) -> np.ndarray:
     """Wall time (s) of each ``predict`` call of controller ``name`` over one closed-loop episode."""
     from cspr_gym.baselines.registry import controller_env_kwargs, make_controller
@@ -418,6 +467,15 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             pendulum_train_env_share=pendulum_share,
             train_vec_env=args.train_vec_env,
         )
+    paths_size = args.paths_vector_size
+    if not isinstance(paths_size, int) or paths_size < 0:
+        raise ValueError(f"--paths-vector-size must be an integer >= 0, got {paths_size!r}")
+    if paths_size > 0:
+        record["paths_vector_size"] = paths_size
+        for pool, key in ((0, "new"), (POOL_SIZE, "pool")):
+            rate, resets = training_paths_vector_steps_per_s(paths_size, 400, repeats, args.seed, pool)
+            record[f"paths_vector_steps_per_s_{key}"] = rate
+            record[f"paths_vector_resets_per_step_{key}"] = resets
     record["controller_reference"] = args.reference
     record["controllers_skipped"] = {}
     for name in [c for c in args.controllers.split(",") if c]:
@@ -500,6 +558,13 @@ def format_report(record: dict[str, Any]) -> str:
             f"{record['train_pool_reset_us']:,.1f} µs to reset (= {record['train_pool_vs_env_step']:.1f} CSPR-v0 "
             f"steps; the pool built once in {record['train_pool_set_up_s']:.2f} s)"
             + _target("train_pool_vs_env_step", record["train_pool_vs_env_step"])
+        )
+    if "paths_vector_size" in record:
+        n = record["paths_vector_size"]
+        lines.append(
+            f"training envs, N = {n:<5} {record['paths_vector_steps_per_s_new']:>12,.0f} robot-steps/s on new paths, "
+            f"{record['paths_vector_steps_per_s_pool']:,.0f} from the pool "
+            f"({record['paths_vector_resets_per_step_new']:.2f} resets a step)"
         )
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")

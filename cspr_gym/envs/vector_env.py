@@ -102,6 +102,12 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
     `reset(seed=s)` seeds robot i with `s + i` (a list gives one seed per robot), exactly as
     `SyncVectorEnv` seeds its sub-envs: robot i then follows the trajectory of `CSPREnv` reset
     with that seed, autoresets included (they continue robot i's generator).
+
+    ## Reset options
+
+    `reference` (a name, a `Reference` or `"random"`, for every robot reset) or a list of N of
+    them, robot i's at index i (an entry of a robot not in the mask is not read: None will do),
+    so that robots reset together on paths of their own in one call; `reset_mask` ((N,) bool).
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}  # noqa: RUF012 (as in VectorEnv)
@@ -208,8 +214,16 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
     ) -> None:
         """Start a new episode of each robot of ``robots`` (ascending); ``result``: the step they
         did not take (their rows become a reset robot's, see ``Simulation.reset_robots``)."""
-        rngs = [self._rng(i) for i in robots.tolist()]
-        references = [episode_reference(self.default_reference, options, rng, self.params) for rng in rngs]
+        each = robots.tolist()
+        rngs = [self._rng(i) for i in each]
+        chosen = None if options is None else options.get("reference")
+        if isinstance(chosen, (list, tuple)):  # robot i's at index i
+            references = [
+                episode_reference(self.default_reference, {"reference": chosen[i]}, rng, self.params)
+                for i, rng in zip(each, rngs, strict=True)
+            ]
+        else:
+            references = [episode_reference(self.default_reference, options, rng, self.params) for rng in rngs]
         self._sim.reset_robots(robots, references, rngs, result)
 
     def _add_reset_infos(self, infos: dict[str, Any], robots: NDArray[np.int64]) -> None:
@@ -254,7 +268,8 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         """Reset every robot, or those of ``options["reset_mask"]`` (Gymnasium vector API).
 
         ``seed``: None, an int (robot i gets ``seed + i``) or one seed per robot.
-        ``options``: ``reference`` (as for the single env) and ``reset_mask`` ((N,) bool).
+        ``options``: ``reference`` (as for the single env, or a list of N: robot i's at index i)
+        and ``reset_mask`` ((N,) bool).
         """
         n = self.num_envs
         check_options(options, ("reference", "reset_mask"))
@@ -275,6 +290,9 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
                 raise ValueError(f"options['reset_mask'] must be a ({n},) bool array with a True value, got {mask!r}")
         else:
             robots = np.arange(n)
+        chosen = None if options is None else options.get("reference")
+        if isinstance(chosen, (list, tuple)) and len(chosen) != n:
+            raise ValueError(f"options['reference'] as a list needs one reference per robot ({n}), got {len(chosen)}")
         infos: dict[str, Any] = {}
         if seed is not None:
             for i in robots.tolist():
