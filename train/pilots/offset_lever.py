@@ -12,6 +12,7 @@ the lever with a constant upward offset dz (no network) under three worlds:
 
     python train/pilots/offset_lever.py training 7          # both training worlds, 7 selection paths
     python train/pilots/offset_lever.py realistic           # random-7001..7003 and the four shapes
+    python train/pilots/offset_lever.py lever               # docs/rl.md's table: realistic, seed 0, dz to 0.3 mm
 """
 
 from __future__ import annotations
@@ -81,8 +82,14 @@ def main(argv: list[str]) -> None:
             gain = 100 * (1 - row[2] / row[0])
             cells = " ".join(f"{e:8.4f}" for e in row)
             print(f"  {name:28s} {cells}   0.1 mm: {gain:+.2f} %", flush=True)
+    elif mode == "lever":
+        offsets = (0.0, 1e-4, 2e-4, 3e-4)
+        print("realistic, contour RMS (mm), seed 0, dz = " + " ".join(f"{1e3 * dz:.1f} mm" for dz in offsets))
+        for name in ("random-3000001", "circle"):
+            cells = " ".join(f"{error(name, 'realistic', dz, (0,), coverage=False):8.3f}" for dz in offsets)
+            print(f"  {name:28s} {cells}", flush=True)
     else:
-        raise SystemExit(f"expected 'training' or 'realistic', got {mode!r}")
+        raise SystemExit(f"expected 'training', 'realistic' or 'lever', got {mode!r}")
 
 
 if __name__ == "__main__":
