@@ -655,12 +655,13 @@ def _encoder_velocity(
 
 @njit_noalloc
 def encoder_pose(
-    angles: FloatArray, speeds: FloatArray, params: FloatArray, n: int, pos: FloatArray, vel: FloatArray, w: FloatArray
+    angles: FloatArray, speeds: FloatArray, prm: FloatArray, n: int, pos: FloatArray, vel: FloatArray, w: FloatArray
 ) -> None:
     """Pose ``pos[n]`` (m) and velocity ``vel[n]`` (m/s) of robot n from its encoder angles
-    ``angles[n]`` (rad) and speeds ``speeds[n]`` (rad/s) (forward kinematics); ``w``: 5 scratch rows."""
-    _forward_kinematics(angles[n], params[n], pos[n])
-    _encoder_velocity(pos, n, speeds[n], params[n], vel, w)
+    ``angles[n]`` (rad) and speeds ``speeds[n]`` (rad/s) (forward kinematics) with the packed
+    parameters ``prm`` (:func:`pack_params`); ``w``: 5 scratch rows."""
+    _forward_kinematics(angles[n], prm, pos[n])
+    _encoder_velocity(pos, n, speeds[n], prm, vel, w)
 
 
 @njit
@@ -670,7 +671,7 @@ def encoder_pose_batch(
     """Pose and velocity of N robots from encoder angles and speeds (forward kinematics)."""
     w = np.empty((5, 3))
     for n in range(angles.shape[0]):
-        encoder_pose(angles, speeds, params, n, pos, vel, w)
+        encoder_pose(angles, speeds, params[n], n, pos, vel, w)
 
 
 # =========================================================================================
@@ -1015,18 +1016,20 @@ def load_block(
     states: FloatArray,
     torques: FloatArray,
     forces: FloatArray,
-    packed: FloatArray,
+    params: FloatArray,
+    rows: NDArray[np.int64],
     lo: int,
     nb: int,
 ) -> tuple[bool, bool]:
     """Robots ``lo`` to ``lo + nb - 1`` into the lanes of ``z``: state, torque (N·m), load
-    (:func:`_specific_load`) and parameters. Returns whether any of them has rigid cables, and
-    whether any has Coulomb friction."""
+    (:func:`_specific_load`) and parameters (robot n's are row ``rows[n]`` of ``params``, rows
+    of :func:`pack_params`). Returns whether any of them has rigid cables, and whether any has
+    Coulomb friction."""
     rigid = False
     coulomb = False
     for b in range(nb):
         n = lo + b
-        prm = packed[n]
+        prm = params[rows[n]]
         for j in range(N_STATE):
             z[Z_X + j, b] = states[n, j]
         load = _specific_load(forces[n], prm)
@@ -1228,7 +1231,8 @@ def _derivative_block(
     nb: int,
     rigid: bool,
     coulomb: bool,
-    packed: FloatArray,
+    params: FloatArray,
+    rows: NDArray[np.int64],
     lo: int,
     w: FloatArray,
     geometry: bool,
@@ -1236,7 +1240,8 @@ def _derivative_block(
 ) -> None:
     """:func:`_derivative_rows` of every lane: the derivative of state rows ``xr`` into rows
     ``dr`` with the candidates of row ``Z_CANDIDATE``, the tensions left in rows ``Z_TENSION``.
-    ``rigid``: some lane has rigid cables; ``packed``/``lo``: the lanes' parameters (friction).
+    ``rigid``: some lane has rigid cables; ``params``/``rows``/``lo``: the lanes' parameters (friction; lane b's
+    are ``params[rows[lo + b]]``).
     ``geometry``: the geometry of the position is in ``z`` already; ``matrix``: and the LCP's
     matrix K of it too (the cable enforcement's, at the same position: the same numbers)."""
     if not geometry:
@@ -1248,7 +1253,7 @@ def _derivative_block(
     if coulomb:
         for b in range(nb):
             for i in range(3):
-                z[Z_TAU + i, b] = z[Z_TORQUE + i, b] - _friction(i, z[xr + 9 + i, b], packed[lo + b])
+                z[Z_TAU + i, b] = z[Z_TORQUE + i, b] - _friction(i, z[xr + 9 + i, b], params[rows[lo + b]])
     vx, vy, vz = z[xr + 3], z[xr + 4], z[xr + 5]
     gx, gy, gz = z[Z_LOAD], z[Z_LOAD + 1], z[Z_LOAD + 2]
     if rigid:
@@ -1357,6 +1362,7 @@ def encoder_pose_block(
     angles: FloatArray,
     speeds: FloatArray,
     params: FloatArray,
+    rows: NDArray[np.int64],
     lo: int,
     nb: int,
     pos: FloatArray,
@@ -1364,10 +1370,11 @@ def encoder_pose_block(
 ) -> None:
     """:func:`encoder_pose` of robots ``lo`` to ``lo + nb - 1`` in the lanes of ``z`` (any
     contents; overwritten), with its operations lane by lane (the trilateration's choices as
-    selections, the velocity's system by :func:`_solve3`): the same bits."""
+    selections, the velocity's system by :func:`_solve3`): the same bits. Robot n's parameters
+    are row ``rows[n]`` of ``params``."""
     for b in range(nb):
         n = lo + b
-        prm = params[n]
+        prm = params[rows[n]]
         for i in range(3):
             z[Z_X + 6 + i, b] = angles[n, i]
             z[Z_X + 9 + i, b] = speeds[n, i]
@@ -1440,7 +1447,8 @@ def step_block(
     coulomb: bool,
     dt: float,
     substeps: int,
-    packed: FloatArray,
+    params: FloatArray,
+    rows: NDArray[np.int64],
     lo: int,
     w: FloatArray,
     known: bool,
@@ -1449,7 +1457,8 @@ def step_block(
     the tensions (N) at the end are left in rows ``Z_TENSION``, with the derivative there in
     ``Z_K1`` and the candidates in ``Z_CANDIDATE``. ``known``: they are there already from the
     call before for the same lanes, torques and loads (step_robot's ``known``, for each lane).
-    ``w`` is a scalar (WORK_ROWS, 3) scratch for the LCPs."""
+    ``params``/``rows``: the lanes' parameters, as for :func:`load_block`; ``w`` is a scalar
+    (WORK_ROWS, 3) scratch for the LCPs."""
     h = dt / substeps
     for k in range(substeps):
         if not (known and k == 0):
@@ -1457,16 +1466,16 @@ def step_block(
                 _geometry_block(z, Z_X, nb)
             _candidates_block(z, nb)
             # a later sub-step: the cable enforcement (rigid lanes) left K at this position too
-            _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, packed, lo, w, True, k > 0)
+            _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, params, rows, lo, w, True, k > 0)
         _carry(z, nb, h / 6.0, True)
         _add_stage(z, nb, Z_PROBE, Z_K1, 0.5 * h)
-        _derivative_block(z, Z_PROBE, Z_K2, nb, rigid, coulomb, packed, lo, w, False)
+        _derivative_block(z, Z_PROBE, Z_K2, nb, rigid, coulomb, params, rows, lo, w, False)
         _carry(z, nb, h / 3.0, False)
         _add_stage(z, nb, Z_PROBE, Z_K2, 0.5 * h)
-        _derivative_block(z, Z_PROBE, Z_K3, nb, rigid, coulomb, packed, lo, w, False)
+        _derivative_block(z, Z_PROBE, Z_K3, nb, rigid, coulomb, params, rows, lo, w, False)
         _carry(z, nb, h / 3.0, False)
         _add_stage(z, nb, Z_PROBE, Z_K3, h)
-        _derivative_block(z, Z_PROBE, Z_K4, nb, rigid, coulomb, packed, lo, w, False)
+        _derivative_block(z, Z_PROBE, Z_K4, nb, rigid, coulomb, params, rows, lo, w, False)
         _carry(z, nb, h / 6.0, False)
         weight = h / 6.0
         for j in range(N_STATE):
@@ -1478,4 +1487,4 @@ def step_block(
         else:
             _geometry_block(z, Z_X, nb)
     _candidates_block(z, nb)
-    _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, packed, lo, w, True, True)
+    _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, params, rows, lo, w, True, True)

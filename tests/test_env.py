@@ -537,7 +537,7 @@ def test_robot_arrays_are_views_of_the_packed_buffers_also_after_pickling() -> N
     env.step(np.zeros(3, np.float32))
     clone = pickle.loads(pickle.dumps(env))
     for sim in (env._sim, clone._sim):
-        for name in ("state", "torque", "tensions", "packed", "nominal_packed", "force"):
+        for name in ("state", "torque", "tensions", "param_table", "force"):
             assert np.shares_memory(getattr(sim, name), sim._floats), name
         assert np.shares_memory(sim.step_index, sim._ints)
         assert sim._fused_args[0] is sim._floats

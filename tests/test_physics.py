@@ -467,11 +467,14 @@ def test_step_batch_equals_single_steps() -> None:
 def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int) -> None:
     # the env steps robots physics.BLOCK at a time in SIMD lanes: the bits of step_robot, lane by
     # lane, for a last block that is not full, rigid and elastic cables and Coulomb friction mixed
-    # in one block, external forces, and torques that slacken and re-tauten the cables
+    # in one block, external forces, and torques that slacken and re-tauten the cables; each lane
+    # reads its robot's row of a parameter table (rows shared and in another order than the robots)
     kinds = [PARAMS, PARAMS.replace(cable_model="elastic"), PARAMS.replace(coulomb_friction=(0.02, 0.0, 0.01))]
     n = 2 * physics.BLOCK + 3
     params = [kinds[k % 3] for k in range(n)]
-    packed = np.array([physics.pack_params(prm) for prm in params])
+    table = np.array([physics.pack_params(prm) for prm in (PARAMS.replace(mass=9.0), *kinds[::-1])])
+    rows = np.array([3 - k % 3 for k in range(n)], dtype=np.int64)  # kinds[k % 3] is table row 3 - k % 3
+    packed = table[rows]
     rng = np.random.default_rng(15)
     starts = rng.uniform(-0.1, 0.1, (n, 3)) + np.array(POSES[0])
     hold = np.array([physics.holding_torques(q, prm) for q, prm in zip(starts, params, strict=True)])
@@ -495,9 +498,9 @@ def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int)
         slackened += int(slack.sum())
         for lo in range(0, n, physics.BLOCK):
             nb = min(physics.BLOCK, n - lo)
-            rigid, coulomb = physics.load_block(z, lanes, torques, forces, packed, lo, nb)
+            rigid, coulomb = physics.load_block(z, lanes, torques, forces, table, rows, lo, nb)
             for j in range(periods):
-                physics.step_block(z, nb, rigid, coulomb, 2e-3, substeps, packed, lo, w, j > 0)
+                physics.step_block(z, nb, rigid, coulomb, 2e-3, substeps, table, rows, lo, w, j > 0)
                 np.testing.assert_array_equal(
                     z[physics.Z_TENSION : physics.Z_TENSION + 3, :nb].T, expected[lo : lo + nb, j]
                 )
@@ -509,10 +512,12 @@ def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int)
 def test_encoder_pose_in_lanes_equals_encoder_pose() -> None:
     # the observation's forward kinematics over a block's lanes (physics.encoder_pose_block)
     # gives encoder_pose's bits: two robots, a last block that is not full, angles of slack
-    # cables whose lengths cannot meet (z^2 < 0), NaN
+    # cables whose lengths cannot meet (z^2 < 0), NaN; each lane reads its robot's row of a table
     robots = [PARAMS, PARAMS.replace(drum_radius=(0.03, 0.04, 0.05))]
     n = physics.BLOCK + 5
-    packed = np.array([physics.pack_params(robots[k % 2]) for k in range(n)])
+    table = np.array([physics.pack_params(prm) for prm in (PARAMS.replace(mass=9.0), robots[1], robots[0])])
+    rows = np.array([2 - k % 2 for k in range(n)], dtype=np.int64)  # robots[k % 2] is table row 2 - k % 2
+    packed = table[rows]
     rng = np.random.default_rng(9)
     starts = rng.uniform(-0.3, 0.3, (n, 3)) + np.array(POSES[1])
     states = np.array([physics.initial_state(q, robots[k % 2]) for k, q in enumerate(starts)])
@@ -522,11 +527,11 @@ def test_encoder_pose_in_lanes_equals_encoder_pose() -> None:
     expected_p, expected_v = np.empty((n, 3)), np.empty((n, 3))
     w = np.empty((physics.WORK_ROWS, 3))
     for k in range(n):
-        physics.encoder_pose(angles, speeds, packed, k, expected_p, expected_v, w)
+        physics.encoder_pose(angles, speeds, packed[k], k, expected_p, expected_v, w)
     pos, vel = np.full((n, 3), np.inf), np.full((n, 3), np.inf)
     z = np.full((physics.BLOCK_ROWS, physics.BLOCK), np.nan)
     for lo in range(0, n, physics.BLOCK):
-        physics.encoder_pose_block(z, angles, speeds, packed, lo, min(physics.BLOCK, n - lo), pos, vel)
+        physics.encoder_pose_block(z, angles, speeds, table, rows, lo, min(physics.BLOCK, n - lo), pos, vel)
     np.testing.assert_array_equal(pos.view(np.int64), expected_p.view(np.int64))
     np.testing.assert_array_equal(vel.view(np.int64), expected_v.view(np.int64))
     no_meeting = [k for k in range(n) if not physics._forward_kinematics(angles[k], packed[k], np.empty(3))]

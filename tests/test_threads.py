@@ -119,3 +119,29 @@ def test_thread_scratch_blocks_are_apart() -> None:
     a = thread_scratch(3, 5, 3)
     assert a.flags.c_contiguous and a.shape[1] >= 5
     assert a.strides[0] - 5 * 3 * 8 >= 128
+
+
+def test_one_delayed_step_in_the_first_measurements_does_not_decide() -> None:
+    # another process delays one of parallel's first counted steps (or of a probe's): the
+    # figures are medians of the last steps, so the choice stays parallel from the start
+    cost = {True: 0.5e-3, False: 1.0e-3}
+    for delayed in range(ThreadChoice.WARM_UP, ThreadChoice.FIRST_PROBE + 8):
+        choice = ThreadChoice(parallel=True, adaptive=True)
+        modes = _run_with(choice, 600, lambda par, run, k=delayed: 20e-3 if run == k else cost[par])
+        assert sum(modes) > 0.95 * len(modes), delayed
+        assert choice.averages() == {"parallel": 0.5e-3, "one_thread": 1.0e-3}, delayed
+
+
+def test_after_a_stall_parallel_is_probed_again_soon_when_it_had_held_long() -> None:
+    # parallel held for many probes (their intervals grown long), then a core was busy for a
+    # moment (two stalled steps): one thread, and parallel again after PROBE_MIN steps or so,
+    # not after the long interval
+    choice = ThreadChoice(parallel=True, adaptive=True)
+    _run(choice, 3000, {True: 0.5e-3, False: 1.0e-3})
+    assert choice.parallel and choice._interval > 8 * ThreadChoice.PROBE_MIN
+    for _ in range(2):
+        choice.begin_step()
+        choice.add(10e-3)
+    modes = _run(choice, 3 * ThreadChoice.PROBE_MIN, {True: 0.5e-3, False: 1.0e-3})
+    assert 0 < modes.index(True) <= ThreadChoice.PROBE_MIN + 1
+    assert sum(modes) >= len(modes) - ThreadChoice.PROBE_MIN - 2 * (ThreadChoice.PROBE_STEPS + 2)

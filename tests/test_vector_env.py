@@ -757,3 +757,69 @@ def test_returned_arrays_never_change_under_a_caller_who_keeps_them() -> None:
             if key.startswith("_") and not value.flags.writeable:  # a mask shared by entries or steps
                 with pytest.raises(ValueError, match="read-only"):
                     value[0] = not value[0]
+
+
+def test_randomized_robots_step_with_their_episodes_row_of_the_parameter_table() -> None:
+    # without per-period hooks a randomized robot's true robot is its own row of the parameter
+    # table, written anew at each of its resets (and only then); the nominal robot (the
+    # encoders') is another row; across autoresets the vector env gives the single envs' numbers
+    # (which read their rows alike: the next test checks the rows' numbers against step_robot)
+    from cspr_gym.envs import kernels
+
+    kwargs = {"reference": SHORT, "frame_skip": 2, **_RANDOMIZED_ONLY}
+    _, resets = _run_both(kwargs, 3, 100, seed=9, actions=_actions(100, 3, seed=2, scale=1.0))
+    assert resets >= 3
+    env = CSPRVectorEnv(3, **kwargs)
+    env.reset(seed=9)
+    sim, first = env._sim, list(env._sim.true_params)
+    for _ in range(2):
+        assert list(sim._param_row) == [kernels.OWN_ROWS + i for i in range(3)]
+        packed = np.array([physics.pack_params(p) for p in sim.true_params])
+        np.testing.assert_array_equal(sim.param_table[sim._param_row], packed)
+        np.testing.assert_array_equal(sim.param_table[kernels.NOMINAL_ROW], physics.pack_params(sim.config.nominal))
+        assert len(set(sim.true_params) | {sim.config.params, sim.config.nominal}) == 5
+        env.reset(options={"reset_mask": np.array([True, False, True])})
+    assert sim.true_params[1] is first[1] and sim.true_params[0] != first[0] and sim.true_params[2] != first[2]
+
+
+@pytest.mark.parametrize("num_threads", [1, 2])
+def test_each_robot_steps_with_its_row_of_the_parameter_table(num_threads: int) -> None:
+    # white box: robots that share the true robot's row, robots with their own rows and one that
+    # reads another robot's row, in a full block of SIMD lanes and a last block of two (stepped
+    # one by one); each robot's step must be physics.step_robot's with the parameters of its row,
+    # its observed pose encoder_pose's with the nominal robot's
+    from cspr_gym.envs import kernels
+
+    config = CSPRVectorEnv(1, frame_skip=2, **_RANDOMIZED_ONLY).config
+    n = physics.BLOCK + 2
+    sim = Simulation(config, n, num_threads=num_threads)
+    rng = np.random.default_rng(3)
+    for i in range(n):
+        sim.reset_robot(i, make_reference("circle"), rng)
+    sim._param_row[::3] = kernels.SHARED_ROW
+    sim._param_row[1] = sim._param_row[n - 1]
+    table, rows = sim.param_table.copy(), sim._param_row.copy()
+    assert len({tuple(row) for row in table[rows]}) == n - n // 3 - 1 > 2
+    nominal = physics.pack_params(config.nominal)
+    w, s = np.empty((physics.WORK_ROWS, 3)), np.empty((physics.N_STAGES, physics.N_STATE))
+    tensions, slack = np.empty((n, 3)), np.empty((n, 3), dtype=bool)
+    for a in _actions(4, n, seed=8, scale=0.3):
+        expected = sim.state.copy()
+        commanded = np.clip(a.astype(np.float64), -config.params.motor_torque_limit, config.params.motor_torque_limit)
+        for k in range(n):
+            known = -1
+            for _ in range(config.frame_skip):
+                known = physics.step_robot(
+                    expected, k, commanded[k], np.zeros(3), table[rows[k]], config.params.control_period,
+                    config.physics_substeps, tensions, slack, w, s, known,
+                )  # fmt: skip
+        sim.step(a)
+        np.testing.assert_array_equal(sim.state, expected)
+        np.testing.assert_array_equal(sim.tensions, tensions)
+        pos, vel = np.empty((n, 3)), np.empty((n, 3))
+        for k in range(n):
+            physics.encoder_pose(expected[:, 6:9], expected[:, 9:12], nominal, k, pos, vel, w)
+        obs = sim.observe()
+        assert not sim.observation_clipped.any()
+        np.testing.assert_array_equal(obs[:, :6], np.hstack([pos, vel]).astype(np.float32))
+    np.testing.assert_array_equal(sim._param_row, rows)

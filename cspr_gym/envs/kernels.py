@@ -126,7 +126,8 @@ def _advance_robot(
     state: FloatArray,
     acting: FloatArray,
     force: FloatArray,
-    packed: FloatArray,
+    params: FloatArray,
+    rows: NDArray[np.int64],
     dt: float,
     substeps: int,
     periods: int,
@@ -141,8 +142,9 @@ def _advance_robot(
 ) -> None:
     """:func:`advance` of robot n alone, with :func:`physics.step_robot` (scratch ``w``, ``s``)."""
     known = -1  # later periods reuse the derivative the last one ended with (same torque and force)
+    prm = params[rows[n]]
     for _ in range(periods):
-        known = physics.step_robot(state, n, acting[n], force[n], packed[n], dt, substeps, tensions, slack, w, s, known)
+        known = physics.step_robot(state, n, acting[n], force[n], prm, dt, substeps, tensions, slack, w, s, known)
         _accumulate(n, tensions, slack, t_min, t_max, out, flags)
 
 
@@ -166,7 +168,8 @@ def advance(
     state: FloatArray,
     acting: FloatArray,
     force: FloatArray,
-    packed: FloatArray,
+    params: FloatArray,
+    rows: NDArray[np.int64],
     dt: float,
     substeps: int,
     periods: int,
@@ -180,7 +183,8 @@ def advance(
     stages: FloatArray,
 ) -> None:
     """``periods`` control periods of ``dt`` (s) of robots ``lo`` to ``hi - 1`` under held motor
-    torques ``acting`` (N·m) and external forces ``force`` (N) (:func:`physics.step_robot`); the
+    torques ``acting`` (N·m) and external forces ``force`` (N) (:func:`physics.step_robot`), robot
+    n's true robot being row ``rows[n]`` of the parameter table ``params``; the
     worst tension violation (N outside [t_min, t_max]) and any slack are accumulated in ``out``/``flags``.
     ``work[thread]`` (WORK_ROWS, 3) and ``stages[thread]`` (BLOCK_ROWS, BLOCK) are this thread's
     scratch: the robots are stepped physics.BLOCK at a time in SIMD lanes
@@ -198,7 +202,8 @@ def advance(
                     state,
                     acting,
                     force,
-                    packed,
+                    params,
+                    rows,
                     dt,
                     substeps,
                     periods,
@@ -212,9 +217,9 @@ def advance(
                     s,
                 )
             continue
-        rigid, coulomb = physics.load_block(z, state, acting, force, packed, first, nb)
+        rigid, coulomb = physics.load_block(z, state, acting, force, params, rows, first, nb)
         for period in range(periods):  # later periods reuse the derivative the last one ended with
-            physics.step_block(z, nb, rigid, coulomb, dt, substeps, packed, first, w, period > 0)
+            physics.step_block(z, nb, rigid, coulomb, dt, substeps, params, rows, first, w, period > 0)
             for b in range(nb):
                 n = first + b
                 for i in range(3):
@@ -314,7 +319,8 @@ def observe(
     thread: int,
     angles: FloatArray,
     speeds: FloatArray,
-    nominal: FloatArray,
+    params: FloatArray,
+    nominal_rows: NDArray[np.int64],
     step_index: NDArray[np.int64],
     tables: FloatArray,
     table_start: NDArray[np.int64],
@@ -330,8 +336,9 @@ def observe(
 ) -> None:
     """The flat observations of robots ``lo`` to ``hi - 1`` (see ``observation_structure``): the
     pose from the encoder readings ``angles``/``speeds`` through the nominal robot's forward
-    kinematics, the readings, the reference now and its preview. A value outside the Box (e.g.
-    the forward kinematics of a slack cable's encoder) is clipped to it, NaN read as 0, and
+    kinematics (robot n's: row ``nominal_rows[n]`` of the parameter table ``params``), the
+    readings, the reference now and its preview. A value outside the Box (e.g. the forward
+    kinematics of a slack cable's encoder) is clipped to it, NaN read as 0, and
     ``clipped[n]`` says so. ``work[thread]`` and ``stages[thread]`` are this thread's scratch:
     the pose is computed physics.BLOCK robots at a time in SIMD lanes
     (:func:`physics.encoder_pose_block`, the numbers of :func:`physics.encoder_pose`), a block
@@ -342,9 +349,9 @@ def observe(
         nb = min(physics.BLOCK, hi - first)
         if nb < _FEW_LANES:
             for n in range(first, first + nb):
-                physics.encoder_pose(angles, speeds, nominal, n, pos, vel, w)
+                physics.encoder_pose(angles, speeds, params[nominal_rows[n]], n, pos, vel, w)
         else:
-            physics.encoder_pose_block(z, angles, speeds, nominal, first, nb, pos, vel)
+            physics.encoder_pose_block(z, angles, speeds, params, nominal_rows, first, nb, pos, vel)
     for n in range(lo, hi):
         clipped[n] = False
         row = table_start[n] + step_index[n]
@@ -389,10 +396,11 @@ _advance, _evaluate, _observe = _inlined(advance), _inlined(evaluate), _inlined(
 #: packed buffers instead of ~20 separate arrays: numba checks each array argument of a call in
 #: turn, which would cost more than the arithmetic of one robot's step. ``floats`` starts with
 #: :data:`N_SHARED_FLOATS` values shared by the robots (the ``C_*`` entries, the workspace box,
-#: the reward weights), then holds one (N, width) block per entry of :data:`FLOAT_BLOCKS`;
-#: ``ints`` starts with the :data:`N_SHARED_INTS` ``S_*`` settings, then one (N,) block per entry
-#: of :data:`INT_BLOCKS`. :func:`float_block` and :func:`int_block` are the views (the
-#: Simulation's arrays are such views, so both sides always see the same numbers).
+#: the reward weights), then holds one (N, width) block per entry of :data:`FLOAT_BLOCKS`, then
+#: the parameter table (:func:`param_table`); ``ints`` starts with the :data:`N_SHARED_INTS`
+#: ``S_*`` settings, then one (N,) block per entry of :data:`INT_BLOCKS`. :func:`float_block` and
+#: :func:`int_block` are the views (the Simulation's arrays are such views, so both sides always
+#: see the same numbers).
 C_TORQUE_LIMIT, C_CONTROL_PERIOD, C_TENSION_MIN, C_TENSION_MAX, C_AGENT_PERIOD = 0, 1, 2, 3, 4
 C_BOUNDS = 5  # the workspace box (low, high): 6 floats, m
 C_WEIGHTS = 11  # the reward weights (tracking, tension, torque change): 3 floats
@@ -405,25 +413,38 @@ FLOAT_BLOCKS = (
     ("previous", 3),  # those of the step before it
     ("force", 3),
     ("tensions", 3),
-    ("packed", physics.N_PARAMS),  # the true robot
-    ("nominal_packed", physics.N_PARAMS),  # the robot the encoders' forward kinematics uses
     ("encoder_position", 3),  # scratch of the observation's pose
     ("encoder_velocity", 3),
 )
-INT_BLOCKS = ("step_index", "n_steps", "table_start", "path_start", "path_vertices", "path_hint")
+#: ``param_row``: the row of the parameter table holding the robot's true robot;
+#: ``nominal_row``: the row of the robot the encoders' forward kinematics uses.
+INT_BLOCKS = (
+    "step_index", "n_steps", "table_start", "path_start", "path_vertices", "path_hint", "param_row", "nominal_row",
+)  # fmt: skip
 _FLOAT_WIDTHS = tuple(width for _, width in FLOAT_BLOCKS)
-B_STATE, B_TORQUE, B_PREVIOUS, B_FORCE, B_TENSIONS, B_PACKED, B_NOMINAL, B_POSITION, B_VELOCITY = range(9)
-I_STEP_INDEX, I_N_STEPS, I_TABLE_START, I_PATH_START, I_PATH_VERTICES, I_PATH_HINT = range(6)
+N_FLOAT_BLOCKS = len(FLOAT_BLOCKS)
+B_STATE, B_TORQUE, B_PREVIOUS, B_FORCE, B_TENSIONS, B_POSITION, B_VELOCITY = range(7)
+I_STEP_INDEX, I_N_STEPS, I_TABLE_START, I_PATH_START, I_PATH_VERTICES, I_PATH_HINT, I_PARAM_ROW, I_NOMINAL_ROW = range(
+    8
+)
+#: The rows of the parameter table (each :func:`physics.pack_params` of a robot): the nominal
+#: robot, the true robot that the robots share unless randomized, then (randomized) one row per
+#: robot from ``OWN_ROWS`` on (robot n's ``OWN_ROWS + n``). Robots that share their parameters
+#: read one row (it stays in the caches), instead of two rows each of the same numbers.
+NOMINAL_ROW, SHARED_ROW, OWN_ROWS = 0, 1, 2
 
 
-def packed_sizes(num_envs: int) -> tuple[int, int]:
-    """Lengths of the ``floats`` and ``ints`` buffers of ``num_envs`` robots."""
-    return N_SHARED_FLOATS + num_envs * sum(_FLOAT_WIDTHS), N_SHARED_INTS + num_envs * len(INT_BLOCKS)
+def packed_sizes(num_envs: int, param_rows: int) -> tuple[int, int]:
+    """Lengths of the ``floats`` and ``ints`` buffers of ``num_envs`` robots and a parameter
+    table of ``param_rows`` rows."""
+    floats = N_SHARED_FLOATS + num_envs * sum(_FLOAT_WIDTHS) + param_rows * physics.N_PARAMS
+    return floats, N_SHARED_INTS + num_envs * len(INT_BLOCKS)
 
 
 @njit_noalloc_using(physics)  # the widths come from physics (N_STATE, N_PARAMS): compiled anew when it changes
 def float_block_start(n: int, k: int) -> int:
-    """Where the block of entry k of :data:`FLOAT_BLOCKS` starts in a ``floats`` buffer of n robots."""
+    """Where the block of entry k of :data:`FLOAT_BLOCKS` starts in a ``floats`` buffer of n
+    robots (k = N_FLOAT_BLOCKS: where the parameter table starts)."""
     start = N_SHARED_FLOATS
     for j in range(k):
         start += n * _FLOAT_WIDTHS[j]
@@ -434,6 +455,13 @@ def float_block(floats: FloatArray, n: int, k: int) -> FloatArray:
     """The (n, width) block of entry k of :data:`FLOAT_BLOCKS` in a ``floats`` buffer of n robots (a view)."""
     start = float_block_start(n, k)
     return floats[start : start + n * _FLOAT_WIDTHS[k]].reshape(n, _FLOAT_WIDTHS[k])
+
+
+def param_table(floats: FloatArray, n: int) -> FloatArray:
+    """The parameter table (rows, N_PARAMS) at the end of a ``floats`` buffer of n robots (a
+    view; its rows: :data:`NOMINAL_ROW`, ...)."""
+    start = float_block_start(n, N_FLOAT_BLOCKS)
+    return floats[start:].reshape(-1, physics.N_PARAMS)
 
 
 def int_block(ints: NDArray[np.int64], n: int, k: int) -> NDArray[np.int64]:
@@ -494,10 +522,8 @@ def step_robots(
     force = floats[o : o + 3 * m].reshape((m, 3))
     o = float_block_start(m, B_TENSIONS)
     tensions = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, B_PACKED)
-    packed = floats[o : o + physics.N_PARAMS * m].reshape((m, physics.N_PARAMS))
-    o = float_block_start(m, B_NOMINAL)
-    nominal = floats[o : o + physics.N_PARAMS * m].reshape((m, physics.N_PARAMS))
+    o = float_block_start(m, N_FLOAT_BLOCKS)
+    params = floats[o:].reshape(((floats.shape[0] - o) // physics.N_PARAMS, physics.N_PARAMS))
     o = float_block_start(m, B_POSITION)
     position = floats[o : o + 3 * m].reshape((m, 3))
     o = float_block_start(m, B_VELOCITY)
@@ -508,6 +534,8 @@ def step_robots(
     path_start = ints[N_SHARED_INTS + m * I_PATH_START : N_SHARED_INTS + m * (I_PATH_START + 1)]
     path_vertices = ints[N_SHARED_INTS + m * I_PATH_VERTICES : N_SHARED_INTS + m * (I_PATH_VERTICES + 1)]
     path_hint = ints[N_SHARED_INTS + m * I_PATH_HINT : N_SHARED_INTS + m * (I_PATH_HINT + 1)]
+    param_row = ints[N_SHARED_INTS + m * I_PARAM_ROW : N_SHARED_INTS + m * (I_PARAM_ROW + 1)]
+    nominal_row = ints[N_SHARED_INTS + m * I_NOMINAL_ROW : N_SHARED_INTS + m * (I_NOMINAL_ROW + 1)]
     limit = floats[C_TORQUE_LIMIT]
     for n in range(lo, hi):
         for i in range(3):
@@ -529,7 +557,8 @@ def step_robots(
         state,
         torque,
         force,
-        packed,
+        params,
+        param_row,
         floats[C_CONTROL_PERIOD],
         ints[S_SUBSTEPS],
         ints[S_PERIODS],
@@ -572,7 +601,8 @@ def step_robots(
         thread,
         state[:, 6:9],
         state[:, 9:12],
-        nominal,
+        params,
+        nominal_row,
         step_index,
         tables,
         table_start,
@@ -649,8 +679,8 @@ def reset_robots(
     force = floats[o : o + 3 * m].reshape((m, 3))
     o = float_block_start(m, B_TENSIONS)
     tensions = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, B_NOMINAL)
-    nominal = floats[o : o + physics.N_PARAMS * m].reshape((m, physics.N_PARAMS))
+    o = float_block_start(m, N_FLOAT_BLOCKS)
+    params = floats[o:].reshape(((floats.shape[0] - o) // physics.N_PARAMS, physics.N_PARAMS))
     o = float_block_start(m, B_POSITION)
     position = floats[o : o + 3 * m].reshape((m, 3))
     o = float_block_start(m, B_VELOCITY)
@@ -661,6 +691,7 @@ def reset_robots(
     path_start = ints[N_SHARED_INTS + m * I_PATH_START : N_SHARED_INTS + m * (I_PATH_START + 1)]
     path_vertices = ints[N_SHARED_INTS + m * I_PATH_VERTICES : N_SHARED_INTS + m * (I_PATH_VERTICES + 1)]
     path_hint = ints[N_SHARED_INTS + m * I_PATH_HINT : N_SHARED_INTS + m * (I_PATH_HINT + 1)]
+    nominal_row = ints[N_SHARED_INTS + m * I_NOMINAL_ROW : N_SHARED_INTS + m * (I_NOMINAL_ROW + 1)]
     for j in range(robots.shape[0]):
         n = robots[j]
         table_start[n] = starts[j, R_TABLE_START]
@@ -685,7 +716,8 @@ def reset_robots(
                 0,
                 state[:, 6:9],
                 state[:, 9:12],
-                nominal,
+                params,
+                nominal_row,
                 step_index,
                 tables,
                 table_start,

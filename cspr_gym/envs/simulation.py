@@ -68,8 +68,11 @@ class Simulation:
         self.num_envs = num_envs
         p = config.params
         # Every robot's numbers live in two packed buffers (the one-call step takes them whole);
-        # state, torque, ... are views of their blocks (kernels.FLOAT_BLOCKS, INT_BLOCKS).
-        floats, ints = kernels.packed_sizes(num_envs)
+        # state, torque, ... are views of their blocks (kernels.FLOAT_BLOCKS, INT_BLOCKS). The
+        # parameters are rows of a table at the end of ``floats``: the nominal robot's, the true
+        # robot's that the robots share, and with randomization one row per robot.
+        own_rows = num_envs if config.randomization is not None else 0
+        floats, ints = kernels.packed_sizes(num_envs, kernels.OWN_ROWS + own_rows)
         self._floats = np.zeros(floats)
         self._ints = np.zeros(ints, dtype=np.int64)
         self._floats[kernels.C_TORQUE_LIMIT] = p.motor_torque_limit
@@ -89,7 +92,10 @@ class Simulation:
         self._ints[kernels.S_PREVIEW_STEPS] = config.preview_steps
         self._ints[kernels.S_PREVIEW_STRIDE] = config.preview_stride
         self._bind_views()
-        self.packed[:] = physics.pack_params(p)
+        self.param_table[kernels.NOMINAL_ROW] = physics.pack_params(config.nominal)
+        self.param_table[kernels.SHARED_ROW] = physics.pack_params(p)
+        self._param_row[:] = kernels.SHARED_ROW
+        self._nominal_row[:] = kernels.NOMINAL_ROW
         self.n_steps[:] = 1
         self.slack = np.zeros((num_envs, 3), dtype=bool)
         self.references: list[Reference | None] = [None] * num_envs
@@ -108,7 +114,6 @@ class Simulation:
         self._stages = thread_scratch(self.num_threads, physics.BLOCK_ROWS, physics.BLOCK)  # robots in SIMD lanes
         #: The true robot of each robot's current episode (``params`` unless randomized).
         self.true_params: list[RobotParams] = [p] * num_envs
-        self.nominal_packed[:] = physics.pack_params(config.nominal)
         self.sensors = None if config.sensors.ideal else EncoderSensors(config.sensors, num_envs, p.control_period)
         self._torque_line = DelayLine(num_envs, 3, config.torque_delay) if config.torque_delay > 0 else None
         self.disturbance = (
@@ -149,9 +154,12 @@ class Simulation:
         self._previous = block(self._floats, n, kernels.B_PREVIOUS)
         self.force = block(self._floats, n, kernels.B_FORCE)
         self.tensions = block(self._floats, n, kernels.B_TENSIONS)
-        self.packed = block(self._floats, n, kernels.B_PACKED)
-        #: The nominal robot, packed: the encoders' forward kinematics uses it, as a real controller would.
-        self.nominal_packed = block(self._floats, n, kernels.B_NOMINAL)
+        #: (rows, N_PARAMS): the packed parameters (``physics.pack_params``) of the nominal robot
+        #: (row ``kernels.NOMINAL_ROW``: the encoders' forward kinematics uses it, as a real
+        #: controller would), of the true robot the robots share (``SHARED_ROW``), and with
+        #: randomization each robot's own (``OWN_ROWS + i``); ``_param_row[i]``/``_nominal_row[i]``
+        #: are robot i's rows.
+        self.param_table = kernels.param_table(self._floats, n)
         self._pose = (block(self._floats, n, kernels.B_POSITION), block(self._floats, n, kernels.B_VELOCITY))
         self.step_index = int_block(self._ints, n, kernels.I_STEP_INDEX)
         self.n_steps = int_block(self._ints, n, kernels.I_N_STEPS)
@@ -159,6 +167,8 @@ class Simulation:
         self._path_start = int_block(self._ints, n, kernels.I_PATH_START)
         self._path_vertices = int_block(self._ints, n, kernels.I_PATH_VERTICES)
         self._path_hint = int_block(self._ints, n, kernels.I_PATH_HINT)
+        self._param_row = int_block(self._ints, n, kernels.I_PARAM_ROW)
+        self._nominal_row = int_block(self._ints, n, kernels.I_NOMINAL_ROW)
         self._bounds = self._floats[kernels.C_BOUNDS : kernels.C_BOUNDS + 6].reshape(2, 3)
         self._weights = self._floats[kernels.C_WEIGHTS : kernels.C_WEIGHTS + 3]
 
@@ -171,9 +181,9 @@ class Simulation:
         )  # fmt: skip
 
     _VIEWS = (
-        "state", "torque", "_previous", "force", "tensions", "packed", "nominal_packed", "_pose", "step_index",
-        "n_steps", "_table_start", "_path_start", "_path_vertices", "_path_hint", "_bounds", "_weights",
-        "_fused_args", "_entries", "_spares", "_observe_entry", "_reset_entry",
+        "state", "torque", "_previous", "force", "tensions", "param_table", "_pose", "step_index", "n_steps",
+        "_table_start", "_path_start", "_path_vertices", "_path_hint", "_param_row", "_nominal_row", "_bounds",
+        "_weights", "_fused_args", "_entries", "_spares", "_observe_entry", "_reset_entry",
     )  # fmt: skip
 
     def __getstate__(self) -> dict[str, Any]:
@@ -273,13 +283,16 @@ class Simulation:
         return blocks
 
     def _randomized(self, i: int, rng: np.random.Generator | None) -> RobotParams:
-        """A randomized true robot for robot i's new episode, drawn from ``rng`` (its packed row set)."""
+        """A randomized true robot for robot i's new episode, drawn from ``rng`` (packed into its
+        own row of the parameter table)."""
         cfg = self.config
         if rng is None:
             raise ValueError("domain randomization needs a random generator: pass rng (the env's np_random)")
         assert cfg.randomization is not None
         true = randomize_params(cfg.params, cfg.randomization, rng)
-        self.packed[i] = physics.pack_params(true)
+        row = kernels.OWN_ROWS + i
+        self.param_table[row] = physics.pack_params(true)
+        self._param_row[i] = row
         return true
 
     def _reset_in_python(
@@ -422,7 +435,8 @@ class Simulation:
         args = (
             angles,
             speeds,
-            self.nominal_packed,
+            self.param_table,
+            self._nominal_row,
             self.step_index,
             self._tables.data,
             self._table_start,
@@ -520,7 +534,8 @@ class Simulation:
                 self.state,
                 acting,
                 self.force,
-                self.packed,
+                self.param_table,
+                self._param_row,
                 p.control_period,
                 self._substeps,
                 1 if hooks else cfg.frame_skip,

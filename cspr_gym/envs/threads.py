@@ -71,29 +71,33 @@ class ThreadChoice:
     """One thread or all of a simulation's threads, whichever steps its robots faster.
 
     The kernel time of each step (``add``) is averaged for the current choice (exponential
-    average, weight ``SMOOTHING`` for the newest step; the first ``WARM_UP`` steps of a choice,
-    where its threads start, do not count). Now and then the other choice runs instead for
-    ``PROBE_STEPS`` steps (a probe), after one more step that does not count (threads that slept
-    wake up; ``WARM_UP`` steps for a choice not measured yet), and the probe's mean time replaces
-    that choice's older figure: after ``FIRST_PROBE`` steps, then at intervals that double from
-    ``PROBE_MIN`` to ``PROBE_MAX`` steps while the probes confirm the choice, and from
-    ``PROBE_MIN`` again when the choice changes. A probe that confirms the choice and was k times
-    slower puts the next one at least (``PROBE_STEPS`` + 1) · (k - 1) / ``OVERHEAD`` steps later,
-    so that probing costs at most that share of the time while k stays below about 80 (the
-    ``PROBE_MAX`` cap).
+    average, weight ``SMOOTHING`` for the newest step, of the median of its last ``RECENT``
+    steps: one step that another process delayed does not move it; until there are ``RECENT``
+    steps, their median is the figure; the first ``WARM_UP`` steps of a choice, where its threads
+    start, do not count). Now and then the other choice runs instead for ``PROBE_STEPS`` steps (a
+    probe), after one more step that does not count (threads that slept wake up; ``WARM_UP``
+    steps for a choice not measured yet), and the probe's median time replaces that choice's
+    older figure: after ``FIRST_PROBE`` steps, then at intervals that double from ``PROBE_MIN``
+    to ``PROBE_MAX`` steps while the probes confirm the choice, and from ``PROBE_MIN`` again when
+    the choice changes. A probe that confirms the choice and was k times slower puts the next one
+    at least (``PROBE_STEPS`` + 1) · (k - 1) / ``OVERHEAD`` steps later, so that probing costs at
+    most that share of the time while k stays below about 80 (the ``PROBE_MAX`` cap).
 
     The choice leans to one thread, whose worst case is mild: parallel is chosen only if it took
     less than ``MARGIN`` times one thread's time, and two of the last ``STALL_WINDOW`` parallel
     steps slower than ``STALL`` times one thread's time and by more than ``STALL_SECONDS`` (a
     thread waited for a core: that takes a time slice of the OS scheduler, milliseconds) go back
-    to one thread at once. One such step alone does not: a parallel step can stall now and then
-    even on an idle (virtual) machine.
+    to one thread at once, parallel being probed again ``PROBE_MIN`` steps later, then twice as
+    late after each such return that the probes since did not contradict (a core that stays
+    busy), from ``PROBE_MIN`` again once a probe of one thread confirmed parallel. One such step
+    alone does not: a parallel step can stall now and then even on an idle (virtual) machine.
     With ``adaptive=False`` the choice stays ``parallel``.
     """
 
     SMOOTHING = 0.1
+    RECENT = 3
     WARM_UP = 2
-    FIRST_PROBE = 4
+    FIRST_PROBE = 6
     PROBE_STEPS = 3
     PROBE_MIN = 16
     PROBE_MAX = 16384
@@ -109,14 +113,15 @@ class ThreadChoice:
         self.adaptive = adaptive and parallel
         self._preferred = parallel
         self._average: dict[bool, float | None] = {True: None, False: None}
+        self._recent: dict[bool, list[float]] = {True: [], False: []}  # the choice's last counted steps
         self._seen = {True: 0, False: 0}
         self._spent = 0.0
         self._timed = False
         self._interval = self.PROBE_MIN
         self._until_probe = self.FIRST_PROBE
         self._probe_left = 0
-        self._probe_sum = 0.0
-        self._probe_count = 0
+        self._probe_times: list[float] = []
+        self._stall_backoff = self.PROBE_MIN  # steps to the probe after a stall's return to one thread
         self._stalls = 0  # bit k: the k-th last parallel step stalled
         self._woke = False  # the current step is the first after a change of choice
         #: Steps begun, and those of them run in parallel.
@@ -150,11 +155,18 @@ class ThreadChoice:
             counted = self._seen[mode] > self.WARM_UP and not self._woke
             self._woke = False
             if counted and probing:
-                self._probe_sum += spent
-                self._probe_count += 1
+                self._probe_times.append(spent)
             elif counted:
+                recent = self._recent[mode]
+                recent.append(spent)
+                if len(recent) > self.RECENT:
+                    del recent[0]
+                typical = _median(recent)
                 old = self._average[mode]
-                self._average[mode] = spent if old is None else old + self.SMOOTHING * (spent - old)
+                if old is None or len(recent) < self.RECENT:
+                    self._average[mode] = typical
+                else:
+                    self._average[mode] = old + self.SMOOTHING * (typical - old)
                 one = self._average[False]
                 if mode and one is not None:
                     # a thread waited for a core (jitter is shorter)
@@ -163,7 +175,8 @@ class ThreadChoice:
                     if self._stalls.bit_count() >= 2:
                         self._preferred = False
                         self._stalls = 0
-                        self._interval = min(2 * self._interval, self.PROBE_MAX)
+                        self._interval = self._stall_backoff
+                        self._stall_backoff = min(2 * self._stall_backoff, self.PROBE_MAX)
                         self._until_probe = self._interval
                         self._switch(False)
                         return
@@ -171,8 +184,9 @@ class ThreadChoice:
             self._probe_left -= 1
             if self._probe_left > 0:
                 return
-            if self._probe_count:
-                self._average[mode] = self._probe_sum / self._probe_count
+            if self._probe_times:
+                self._average[mode] = _median(self._probe_times)
+                self._recent[mode] = self._probe_times[-self.RECENT :]  # what a return to it goes on from
             self._judge()
             self._until_probe = self._interval
             self._switch(self._preferred)
@@ -181,7 +195,7 @@ class ThreadChoice:
         if self._until_probe <= 0:
             other = not self._preferred
             self._probe_left = (1 if self._seen[other] > self.WARM_UP else self.WARM_UP) + self.PROBE_STEPS
-            self._probe_sum, self._probe_count = 0.0, 0
+            self._probe_times = []
             self._switch(other)
 
     def _switch(self, parallel: bool) -> None:
@@ -195,6 +209,8 @@ class ThreadChoice:
         if par is None or one is None:
             return
         parallel = par < self.MARGIN * one
+        if parallel and self._preferred:  # parallel held through a whole interval: no core kept busy
+            self._stall_backoff = self.PROBE_MIN
         if parallel == self._preferred:
             ratio = max(par, one) / max(min(par, one), 1e-12)
             spaced = math.ceil((self.PROBE_STEPS + 1) * (ratio - 1.0) / self.OVERHEAD)
@@ -202,3 +218,9 @@ class ThreadChoice:
         else:
             self._preferred = parallel
             self._interval = self.PROBE_MIN
+
+
+def _median(times: list[float]) -> float:
+    """The median of a few step times (the lower of the two middle ones for an even count)."""
+    ordered = sorted(times)
+    return ordered[(len(ordered) - 1) // 2]
