@@ -135,7 +135,7 @@ class Simulation:
         self._tension_bounds = (p.tension_min, p.tension_max)
         self._entries: dict[np.dtype[Any], Callable[..., bool]] = {}  # step_robots by action dtype
         self._spares: list[tuple[FloatArray, NDArray[np.bool_], NDArray[np.float32]]] = []  # step_one's arrays
-        self._observe_entry: Callable[..., None] | None = None  # observe's compiled form (_observe_stale)
+        self._observe_entry: Callable[..., None] | None = None  # observe's compiled form (observe, _observe_stale)
         self._reset_entry: Callable[..., None] | None = None  # kernels.reset_robots' compiled form
         # what reset_robots passes for no step results and no observation
         self._no_rows = (
@@ -399,7 +399,15 @@ class Simulation:
             return obs
         obs = np.empty((self.num_envs, self._obs_high.shape[0]), dtype=np.float32)
         self._clipped = np.empty(self.num_envs, dtype=np.bool_)
-        self._for_robots(observe, *self._observe_args(obs, self._clipped))
+        args = self._observe_args(obs, self._clipped)
+        threads = self.threads
+        if threads.parallel or threads.adaptive or self.sensors is not None:
+            self._for_robots(observe, *args)
+        elif self._observe_entry is not None:  # one thread, untimed: observe's compiled form, no dispatch
+            self._observe_entry(0, self.num_envs, 0, *args)
+        else:
+            observe(0, self.num_envs, 0, *args)
+            self._observe_entry = compiled_entry(observe, 0, self.num_envs, 0, *args)
         return obs
 
     def _observe_stale(self, obs: NDArray[np.float32]) -> None:

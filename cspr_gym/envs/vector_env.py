@@ -254,12 +254,11 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
                         array[i] = sim.true_params[i]
             elif key in _RESET_NUMBERS:  # one number for all
                 value = p.tension_min if key == "tension_min" else p.tension_max if key == "tension_max" else 0.0
-                array = _info_column(value, n)
+                array = np.zeros(n) if type(value) is float else _info_column(value, n)  # float64 for a float
                 array[at] = value
             else:  # rows of (N, 3) float64 columns
-                rows = sim.tensions if key == "tensions" else sim.state[:, _RESET_STATE_COLUMNS[key]]
                 array = columns[_RESET_COLUMN_NAMES.index(key)]
-                array[at] = rows[at]
+                array[at] = sim.tensions[at] if key == "tensions" else sim.state[at, _RESET_STATE_COLUMNS[key]]
             infos[key], infos[f"_{key}"] = array, masks[k]
 
     def reset(
