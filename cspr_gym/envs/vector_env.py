@@ -52,6 +52,7 @@ _RESET_INFO_ORDER = (
 _RESET_NUMBERS = frozenset(("tension_min", "tension_max", "time"))
 _RESET_STATE_COLUMNS = {"position": slice(0, 3), "motor_angles": slice(6, 9), "motor_speeds": slice(9, 12)}
 _RESET_COLUMN_NAMES = ("position", "motor_angles", "motor_speeds", "tensions")
+_RESET_COLUMNS_SET = frozenset(_RESET_COLUMN_NAMES)
 #: The entries of a robot's reset info (:meth:`CSPRVectorEnv._add_reset_infos`): a step's entries
 #: of these names hold the values of the robots reset in it too, so they need masks of their own.
 RESET_INFO_NAMES = frozenset(_RESET_INFO_ORDER)
@@ -238,12 +239,12 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         # the new entries are rows of two new arrays (one numpy call each instead of one an entry):
         # their masks, and the (N, 3) float64 columns
         at: int | NDArray[np.int64] = each[0] if len(each) == 1 else robots  # an int indexes faster
-        masks = np.zeros((len(_RESET_INFO_ORDER), n), dtype=bool)
+        # a step's entries (infos not empty) cover the others
+        missing = [key for key in _RESET_INFO_ORDER if key not in infos] if infos else _RESET_INFO_ORDER
+        masks = np.zeros((len(missing), n), dtype=bool)
         masks[:, at] = True
-        columns = np.zeros((len(_RESET_COLUMN_NAMES), n, 3))
-        for k, key in enumerate(_RESET_INFO_ORDER):
-            if key in infos:
-                continue
+        columns = np.zeros((len(_RESET_COLUMN_NAMES), n, 3)) if not _RESET_COLUMNS_SET.isdisjoint(missing) else None
+        for k, key in enumerate(missing):
             if key == "reference_name" or key == "true_params":  # one object per robot
                 array = np.empty(n, dtype=object)  # None for every robot
                 if key == "reference_name":
@@ -257,6 +258,7 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
                 array = np.zeros(n) if type(value) is float else _info_column(value, n)  # float64 for a float
                 array[at] = value
             else:  # rows of (N, 3) float64 columns
+                assert columns is not None
                 array = columns[_RESET_COLUMN_NAMES.index(key)]
                 array[at] = sim.tensions[at] if key == "tensions" else sim.state[at, _RESET_STATE_COLUMNS[key]]
             infos[key], infos[f"_{key}"] = array, masks[k]
