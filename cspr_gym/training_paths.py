@@ -152,7 +152,7 @@ class TrainingPathConfig:
     #: 0 (the default): a new path drawn at every reset. K > 0: every reset takes one of a pool of
     #: K paths of this distribution drawn once, path after path, from ``default_rng(pool_seed)``
     #: (:func:`training_path_pool`), the one taken drawn from the robot's generator; the envs keep a
-    #: pooled path's tables, so a reset on it builds nothing (docs/environment.md).
+    #: pooled path's tables, so a reset on it builds nothing (docs/rl.md, the training distribution).
     pool: int = 0
     #: The seed of the pool's paths (with ``pool`` > 0).
     pool_seed: int = 0
@@ -418,7 +418,8 @@ class TrainingPaths(gym.Wrapper[Any, Any, Any, Any]):
     """A new path of the training distribution at every reset (``options["reference"]``).
 
     Arguments: the family weights of :class:`TrainingPathConfig` (``smooth``, ``fast``,
-    ``curves``, ``steps``, ``moves``). The wrapper's generator is seeded at the first reset
+    ``curves``, ``steps``, ``moves``, ``top``), and ``pool``/``pool_seed`` to take the paths
+    from a seeded pool drawn once (:func:`training_path_pool`). The wrapper's generator is seeded at the first reset
     that gets a seed (SB3 seeds env i of a run with ``seed + i``), so the paths repeat with the
     run's seed; ``info["training_family"]`` names the family of the episode's path. A reset
     given its own ``options["reference"]`` keeps it. Place it directly around the env (or its
