@@ -470,6 +470,28 @@ def int_block(ints: NDArray[np.int64], n: int, k: int) -> NDArray[np.int64]:
     return ints[start : start + n]
 
 
+@njit_noalloc_using(physics, inline=True)
+def _float_rows(floats: FloatArray, m: int, k: int) -> FloatArray:
+    """:func:`float_block` inside a compiled kernel (compiled into it: a kernel without reference
+    counting can make a view but not receive one from a call)."""
+    start = float_block_start(m, k)
+    return floats[start : start + m * _FLOAT_WIDTHS[k]].reshape((m, _FLOAT_WIDTHS[k]))
+
+
+@njit_noalloc_using(physics, inline=True)
+def _param_rows(floats: FloatArray, m: int) -> FloatArray:
+    """:func:`param_table` inside a compiled kernel (as :func:`_float_rows`)."""
+    start = float_block_start(m, N_FLOAT_BLOCKS)
+    return floats[start:].reshape(((floats.shape[0] - start) // physics.N_PARAMS, physics.N_PARAMS))
+
+
+@njit_noalloc_using(inline=True)
+def _int_rows(ints: NDArray[np.int64], m: int, k: int) -> NDArray[np.int64]:
+    """:func:`int_block` inside a compiled kernel (as :func:`_float_rows`)."""
+    start = N_SHARED_INTS + m * k
+    return ints[start : start + m]
+
+
 @njit_noalloc_using(physics, references, layout)
 def step_robots(
     lo: int,
@@ -506,36 +528,27 @@ def step_robots(
         for i in range(3):
             if not math.isfinite(actions[3 * n + i]):
                 return False
-    # the blocks of the packed buffers (views: a compiled kernel without reference counting can
-    # make them but not return them, hence written out here)
+    # the blocks of the packed buffers (views, made in this kernel: _float_rows, _int_rows)
     m = actions.shape[0] // 3
     out = results.reshape((m, layout.N_STEP_FLOATS))
     flags = marks.reshape((m, layout.N_STEP_FLAGS))
     observations = obs.reshape((m, obs.size // m))
-    o = float_block_start(m, B_STATE)
-    state = floats[o : o + m * physics.N_STATE].reshape((m, physics.N_STATE))
-    o = float_block_start(m, B_TORQUE)
-    torque = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, B_PREVIOUS)
-    previous = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, B_FORCE)
-    force = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, B_TENSIONS)
-    tensions = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, N_FLOAT_BLOCKS)
-    params = floats[o:].reshape(((floats.shape[0] - o) // physics.N_PARAMS, physics.N_PARAMS))
-    o = float_block_start(m, B_POSITION)
-    position = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, B_VELOCITY)
-    velocity = floats[o : o + 3 * m].reshape((m, 3))
-    step_index = ints[N_SHARED_INTS + m * I_STEP_INDEX : N_SHARED_INTS + m * (I_STEP_INDEX + 1)]
-    n_steps = ints[N_SHARED_INTS + m * I_N_STEPS : N_SHARED_INTS + m * (I_N_STEPS + 1)]
-    table_start = ints[N_SHARED_INTS + m * I_TABLE_START : N_SHARED_INTS + m * (I_TABLE_START + 1)]
-    path_start = ints[N_SHARED_INTS + m * I_PATH_START : N_SHARED_INTS + m * (I_PATH_START + 1)]
-    path_vertices = ints[N_SHARED_INTS + m * I_PATH_VERTICES : N_SHARED_INTS + m * (I_PATH_VERTICES + 1)]
-    path_hint = ints[N_SHARED_INTS + m * I_PATH_HINT : N_SHARED_INTS + m * (I_PATH_HINT + 1)]
-    param_row = ints[N_SHARED_INTS + m * I_PARAM_ROW : N_SHARED_INTS + m * (I_PARAM_ROW + 1)]
-    nominal_row = ints[N_SHARED_INTS + m * I_NOMINAL_ROW : N_SHARED_INTS + m * (I_NOMINAL_ROW + 1)]
+    state = _float_rows(floats, m, B_STATE)
+    torque = _float_rows(floats, m, B_TORQUE)
+    previous = _float_rows(floats, m, B_PREVIOUS)
+    force = _float_rows(floats, m, B_FORCE)
+    tensions = _float_rows(floats, m, B_TENSIONS)
+    params = _param_rows(floats, m)
+    position = _float_rows(floats, m, B_POSITION)
+    velocity = _float_rows(floats, m, B_VELOCITY)
+    step_index = _int_rows(ints, m, I_STEP_INDEX)
+    n_steps = _int_rows(ints, m, I_N_STEPS)
+    table_start = _int_rows(ints, m, I_TABLE_START)
+    path_start = _int_rows(ints, m, I_PATH_START)
+    path_vertices = _int_rows(ints, m, I_PATH_VERTICES)
+    path_hint = _int_rows(ints, m, I_PATH_HINT)
+    param_row = _int_rows(ints, m, I_PARAM_ROW)
+    nominal_row = _int_rows(ints, m, I_NOMINAL_ROW)
     limit = floats[C_TORQUE_LIMIT]
     for n in range(lo, hi):
         for i in range(3):
@@ -671,27 +684,20 @@ def reset_robots(
     true encoder readings (:func:`observe`), its clipped flag into the ``observation_clipped``
     column of ``flags``."""
     m = (ints.shape[0] - N_SHARED_INTS) // len(INT_BLOCKS)
-    o = float_block_start(m, B_STATE)
-    state = floats[o : o + m * physics.N_STATE].reshape((m, physics.N_STATE))
-    o = float_block_start(m, B_TORQUE)
-    torque = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, B_FORCE)
-    force = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, B_TENSIONS)
-    tensions = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, N_FLOAT_BLOCKS)
-    params = floats[o:].reshape(((floats.shape[0] - o) // physics.N_PARAMS, physics.N_PARAMS))
-    o = float_block_start(m, B_POSITION)
-    position = floats[o : o + 3 * m].reshape((m, 3))
-    o = float_block_start(m, B_VELOCITY)
-    velocity = floats[o : o + 3 * m].reshape((m, 3))
-    step_index = ints[N_SHARED_INTS + m * I_STEP_INDEX : N_SHARED_INTS + m * (I_STEP_INDEX + 1)]
-    n_steps = ints[N_SHARED_INTS + m * I_N_STEPS : N_SHARED_INTS + m * (I_N_STEPS + 1)]
-    table_start = ints[N_SHARED_INTS + m * I_TABLE_START : N_SHARED_INTS + m * (I_TABLE_START + 1)]
-    path_start = ints[N_SHARED_INTS + m * I_PATH_START : N_SHARED_INTS + m * (I_PATH_START + 1)]
-    path_vertices = ints[N_SHARED_INTS + m * I_PATH_VERTICES : N_SHARED_INTS + m * (I_PATH_VERTICES + 1)]
-    path_hint = ints[N_SHARED_INTS + m * I_PATH_HINT : N_SHARED_INTS + m * (I_PATH_HINT + 1)]
-    nominal_row = ints[N_SHARED_INTS + m * I_NOMINAL_ROW : N_SHARED_INTS + m * (I_NOMINAL_ROW + 1)]
+    state = _float_rows(floats, m, B_STATE)
+    torque = _float_rows(floats, m, B_TORQUE)
+    force = _float_rows(floats, m, B_FORCE)
+    tensions = _float_rows(floats, m, B_TENSIONS)
+    params = _param_rows(floats, m)
+    position = _float_rows(floats, m, B_POSITION)
+    velocity = _float_rows(floats, m, B_VELOCITY)
+    step_index = _int_rows(ints, m, I_STEP_INDEX)
+    n_steps = _int_rows(ints, m, I_N_STEPS)
+    table_start = _int_rows(ints, m, I_TABLE_START)
+    path_start = _int_rows(ints, m, I_PATH_START)
+    path_vertices = _int_rows(ints, m, I_PATH_VERTICES)
+    path_hint = _int_rows(ints, m, I_PATH_HINT)
+    nominal_row = _int_rows(ints, m, I_NOMINAL_ROW)
     for j in range(robots.shape[0]):
         n = robots[j]
         table_start[n] = starts[j, R_TABLE_START]
