@@ -561,10 +561,11 @@ def test_one_call_step_writes_every_result_entry() -> None:
         results = np.full((3, N_FLOAT_ROWS, 3), np.nan if fill else 0.0)
         marks = np.full((3, N_FLAG_ROWS, 3), bool(fill))
         obs = np.full((3, sim._obs_high.shape[0]), np.nan if fill else 0.0, dtype=np.float32)
+        rewards, ends = np.full(3, np.nan if fill else 0.0), np.full((3, 3), bool(fill))
         assert kernels.step_robots(
-            0, 3, 0, _actions(1, 3, seed=7)[0].reshape(-1), *sim._fused_args, results, marks, obs
+            0, 3, 0, _actions(1, 3, seed=7)[0].reshape(-1), *sim._fused_args, results, marks, obs, rewards, ends
         )
-        runs.append((results, marks, obs))
+        runs.append((results, marks, obs, rewards, ends))
     for x, y in zip(*runs, strict=True):
         np.testing.assert_array_equal(x, y)
 
@@ -823,3 +824,29 @@ def test_each_robot_steps_with_its_row_of_the_parameter_table(num_threads: int) 
         assert not sim.observation_clipped.any()
         np.testing.assert_array_equal(obs[:, :6], np.hstack([pos, vel]).astype(np.float32))
     np.testing.assert_array_equal(sim._param_row, rows)
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"torque_delay": 1}], ids=["one_call", "hooks"])
+def test_step_results_rewards_and_ends_are_the_columns(kwargs: dict[str, Any]) -> None:
+    # the contiguous rewards and end flags a step gives (written by the one-call kernel, else
+    # copied) hold its columns' numbers; a robot reset after the step reads 0 and False there too
+    from cspr_gym.envs.layout import END_FLAGS
+
+    env = CSPRVectorEnv(5, reference=SHORT, **kwargs)
+    env.reset(seed=4)
+    sim = env._sim
+    seen_reset = False
+    for a in _actions(40, 5, seed=9):
+        result = sim.step(a)
+        ended = result["terminated"] | result["truncated"]
+        if ended.any():
+            robots = ended.nonzero()[0]
+            env._reset_robots(robots, None, result)
+            seen_reset = True
+        np.testing.assert_array_equal(result.rewards, result["reward"])
+        for k, name in enumerate(END_FLAGS[:2]):
+            np.testing.assert_array_equal(result.ends[k], result[name])
+        if not ended.any():
+            np.testing.assert_array_equal(result.ends[2], result["observation_clipped"])
+        sim.observe()
+    assert seen_reset

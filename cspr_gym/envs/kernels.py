@@ -509,6 +509,8 @@ def step_robots(
     results: FloatArray,
     marks: BoolArray,
     obs: NDArray[np.float32],
+    rewards: FloatArray,
+    ends: BoolArray,
 ) -> bool:
     """A whole agent step of robots ``lo`` to ``hi - 1`` in one call, when nothing happens between
     the control periods (no delays, disturbances or sensor models): :func:`command` (the
@@ -521,6 +523,9 @@ def step_robots(
     entry written (they need not be initialized; the padding is 0); ``obs`` is (N, D). For one
     robot they may also be (N_STEP_FLOATS / 3, 3), (N_STEP_FLAGS / 3, 3) and (D,), the arrays
     the single env returns.
+    ``rewards`` (N,) and ``ends`` (3, N) get the rewards and the flags of
+    :data:`~cspr_gym.envs.layout.END_FLAGS` (rows) again, contiguous: what a vector env returns
+    (gathered from the rows of ``results`` after the call, a pass over memory in Python).
     ``actions`` are the robots' (N, 3) torques flattened (robot n's at ``3n`` to ``3n + 2``).
     False, before anything moves, if an action is not finite.
     ``floats`` and ``ints`` are the packed buffers of all the robots (see :data:`FLOAT_BLOCKS`)."""
@@ -629,6 +634,11 @@ def step_robots(
         observations,
         flags[:, _CLIPPED],
     )
+    for n in range(lo, hi):  # the order of layout.END_FLAGS
+        rewards[n] = out[n, _REWARD]
+        ends[0, n] = flags[n, _TERMINATED]
+        ends[1, n] = flags[n, _TRUNCATED]
+        ends[2, n] = flags[n, _CLIPPED]
     return True
 
 

@@ -58,19 +58,33 @@ N_STEP_FLOATS, N_STEP_FLAGS = 3 * N_FLOAT_ROWS, 3 * N_FLAG_ROWS
 NOT_INFO = frozenset(("reward", "terminated", "truncated", "left_workspace", "non_finite", "observation_clipped"))
 
 
+#: The flags a step also gives as rows of one (3, N) array, :attr:`StepResult.ends`, in this order.
+END_FLAGS = ("terminated", "truncated", "observation_clipped")
+
+
 class StepResult:
     """Per-robot results of one agent step, as the compiled kernels wrote them.
 
     ``out`` (N, len) float64 with the columns of :data:`STEP_FLOATS`, ``flags`` (N, len) bool
     with those of :data:`STEP_FLAGS`. ``result[name]`` is a column: (N,) for a scalar, (N, 3)
-    for a vector. A new result is made every step, so its arrays are never overwritten.
+    for a vector. ``rewards`` (N,) and ``ends`` (3, N) (the flags of :data:`END_FLAGS` as rows)
+    hold the same numbers again, contiguous (the one-call step writes them; else they are copied
+    from the columns); for a robot reset after the step, reward 0, terminated and truncated
+    False, as in its rows of ``out`` and ``flags``, and observation_clipped still that of the
+    observation the step made. A new result is made every step, so its arrays are never overwritten.
     """
 
-    __slots__ = ("flags", "out")
+    __slots__ = ("ends", "flags", "out", "rewards")
 
-    def __init__(self, out: FloatArray, flags: BoolArray) -> None:
+    def __init__(
+        self, out: FloatArray, flags: BoolArray, rewards: FloatArray | None = None, ends: BoolArray | None = None
+    ) -> None:
         self.out = out
         self.flags = flags
+        self.rewards = out[:, STEP_FLOATS["reward"].start].copy() if rewards is None else rewards
+        if ends is None:
+            ends = np.ascontiguousarray(flags[:, [STEP_FLAGS[name].start for name in END_FLAGS]].T)
+        self.ends = ends
 
     def __getitem__(self, name: str) -> FloatArray | BoolArray:
         arr: FloatArray | BoolArray = self.out

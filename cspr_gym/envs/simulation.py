@@ -23,6 +23,7 @@ from cspr_gym.disturbances import ForceProfiles, randomize_params
 from cspr_gym.envs import kernels
 from cspr_gym.envs.kernels import IN_RANGES, advance, command, compiled_entry, evaluate, observe, step_robots
 from cspr_gym.envs.layout import (
+    END_FLAGS,
     N_FLAG_ROWS,
     N_FLOAT_ROWS,
     N_STEP_FLAGS,
@@ -135,6 +136,7 @@ class Simulation:
         self._tension_bounds = (p.tension_min, p.tension_max)
         self._entries: dict[np.dtype[Any], Callable[..., bool]] = {}  # step_robots by action dtype
         self._spares: list[tuple[FloatArray, NDArray[np.bool_], NDArray[np.float32]]] = []  # step_one's arrays
+        self._one_robot_ends = (np.empty(1), np.empty((len(END_FLAGS), 1), dtype=np.bool_))  # and its rewards, ends
         self._observe_entry: Callable[..., None] | None = None  # observe's compiled form (observe, _observe_stale)
         self._reset_entry: Callable[..., None] | None = None  # kernels.reset_robots' compiled form
         # what reset_robots passes for no step results and no observation
@@ -237,16 +239,28 @@ class Simulation:
         index = np.array(robots, dtype=np.int64)  # a new C-ordered array: the kept compiled form reads it
         each: list[int] = index.tolist()
         blocks = self._take_all_rows(each, references)
+        if result is not None:  # as reset_result_row leaves their rows of out and flags
+            result.rewards[index] = 0.0
+            result.ends[0, index] = False
+            result.ends[1, index] = False
         if self._hooks or not self.compiled_resets:
             self._reset_in_python(blocks, each, references, rngs, result)
             return
         starts, rows = [], []
+        # robots on the same reference and the nominal robot share their starts and state at rest
+        shared: dict[int, tuple[tuple[int, int, int, int], FloatArray]] = {}
         for (table, path), i, reference, rng in zip(blocks, each, references, rngs, strict=True):
-            true = cfg.params if cfg.randomization is None else self._randomized(i, rng)
-            self.true_params[i] = true
-            n_steps = max(round(reference.duration / cfg.agent_period), 1)
-            starts.append((table.start, path.start, reference.path.vertices.shape[0], n_steps))  # kernels.R_*
-            rows.append(self._at_rest_row(table.extra, true, reference.initial_position))
+            if cfg.randomization is None:
+                self.true_params[i] = cfg.params
+                both = shared.get(id(reference))
+                if both is None:
+                    both = shared[id(reference)] = self._starts_and_rest(table, path, reference, cfg.params)
+            else:
+                true = self._randomized(i, rng)
+                self.true_params[i] = true
+                both = self._starts_and_rest(table, path, reference, true)
+            starts.append(both[0])
+            rows.append(both[1])
         out, flags = (result.out, result.flags) if result is not None else self._no_rows[:2]
         obs = self._no_rows[2]
         if self._pending is not None:  # the step's observation stands for the others; these anew
@@ -262,6 +276,15 @@ class Simulation:
         else:
             kernel(*args)
 
+    def _starts_and_rest(
+        self, table: Any, path: Any, reference: Reference, true: RobotParams
+    ) -> tuple[tuple[int, int, int, int], FloatArray]:
+        """A robot's row of ``kernels.reset_robots``' ``starts`` (the ``kernels.R_*`` columns)
+        on ``reference`` (its blocks ``table`` and ``path``), and of its ``at_rest`` (robot ``true``)."""
+        n_steps = max(round(reference.duration / self.config.agent_period), 1)
+        start = (table.start, path.start, reference.path.vertices.shape[0], n_steps)
+        return start, self._at_rest_row(table.extra, true, reference.initial_position)
+
     #: Whether :meth:`reset_robots` writes the robots' numbers in one compiled call when it can
     #: (False: robot after robot in Python, as with per-period hooks; the same numbers).
     compiled_resets = True
@@ -269,7 +292,17 @@ class Simulation:
     def _take_all_rows(self, robots: list[int], references: Sequence[Reference]) -> list[tuple[Any, Any]]:
         """The blocks of the robots' new references (:meth:`_take_rows`), every robot's starts
         updated if blocks moved, and the kernels' arguments with the shared rows as they are now."""
-        blocks = [self._take_rows(i, reference) for i, reference in zip(robots, references, strict=True)]
+        blocks = []
+        kept: dict[int, tuple[Any, Any]] = {}  # the blocks of a reference that robots keep
+        current = self.references
+        for i, reference in zip(robots, references, strict=True):
+            if current[i] is reference:  # nothing changes: the blocks only
+                both = kept.get(id(reference))
+                if both is None:
+                    both = kept[id(reference)] = self._take_rows(i, reference)
+            else:
+                both = self._take_rows(i, reference)
+            blocks.append(both)
         layout = (self._tables.version, self._paths.version)
         if layout != self._layout:  # blocks moved: every robot's start
             self._layout = layout
@@ -591,28 +624,32 @@ class Simulation:
     def _step_in_one_call(self, actions: FloatArray) -> StepResult:
         """The whole agent step (and the observation after it) in one kernel call (no per-period hooks)."""
         n = self.num_envs
-        results, marks, obs = self._fused_step(actions)
+        results, marks, obs, rewards, ends = self._fused_step(actions)
         self._stale = []
         self._pending = (obs, marks)
-        return StepResult(results.reshape(n, N_STEP_FLOATS), marks.reshape(n, N_STEP_FLAGS))
+        return StepResult(results.reshape(n, N_STEP_FLOATS), marks.reshape(n, N_STEP_FLAGS), rewards, ends)
 
-    def _fused_step(self, actions: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.float32]]:
+    def _fused_step(
+        self, actions: FloatArray
+    ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.float32], FloatArray, NDArray[np.bool_]]:
         """:func:`~cspr_gym.envs.kernels.step_robots` on new result arrays: results and flags in
-        rows of 3 (see the kernel), the observation."""
+        rows of 3 (see the kernel), the observation, the rewards and the end flags' rows."""
         n = self.num_envs
         results = np.empty((n, N_FLOAT_ROWS, 3))  # the kernel writes every entry
         marks = np.empty((n, N_FLAG_ROWS, 3), dtype=np.bool_)
         obs = np.empty((n, self._obs_high.shape[0]), dtype=np.float32)
+        rewards = np.empty(n)
+        ends = np.empty((len(END_FLAGS), n), dtype=np.bool_)
         flat = actions if actions.ndim == 1 else actions.reshape(-1)
         threads = self.threads
         if threads.parallel or threads.adaptive or ParallelState.forbidden:
-            done = self._for_robots(step_robots, flat, *self._fused_args, results, marks, obs)
+            done = self._for_robots(step_robots, flat, *self._fused_args, results, marks, obs, rewards, ends)
         else:  # one thread, nothing to measure: the call itself
             kernel: Callable[..., bool] = step_robots
-            done = kernel(0, n, 0, flat, *self._fused_args, results, marks, obs)
+            done = kernel(0, n, 0, flat, *self._fused_args, results, marks, obs, rewards, ends)
         if not done:
             raise ValueError(f"action must be finite motor torques (N·m), got {actions.reshape(n, 3).tolist()}")
-        return results, marks, obs
+        return results, marks, obs, rewards, ends
 
     #: How many sets of step_one's arrays are kept for reuse.
     SPARES = 3
@@ -649,12 +686,15 @@ class Simulation:
         flat: FloatArray = action if kernel is not None else self._shaped_actions(action).reshape(-1)  # type: ignore[assignment]
         self.threads.steps += 1  # one robot: one thread, nothing to measure
         results, marks, obs = self._one_robot_arrays()
+        ends = self._one_robot_ends  # never returned: the same arrays every step
         if kernel is not None:  # the types of the arguments are those of the first call, by construction
-            done = kernel(0, 1, 0, flat, *self._fused_args, results, marks, obs)
+            done = kernel(0, 1, 0, flat, *self._fused_args, results, marks, obs, *ends)
         else:  # numba's dispatch (the first call of this action dtype compiles or loads it)
             dispatch: Callable[..., bool] = step_robots
-            done = dispatch(0, 1, 0, flat, *self._fused_args, results, marks, obs)
-            self._entries[flat.dtype] = compiled_entry(dispatch, 0, 1, 0, flat, *self._fused_args, results, marks, obs)
+            done = dispatch(0, 1, 0, flat, *self._fused_args, results, marks, obs, *ends)
+            self._entries[flat.dtype] = compiled_entry(
+                dispatch, 0, 1, 0, flat, *self._fused_args, results, marks, obs, *ends
+            )
         if not done:
             raise ValueError(f"action must be finite motor torques (N·m), got {flat.reshape(1, 3).tolist()}")
         self._pending = None

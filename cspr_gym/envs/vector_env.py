@@ -25,16 +25,12 @@ from cspr_gym.envs.layout import (
     INFO_FLOAT_VECTORS,
     INFO_NAMES,
     STEP_FLAGS,
-    STEP_FLOATS,
     StepResult,
 )
 from cspr_gym.envs.simulation import Simulation
 from cspr_gym.envs.threads import ThreadChoice
 from cspr_gym.references import Reference
 
-_REWARD = STEP_FLOATS["reward"].start
-_TERMINATED = STEP_FLAGS["terminated"].start
-_TRUNCATED = STEP_FLAGS["truncated"].start
 _NON_FINITE = STEP_FLAGS["non_finite"].start
 _AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
 _FLOAT_COLUMNS = [*INFO_FLOAT_SCALARS, *INFO_FLOAT_VECTORS]
@@ -223,6 +219,8 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
                 episode_reference(self.default_reference, {"reference": chosen[i]}, rng, self.params)
                 for i, rng in zip(each, rngs, strict=True)
             ]
+        elif (options is None or "reference" not in options) and isinstance(self.default_reference, Reference):
+            references = [self.default_reference] * len(each)  # nothing to draw or build
         else:
             references = [episode_reference(self.default_reference, options, rng, self.params) for rng in rngs]
         self._sim.reset_robots(robots, references, rngs, result)
@@ -302,16 +300,10 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         self._reset_robots(robots, options)
         self._add_reset_infos(infos, robots)
         self._autoreset[robots] = False
-        observed = self._sim.observe()
-        if self._obs is None or len(robots) == n:
-            self._obs = observed
-        else:
-            self._obs = self._obs.copy()
-            if len(robots) == 1:
-                self._obs[robots[0]] = observed[robots[0]]
-            else:
-                self._obs[robots] = observed[robots]
-        return self._obs.copy(), infos
+        # every robot observed anew, into a new array: the others' observations are those their
+        # last step returned (the same kernel on the same state and readings)
+        self._obs = self._sim.observe()
+        return self._obs, infos
 
     def step(
         self, actions: NDArray[np.float32]
@@ -334,20 +326,19 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             any_stepped = len(resetting) < self.num_envs
         else:
             stepped, any_stepped = self._everyone, True
-        flags = result.flags
-        terminated = flags[:, _TERMINATED].copy()
-        truncated = flags[:, _TRUNCATED].copy()
+        # rows of a new array (the kernel wrote them contiguous; a reset robot's as its rows of the result)
+        terminated, truncated, clipped = result.ends
         infos = self._step_infos(result, stepped, terminated, len(resetting) > 0) if any_stepped else {}
         if len(resetting):
             self._add_reset_infos(infos, resetting)
+        # a new array every step, which the env never writes into nor reads again: no copy
         self._obs = self._sim.observe()
         wanted = self._info_keys is None or "observation_clipped" in self._info_keys
         if wanted and any_stepped:  # as the single env's step info: robots that reset have no such entry
-            infos["observation_clipped"] = self._sim.observation_clipped & stepped
+            infos["observation_clipped"] = clipped & stepped
             infos["_observation_clipped"] = stepped.copy()
-        rewards = result.out[:, _REWARD].copy()
         self._autoreset = terminated | truncated
-        return self._obs.copy(), rewards, terminated, truncated, infos
+        return self._obs, result.rewards, terminated, truncated, infos
 
     def _step_infos(
         self, result: StepResult, stepped: NDArray[np.bool_], terminated: NDArray[np.bool_], resets: bool
