@@ -1011,6 +1011,24 @@ BLOCK_ROWS = 145
 
 
 @njit_noalloc
+def _one_row(rows: NDArray[np.int64], lo: int, nb: int) -> bool:
+    """Whether robots ``lo`` to ``lo + nb - 1`` all read the same row of the parameter table."""
+    first = rows[lo]
+    same = True
+    for b in range(1, nb):
+        same = same and rows[lo + b] == first
+    return same
+
+
+@njit_noalloc
+def _fill_row(z: FloatArray, row: int, nb: int, value: float) -> None:
+    """Row ``row`` of the first ``nb`` lanes set to ``value``."""
+    r = z[row]
+    for b in range(nb):
+        r[b] = value
+
+
+@njit_noalloc
 def load_block(
     z: FloatArray,
     states: FloatArray,
@@ -1025,6 +1043,31 @@ def load_block(
     (:func:`_specific_load`) and parameters (robot n's are row ``rows[n]`` of ``params``, rows
     of :func:`pack_params`). Returns whether any of them has rigid cables, and whether any has
     Coulomb friction."""
+    if _one_row(rows, lo, nb):  # robots that share their parameters: each row of z one number
+        prm = params[rows[lo]]
+        for b in range(nb):
+            n = lo + b
+            for j in range(N_STATE):
+                z[Z_X + j, b] = states[n, j]
+            load = _specific_load(forces[n], prm)
+            for i in range(3):
+                z[Z_TORQUE + i, b] = torques[n, i]
+                z[Z_LOAD + i, b] = load[i]
+        for i in range(3):
+            _fill_row(z, Z_LENGTH0 + i, nb, prm[P_LENGTH0_1 + i])
+            _fill_row(z, Z_RADIUS + i, nb, prm[P_RADIUS_1 + i])
+            _fill_row(z, Z_INERTIA + i, nb, prm[P_INERTIA_1 + i])
+            _fill_row(z, Z_REFLECTED + i, nb, prm[P_REFLECTED_1 + i])
+            _fill_row(z, Z_VISCOUS + i, nb, prm[P_VISCOUS_1 + i])
+        for k in range(9):
+            _fill_row(z, Z_ANCHOR + k, nb, prm[P_ANCHOR_1 + k])
+        _fill_row(z, Z_MASS, nb, prm[P_MASS])
+        _fill_row(z, Z_STIFFNESS, nb, prm[P_STIFFNESS])
+        _fill_row(z, Z_DAMPING, nb, prm[P_DAMPING])
+        rigid = prm[P_CABLE_MODEL] < 0.5
+        _fill_row(z, Z_RIGID, nb, 1.0 if rigid else 0.0)
+        coulomb = prm[P_COULOMB_1] != 0.0 or prm[P_COULOMB_1 + 1] != 0.0 or prm[P_COULOMB_1 + 2] != 0.0
+        return rigid, coulomb
     rigid = False
     coulomb = False
     for b in range(nb):
@@ -1372,18 +1415,31 @@ def encoder_pose_block(
     contents; overwritten), with its operations lane by lane (the trilateration's choices as
     selections, the velocity's system by :func:`_solve3`): the same bits. Robot n's parameters
     are row ``rows[n]`` of ``params``."""
+    shared = _one_row(rows, lo, nb)  # then each row of the parameters' lanes is one number
     for b in range(nb):
         n = lo + b
-        prm = params[rows[n]]
         for i in range(3):
             z[Z_X + 6 + i, b] = angles[n, i]
             z[Z_X + 9 + i, b] = speeds[n, i]
+        if shared:
+            continue
+        prm = params[rows[n]]
+        for i in range(3):
             z[Z_LENGTH0 + i, b] = prm[P_LENGTH0_1 + i]
             z[Z_RADIUS + i, b] = prm[P_RADIUS_1 + i]
         for k in range(9):
             z[Z_ANCHOR + k, b] = prm[P_ANCHOR_1 + k]
         for k in range(12):
             z[Z_FRAME + k, b] = prm[P_FRAME + k]
+    if shared:
+        prm = params[rows[lo]]
+        for i in range(3):
+            _fill_row(z, Z_LENGTH0 + i, nb, prm[P_LENGTH0_1 + i])
+            _fill_row(z, Z_RADIUS + i, nb, prm[P_RADIUS_1 + i])
+        for k in range(9):
+            _fill_row(z, Z_ANCHOR + k, nb, prm[P_ANCHOR_1 + k])
+        for k in range(12):
+            _fill_row(z, Z_FRAME + k, nb, prm[P_FRAME + k])
     # _forward_kinematics
     f = Z_FRAME
     ex0, ex1, ex2, ey0, ey1, ey2 = z[f], z[f + 1], z[f + 2], z[f + 3], z[f + 4], z[f + 5]
