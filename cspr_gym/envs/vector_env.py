@@ -24,6 +24,8 @@ from cspr_gym.envs.layout import (
     INFO_FLOAT_SCALARS,
     INFO_FLOAT_VECTORS,
     INFO_NAMES,
+    N_FLAG_ROWS,
+    N_FLOAT_ROWS,
     STEP_FLAGS,
     StepResult,
 )
@@ -34,6 +36,8 @@ from cspr_gym.references import Reference
 _NON_FINITE = STEP_FLAGS["non_finite"].start
 _AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
 _FLOAT_COLUMNS = [*INFO_FLOAT_SCALARS, *INFO_FLOAT_VECTORS]
+_VECTOR_ROWS = [(name, sl.start // 3) for name, sl in INFO_FLOAT_VECTORS]  # whole rows of 3 (layout)
+_FLAG_ROWS = [(name, sl.start // 3) for name, sl in INFO_FLAG_VECTORS]
 _COLUMNS = {name: ("out", column) for name, column in _FLOAT_COLUMNS} | {
     name: ("flags", sl) for name, sl in INFO_FLAG_VECTORS
 }
@@ -365,9 +369,13 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         self, result: StepResult, separate_masks: bool, terminated: NDArray[np.bool_]
     ) -> dict[str, Any]:
         """Every step entry, without masks (see :meth:`_step_infos`)."""
-        out, flags = result.out, result.flags
-        infos: dict[str, Any] = {name: out[:, column] for name, column in _FLOAT_COLUMNS}
-        infos.update({name: flags[:, sl] for name, sl in INFO_FLAG_VECTORS})
+        out, flags, n = result.out, result.flags, self.num_envs
+        # the same views as out[:, column] and out[:, 3r:3r + 3], made with one index each (cheaper)
+        columns, rows = out.T, out.reshape(n, N_FLOAT_ROWS, 3)
+        infos: dict[str, Any] = {name: columns[column] for name, column in INFO_FLOAT_SCALARS}
+        infos.update({name: rows[:, row] for name, row in _VECTOR_ROWS})
+        flag_rows = flags.reshape(n, N_FLAG_ROWS, 3)
+        infos.update({name: flag_rows[:, row] for name, row in _FLAG_ROWS})
         if separate_masks:  # the resets' infos write their tension bounds into these
             infos["tension_min"], infos["tension_max"] = (bound.copy() for bound in self._tension_bounds)
         else:
