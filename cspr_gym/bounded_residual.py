@@ -137,7 +137,7 @@ class BoundedFeedback(Residual):
         Compiled (:func:`_feedback_rows`, :func:`_projected_rows`, Eq. 15's kernel) around one
         LAPACK solve of Eq. 1 for the PD law's force and the agent's, with numpy's arithmetic,
         operation for operation (tests/test_vec_wrappers.py compares it with the numpy expressions)."""
-        obs = np.asarray(observation, dtype=np.float64)
+        obs = _float_rows(observation)
         base, correction, _ = self._evaluate(obs, action)
         shape = obs.shape[:-1] + (3,)
         return base.reshape(shape), correction.reshape(shape)
@@ -145,33 +145,38 @@ class BoundedFeedback(Residual):
     def command(self, observation: NDArray[Any], action: NDArray[Any]) -> tuple[NDArray[np.float32], FloatArray]:
         """The commanded torques as the wrappers send them, ``float32(base + correction)`` (N·m),
         and the correction (see :meth:`torques`), computed together."""
-        obs = np.asarray(observation, dtype=np.float64)
+        obs = _float_rows(observation)
         _, correction, command = self._evaluate(obs, action)
         shape = obs.shape[:-1] + (3,)
         return command.reshape(shape), correction.reshape(shape)
 
     def _work(self, k: int) -> tuple[FloatArray, ...]:
         """Scratch arrays of :meth:`_evaluate` for k rows, allocated once per k (nothing returned
-        lives in them)."""
+        lives in them), then V (the transposed view of the unit vectors: V's columns are the
+        unit vectors, as physics.structure_matrix lays them out; numpy's matmul rounds differently
+        for another memory layout) and the forces as the solve's (2, k, 3, 1) right-hand sides."""
         work = self.__dict__.setdefault("_scratch", {})
         if k not in work:
             shapes = ((k, 3, 3), (k, 3), (2, k, 3), (k, 3), (k, 3), (k, 3), (8, 3), (2, k, 3))
-            work[k] = tuple(np.empty(shape) for shape in shapes)
+            arrays = tuple(np.empty(shape) for shape in shapes)
+            work[k] = (*arrays, arrays[0].swapaxes(-1, -2), arrays[2][..., None])
         return work[k]  # type: ignore[no-any-return]
 
-    def _evaluate(self, obs: FloatArray, action: NDArray[Any]) -> tuple[FloatArray, FloatArray, NDArray[np.float32]]:
-        """(base, correction, float32 command) torques (N·m) as (k, 3) rows for the observation rows."""
-        rows = np.ascontiguousarray(obs.reshape(-1, obs.shape[-1]))
+    def _evaluate(
+        self, obs: NDArray[np.floating[Any]], action: NDArray[Any]
+    ) -> tuple[FloatArray, FloatArray, NDArray[np.float32]]:
+        """(base, correction, float32 command) torques (N·m) as (k, 3) rows for the observation
+        rows (float32 or float64: the kernels read each entry as float64)."""
+        rows = obs if obs.ndim == 2 and obs.flags.c_contiguous else np.ascontiguousarray(obs.reshape(-1, obs.shape[-1]))
         k = rows.shape[0]
-        actions = np.ascontiguousarray(np.asarray(action, dtype=np.float64).reshape(k, 3))
-        units, feedforward, forces, pose, speed, accel, scratch, tensions = self._work(k)
+        actions = np.asarray(action, dtype=np.float64)
+        if actions.shape != (k, 3) or not actions.flags.c_contiguous:
+            actions = np.ascontiguousarray(actions.reshape(k, 3))
+        units, feedforward, forces, pose, speed, accel, scratch, tensions, matrix, rhs = self._work(k)
         outputs = (units, feedforward, forces, pose, speed, accel, scratch)
         if not _feedback_rows(rows, actions, self._columns, self._gains, self._packed, *outputs):
             raise np.linalg.LinAlgError("Singular matrix: the structure matrix V(p) is singular")
-        # V's columns are the unit vectors, as physics.structure_matrix lays them out (numpy's
-        # matmul below rounds differently for another memory layout)
-        matrix = np.swapaxes(units, -1, -2)
-        extra = _solve(matrix, forces)  # V·ΔT = -F (Eq. 1)
+        extra = _solve(matrix, rhs)  # V·ΔT = -F (Eq. 1)
         base, correction, command = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3), dtype=np.float32)
         clip = self.projection == "clip"
         if self.motor_motion == "reference":  # Eq. 15 with the reference's motor motion
@@ -197,14 +202,22 @@ class BoundedFeedback(Residual):
         return base, correction, command
 
 
-def _solve(matrix: FloatArray, forces: FloatArray) -> FloatArray:
-    """``numpy.linalg.solve(matrix, forces[..., None])[..., 0]``: numpy's LAPACK solve of each
-    stacked system under numpy's error handling (LinAlgError where LAPACK flags a singular
-    system), without numpy's Python checks (the shapes and the dtype are right by construction)."""
+def _float_rows(observation: NDArray[Any]) -> NDArray[np.floating[Any]]:
+    """The observation as float32 (as the env gives it: the kernels read each entry as float64,
+    which is exact) or float64 (anything else, converted as ``numpy.asarray`` converts it)."""
+    obs = np.asarray(observation)
+    return obs if obs.dtype == np.float32 or obs.dtype == np.float64 else obs.astype(np.float64)
+
+
+def _solve(matrix: FloatArray, rhs: FloatArray) -> FloatArray:
+    """``numpy.linalg.solve(matrix, rhs)[..., 0]`` (``rhs``: stacked (3, 1) right-hand sides):
+    numpy's LAPACK solve of each stacked system under numpy's error handling (LinAlgError where
+    LAPACK flags a singular system), without numpy's Python checks (the shapes and the dtype are
+    right by construction)."""
     if _SOLVE is None:
-        return np.asarray(np.linalg.solve(matrix, forces[..., None])[..., 0], dtype=np.float64)
+        return np.asarray(np.linalg.solve(matrix, rhs)[..., 0], dtype=np.float64)
     with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
-        return _SOLVE(matrix, forces[..., None], signature="dd->d")[..., 0]  # type: ignore[no-any-return]
+        return _SOLVE(matrix, rhs, signature="dd->d")[..., 0]  # type: ignore[no-any-return]
 
 
 def _singular(err: str, flag: int) -> None:
@@ -217,7 +230,7 @@ _SOLVE = getattr(getattr(np.linalg, "_umath_linalg", None), "solve", None)
 
 @njit_noalloc_using(physics, wrappers)
 def _feedback_rows(
-    obs: FloatArray,
+    obs: NDArray[np.floating[Any]],
     actions: FloatArray,
     columns: NDArray[np.int64],
     gains: FloatArray,
@@ -230,13 +243,13 @@ def _feedback_rows(
     accel: FloatArray,
     scratch: FloatArray,
 ) -> bool:
-    """Per row n of raw observations: the negated forces (N) of the PD law alone (``forces[0,
-    n]``) and with the agent's action (``forces[1, n]``), the unit vectors ``units[n, i]`` from
-    anchor i to the mass (the columns of the structure matrix V) and
-    the feed-forward tensions (Eq. 1, N) at the measured pose (the reference's for a reading
-    that is not finite), that pose and velocity in ``pose[n]``, ``velocity[n]``, and the
-    reference acceleration in ``accel[n]``; ``scratch``: 8 rows. False if a feed-forward tension
-    is not finite (V(p) singular).
+    """Per row n of raw observations (float32 or float64, each entry read as float64): the
+    negated forces (N) of the PD law alone (``forces[0, n]``) and with the agent's action
+    (``forces[1, n]``), the unit vectors ``units[n, i]`` from anchor i to the mass (the columns
+    of the structure matrix V) and the feed-forward tensions (Eq. 1, N) at the measured pose
+    (the reference's for a reading that is not finite), that pose and velocity in ``pose[n]``,
+    ``velocity[n]``, and the reference acceleration in ``accel[n]``; ``scratch``: 8 rows. False
+    if a feed-forward tension is not finite (V(p) singular).
 
     ``columns``: where position, velocity, reference position, velocity and acceleration start
     in a row; ``gains``: K_p, K_d, the error limit (m), the force of a full action (N).
@@ -245,7 +258,7 @@ def _feedback_rows(
     kp, kd, error_limit, limit = gains[0], gains[1], gains[2], gains[3]
     for n in range(obs.shape[0]):
         for i in range(3):
-            forces[0, n, i] = _finite(obs[n, crp + i] - obs[n, cp + i])  # the error, for now
+            forces[0, n, i] = _finite(np.float64(obs[n, crp + i]) - np.float64(obs[n, cp + i]))  # the error, for now
         e0, e1, e2 = forces[0, n, 0], forces[0, n, 1], forces[0, n, 2]
         # a far target is approached at about ω·e_max: the error limited in length, keeping its direction
         factor = min(1.0, error_limit / max(math.sqrt((e0 * e0 + e1 * e1) + e2 * e2), 1e-12))
@@ -253,13 +266,14 @@ def _feedback_rows(
         for i in range(3):
             finite = finite and math.isfinite(obs[n, cp + i]) and math.isfinite(obs[n, cv + i])
         for i in range(3):
-            feedback = kp * (forces[0, n, i] * factor) + kd * _finite(obs[n, crv + i] - obs[n, cv + i])
+            velocity_error = _finite(np.float64(obs[n, crv + i]) - np.float64(obs[n, cv + i]))
+            feedback = kp * (forces[0, n, i] * factor) + kd * velocity_error
             forces[0, n, i] = -feedback
             forces[1, n, i] = -(feedback + limit * _clip(actions[n, i], -1.0, 1.0))
             # a reading forward kinematics could not resolve (a slack cable): act at the reference
-            pose[n, i] = obs[n, cp + i] if finite else obs[n, crp + i]
-            velocity[n, i] = obs[n, cv + i] if finite else obs[n, crv + i]
-            accel[n, i] = obs[n, cra + i]
+            pose[n, i] = np.float64(obs[n, cp + i]) if finite else np.float64(obs[n, crp + i])
+            velocity[n, i] = np.float64(obs[n, cv + i]) if finite else np.float64(obs[n, crv + i])
+            accel[n, i] = np.float64(obs[n, cra + i])
         for i in range(3):  # u_i, as physics.cable_geometry computes it
             dx = pose[n, 0] - prm[physics.P_ANCHOR_1 + 3 * i]
             dy = pose[n, 1] - prm[physics.P_ANCHOR_1 + 3 * i + 1]
@@ -305,7 +319,7 @@ def _reference_torques_rows(
     low: float,
     high: float,
     clip: bool,
-    obs: FloatArray,
+    obs: NDArray[np.floating[Any]],
     columns: NDArray[np.int64],
     accel: FloatArray,
     prm: FloatArray,
@@ -337,8 +351,8 @@ def _reference_torques_rows(
     crp, crv = columns[2], columns[3]
     for n in range(k):
         for i in range(3):
-            pose[n, i] = obs[n, crp + i]
-            velocity[n, i] = obs[n, crv + i]
+            pose[n, i] = np.float64(obs[n, crp + i])
+            velocity[n, i] = np.float64(obs[n, crv + i])
         physics._geometry(pose, n, prm, scratch, 0)
         for i in range(3):
             _, speed, acceleration = physics._motor_motion(velocity, accel, n, prm, scratch, i)

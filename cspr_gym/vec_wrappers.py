@@ -81,7 +81,7 @@ class VecResidualFeedForward(VecEnvWrapper):
         if self._last_obs is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (self.num_envs, 3) or not np.all(np.isfinite(a)):
+        if a.shape != (self.num_envs, 3) or not np.isfinite(a).all():
             raise ValueError(f"actions must be finite numbers in [-1, 1] of shape ({self.num_envs}, 3), got {a!r}")
         command, self._correction = self.residual.command(self._last_obs, a)
         self.venv.step_async(command)
@@ -142,17 +142,18 @@ class VecTrackingErrorObservation(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         """Step; robots that ended get the features of their terminal observation, then a new integral."""
         obs, rewards, dones, infos = self.venv.step_wait()
+        ended = np.asarray(dones).nonzero()[0]
+        if not len(ended):
+            return self.features(np.asarray(obs)), rewards, dones, infos
         raw = np.array(obs)
-        ended = np.flatnonzero(dones)
         for i in ended:  # the step that ended the episode, as the single wrapper sees it
             raw[i] = infos[i]["terminal_observation"]
         features = self.features(raw)
-        if len(ended):
-            for i in ended:
-                infos[i]["terminal_observation"] = features[i].copy()
-            rows = np.asarray(dones, dtype=bool)
-            self.features.reset(rows)
-            features[rows] = self.features(np.asarray(obs)[rows], rows)  # the reset observations
+        for i in ended:
+            infos[i]["terminal_observation"] = features[i].copy()
+        rows = np.asarray(dones, dtype=bool)
+        self.features.reset(rows)
+        features[rows] = self.features(np.asarray(obs)[rows], rows)  # the reset observations
         return features, rewards, dones, infos
 
 
@@ -192,6 +193,13 @@ def _info_pairs(infos: list[dict[str, Any]], first: str, second: str) -> list[tu
             f"the wrapped VecEnv gives no info[{exc.args[0]!r}]: build CSPRVecEnv with info_keys including it "
             "(cspr train's make_envs does)"
         ) from None
+
+
+def _any(value: Any) -> bool:
+    """``numpy.any(value)`` (a robot's ``info["slack"]``, a (3,) bool array from the SB3 adapter)."""
+    if type(value) is np.ndarray and value.dtype == np.bool_ and value.ndim == 1:
+        return True in value.tolist()  # Python's list search: the same answer without numpy's reduction
+    return bool(np.any(value))
 
 
 class VecLogTrackingReward(VecEnvWrapper):
@@ -240,7 +248,7 @@ class VecPlantBoundsCost(VecEnvWrapper):
         """Step and charge each robot's plant bound violation and slack."""
         obs, rewards, dones, infos = self.venv.step_wait()
         terms = _info_pairs(infos, "cost", "slack")
-        slack = cast(list[bool], np.array([s for _, s in terms]).reshape(len(infos), -1).any(axis=-1).tolist())
+        slack = [_any(s) for _, s in terms]
         weight, penalty = self.weight, self.slack_penalty
         # numpy's float64 arithmetic on Python floats, robot by robot: r - (w·cost + p·slack)
         shaped = [
@@ -366,39 +374,42 @@ class CompiledVecNormalize(VecNormalize):
         self.old_reward = rewards
         obs_rms, ret_rms = self.obs_rms, self.ret_rms
         assert isinstance(obs_rms, RunningMeanStd)
-        n = obs.shape[0]
-        mean, var = np.empty(obs.shape[1]), np.empty(obs.shape[1])
+        n, width = obs.shape
+        mean, var = np.empty(width), np.empty(width)
         normalized = np.empty(obs.shape, dtype=np.float32)
-        scratch = np.empty((2, obs.shape[1]), dtype=np.float32)
-        _normalize_observations(
-            obs,
-            obs_rms.mean,
-            obs_rms.var,
-            float(obs_rms.count),
-            self.epsilon,
-            self.clip_obs,
-            mean,
-            var,
-            normalized,
-            scratch,
-        )
-        obs_rms.mean, obs_rms.var, obs_rms.count = mean, var, n + obs_rms.count
-        returns, stats = np.empty(n), np.empty(2)
-        scaled = np.empty(n, dtype=np.float32)
-        reward_moments = np.array([ret_rms.mean, ret_rms.var], dtype=np.float64)
-        _normalize_rewards(
-            self.returns, self.gamma, np.ascontiguousarray(rewards), reward_moments, float(ret_rms.count),
-            self.epsilon, self.clip_reward, returns, stats, scaled, np.empty(n),
+        returns, scaled = np.empty(n), np.empty(n, dtype=np.float32)
+        scratch, moments, sums = self._work(n, width)
+        moments[0], moments[1] = ret_rms.mean, ret_rms.var  # the returns' (float64), then the new ones
+        _normalize_step(
+            obs, obs_rms.mean, obs_rms.var, float(obs_rms.count), self.epsilon, self.clip_obs, mean, var, normalized,
+            scratch, self.returns, self.gamma, np.ascontiguousarray(rewards), moments, float(ret_rms.count),
+            self.clip_reward, returns, scaled, sums,
         )  # fmt: skip
+        obs_rms.mean, obs_rms.var, obs_rms.count = mean, var, n + obs_rms.count
         self.returns = returns
-        ret_rms.mean, ret_rms.var, ret_rms.count = stats[0], stats[1], n + ret_rms.count
-        ended = np.flatnonzero(dones)
+        ret_rms.mean, ret_rms.var, ret_rms.count = moments[2], moments[3], n + ret_rms.count
+        ended = np.asarray(dones).nonzero()[0]
         if len(ended):
             for idx in ended:
                 if "terminal_observation" in infos[idx]:
                     infos[idx]["terminal_observation"] = self.normalize_obs(infos[idx]["terminal_observation"])
             self.returns[dones] = 0
         return normalized, scaled, dones, infos
+
+    def _work(self, n: int, width: int) -> tuple[NDArray[np.float32], FloatArray, FloatArray]:
+        """Scratch of a step of ``n`` observations of ``width`` (allocated once per shape; nothing
+        kept lives in it): the observations' float32 sums, the returns' moments (old, new), and
+        the squared deviations of the returns."""
+        work = self.__dict__.setdefault("_scratch", {})
+        if (n, width) not in work:
+            work[(n, width)] = (np.empty((2, width), dtype=np.float32), np.empty(4), np.empty(n))
+        return work[(n, width)]  # type: ignore[no-any-return]
+
+    def __getstate__(self) -> dict[str, Any]:
+        """SB3's state (without the wrapped env), without the scratch."""
+        state: dict[str, Any] = super().__getstate__()
+        state.pop("_scratch", None)
+        return state
 
     def _compiled_form(self, obs: object, rewards: object) -> bool:
         """Whether this step's arrays are of the form the kernels reproduce numpy's arithmetic for."""
@@ -434,7 +445,7 @@ class CompiledVecNormalize(VecNormalize):
     def save(self, save_path: str) -> None:
         """Pickle the statistics as SB3's ``VecNormalize`` (the same bytes as its ``save``)."""
         plain = VecNormalize.__new__(VecNormalize)
-        plain.__dict__.update(self.__dict__)
+        plain.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_scratch"})
         with open(save_path, "wb") as file_handler:
             pickle.dump(plain, file_handler)
 
@@ -452,6 +463,21 @@ class _Returns:
 
     def step_wait(self) -> VecEnvStepReturn:
         return self.step
+
+
+@njit_noalloc
+def _normalize_step(
+    obs: NDArray[np.float32], mean: FloatArray, var: FloatArray, count: float, epsilon: float, clip_obs: float,
+    new_mean: FloatArray, new_var: FloatArray, normalized: NDArray[np.float32], scratch: NDArray[np.float32],
+    returns: FloatArray, gamma: float, rewards: NDArray[Any], moments: FloatArray, reward_count: float,
+    clip_reward: float, new_returns: FloatArray, scaled: NDArray[np.float32], sums: FloatArray,
+) -> None:  # fmt: skip
+    """One training step of ``VecNormalize`` in one call: :func:`_normalize_observations`, then
+    :func:`_normalize_rewards` (``moments``: the returns' old mean and var, then the new ones)."""
+    _normalize_observations(obs, mean, var, count, epsilon, clip_obs, new_mean, new_var, normalized, scratch)
+    _normalize_rewards(
+        returns, gamma, rewards, moments[:2], reward_count, epsilon, clip_reward, new_returns, moments[2:], scaled, sums
+    )
 
 
 @njit_noalloc

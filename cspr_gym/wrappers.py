@@ -267,8 +267,9 @@ class TrackingFeatures:
             [c for k in self.keep for c in range(observation_structure[k].start, observation_structure[k].stop)],
             dtype=np.int64,
         )
-        if self.resolution is not None:  # one scale per column of the errors (and the integral)
-            self._scales = np.repeat(np.asarray(self.resolution, dtype=np.float64), 3)[: self._parts]
+        # one scale per column of the errors (and the integral); ones without symlog (not read)
+        resolution = (1.0, 1.0, 1.0) if self.resolution is None else self.resolution
+        self._scales = np.repeat(np.asarray(resolution, dtype=np.float64), 3)[: self._parts]
 
     def reset(self, rows: NDArray[np.bool_] | None = None) -> None:
         """Zero the integral (start of an episode): of every robot, or of the batch's ``rows``."""
@@ -280,29 +281,42 @@ class TrackingFeatures:
     def __call__(self, observation: NDArray[Any], rows: NDArray[np.bool_] | None = None) -> NDArray[np.float32]:
         """Features of a raw observation (or of the batch's observation rows, or of the ``rows``
         given, ``observation`` then holding only those); advances the integrals by one agent period."""
-        obs = np.asarray(observation, dtype=np.float64)
-        raw = np.ascontiguousarray(obs.reshape(-1, obs.shape[-1]))
+        obs = np.asarray(observation)
+        if obs.dtype != np.float32 and obs.dtype != np.float64:  # the kernel reads each entry as float64
+            obs = obs.astype(np.float64)
+        rows_in_order = obs.ndim == 2 and obs.flags.c_contiguous
+        raw = obs if rows_in_order else np.ascontiguousarray(obs.reshape(-1, obs.shape[-1]))
         k = raw.shape[0]
         # the integrals are updated in place: all rows in order, or those of ``rows``
         state: FloatArray = self._integral.reshape(-1, 3)
-        which = np.arange(k) if rows is None else np.flatnonzero(rows)
-        parts: FloatArray = np.empty((k, self._parts))
-        kept = np.empty((k, self.size - self._parts))
-        _feature_rows(raw, self._columns, self._limits, self.integral, state, which, self._kept, parts, kept)
+        parts, kept, logs, every_row = self._work(k)
+        which = every_row if rows is None else np.flatnonzero(rows)
+        symlog = self.resolution is not None
+        _feature_rows(
+            raw, self._columns, self._limits, self.integral, state, which, self._kept, parts, kept,
+            symlog, self._scales, logs,
+        )  # fmt: skip
         features = np.empty((k, self.size), dtype=np.float32)
-        if self.resolution is None:
+        if not symlog:
             _float32_rows(parts, kept, features)
-        else:  # symlog, with numpy's log1p (a compiled one rounds differently)
-            logs = np.abs(parts)
-            np.divide(logs, self._scales, out=logs)
+        else:  # symlog, with numpy's log1p (a compiled one rounds differently) of |x|/r
             np.log1p(logs, out=logs)
             _symlog_rows(parts, logs, kept, features)
-        return features.reshape(obs.shape[:-1] + (self.size,))
+        return features if rows_in_order else features.reshape(obs.shape[:-1] + (self.size,))
+
+    def _work(self, k: int) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.int64]]:
+        """Scratch of :meth:`__call__` for k rows, allocated once per k (nothing returned lives in
+        it): the errors (and integral), the kept entries, the symlog's logarithms, and 0..k-1."""
+        work = self.__dict__.setdefault("_scratch", {})
+        if k not in work:
+            work[k] = (np.empty((k, self._parts)), np.empty((k, self.size - self._parts)), np.empty((k, self._parts)),
+                       np.arange(k))  # fmt: skip
+        return work[k]  # type: ignore[no-any-return]
 
 
 @njit_noalloc
 def _feature_rows(
-    obs: FloatArray,
+    obs: NDArray[np.floating[Any]],
     columns: NDArray[np.int64],
     limits: FloatArray,
     integral: bool,
@@ -311,10 +325,15 @@ def _feature_rows(
     kept_columns: NDArray[np.int64],
     parts: FloatArray,
     kept: FloatArray,
+    symlog: bool,
+    scales: FloatArray,
+    logs: FloatArray,
 ) -> None:
-    """Per row n of raw observations: the clipped tracking and velocity errors and, if
-    ``integral``, the advanced and clipped integral (row ``which[n]`` of ``state``, updated) into
-    ``parts[n]``; the kept raw entries (``kept_columns``), clipped, into ``kept[n]``.
+    """Per row n of raw observations (float32 or float64, each entry read as float64): the
+    clipped tracking and velocity errors and, if ``integral``, the advanced and clipped integral
+    (row ``which[n]`` of ``state``, updated) into ``parts[n]``; the kept raw entries
+    (``kept_columns``), clipped, into ``kept[n]``; with ``symlog``, ``|parts[n]| / scales`` into
+    ``logs[n]`` (numpy's ``abs`` and ``divide``: exact, and correctly rounded, in any order).
 
     A reading forward kinematics could not resolve (e.g. a slack cable) is not finite: it becomes
     0 (infinities the largest float, as numpy.nan_to_num), and the clipping bounds the rest.
@@ -325,15 +344,19 @@ def _feature_rows(
     e_max, v_max, i_max, dt = limits[0], limits[1], limits[2], limits[3]
     for n in range(obs.shape[0]):
         for a in range(3):
-            error = _finite(obs[n, crp + a]) - _finite(obs[n, cp + a])
+            error = _finite(np.float64(obs[n, crp + a])) - _finite(np.float64(obs[n, cp + a]))
             parts[n, a] = _clip(error, -e_max, e_max)
-            parts[n, 3 + a] = _clip(_finite(obs[n, crv + a]) - _finite(obs[n, cv + a]), -v_max, v_max)
+            velocity_error = _finite(np.float64(obs[n, crv + a])) - _finite(np.float64(obs[n, cv + a]))
+            parts[n, 3 + a] = _clip(velocity_error, -v_max, v_max)
             if integral:
                 r = which[n]
                 state[r, a] = _clip(state[r, a] + error * dt, -i_max, i_max)
                 parts[n, 6 + a] = state[r, a]
         for j in range(kept_columns.shape[0]):
-            kept[n, j] = _clip(_finite(obs[n, kept_columns[j]]), -_KEEP_LIMIT, _KEEP_LIMIT)
+            kept[n, j] = _clip(_finite(np.float64(obs[n, kept_columns[j]])), -_KEEP_LIMIT, _KEEP_LIMIT)
+        if symlog:
+            for j in range(parts.shape[1]):
+                logs[n, j] = abs(parts[n, j]) / scales[j]
 
 
 @njit_noalloc

@@ -95,9 +95,7 @@ class CSPRVecEnv(VecEnv):
         dones = np.logical_or(terminated, truncated)
         # SB3's TimeLimit.truncated (False where the episode goes on), then the terminal observation
         limits = np.logical_and(truncated, np.logical_not(terminated)).tolist()
-        info_list = _info_list(infos, self.num_envs, self.info_keys)
-        for info, limit in zip(info_list, limits, strict=True):
-            info["TimeLimit.truncated"] = limit
+        info_list = _info_list(infos, self.num_envs, self.info_keys, last=("TimeLimit.truncated", limits))
         if dones.any():
             ended = np.flatnonzero(dones)
             for i in ended:
@@ -142,11 +140,16 @@ class CSPRVecEnv(VecEnv):
 
 
 def _info_list(
-    infos: dict[str, Any], num_envs: int, keys: Iterable[str] | None, rows: NDArray[np.bool_] | None = None
+    infos: dict[str, Any],
+    num_envs: int,
+    keys: Iterable[str] | None,
+    rows: NDArray[np.bool_] | None = None,
+    last: tuple[str, list[Any]] | None = None,
 ) -> list[dict[str, Any]]:
     """Gymnasium's vector info (arrays with ``_key`` masks) as SB3's list of per-robot dicts.
 
-    ``keys``: the entries to keep (None: all); ``rows``: only these robots (default: all).
+    ``keys``: the entries to keep (None: all); ``rows``: only these robots (default: all);
+    ``last``: an entry added after them to every robot's dict, (name, one value per robot).
     """
     if keys is None:
         names = [k for k in infos if not k.startswith("_")]
@@ -154,10 +157,19 @@ def _info_list(
         names = [k for k in keys if k in infos]
     columns = [infos[k].tolist() if infos[k].ndim == 1 else list(infos[k]) for k in names]
     masks = [infos[f"_{k}"] for k in names]
-    if all(all(mask.tolist()) for mask in {id(mask): mask for mask in masks}.values()):  # every robot, every entry
+    distinct = {id(mask): mask for mask in masks}.values()
+    if all(all(mask.tolist()) for mask in distinct):  # every robot, every entry
+        if last is not None:
+            names, columns = [*names, last[0]], [*columns, last[1]]
         rows_of_values = list(zip(*columns, strict=True)) if names else [()] * num_envs
         if rows is not None:
-            rows_of_values = [rows_of_values[i] for i in np.flatnonzero(rows).tolist()]
+            rows_of_values = [rows_of_values[i] for i in rows.nonzero()[0].tolist()]
         return [dict(zip(names, values, strict=False)) for values in rows_of_values]  # of one length
-    selected = range(num_envs) if rows is None else np.flatnonzero(rows).tolist()
-    return [{k: values[i] for k, values, mask in zip(names, columns, masks, strict=True) if mask[i]} for i in selected]
+    selected = range(num_envs) if rows is None else rows.nonzero()[0].tolist()
+    info_list = [
+        {k: values[i] for k, values, mask in zip(names, columns, masks, strict=True) if mask[i]} for i in selected
+    ]
+    if last is not None:
+        for info, value in zip(info_list, last[1], strict=True):
+            info[last[0]] = value
+    return info_list
