@@ -31,6 +31,7 @@ room to find.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
@@ -138,7 +139,9 @@ class BoundedFeedback(Residual):
         LAPACK solve of Eq. 1 for the PD law's force and the agent's, with numpy's arithmetic,
         operation for operation (tests/test_vec_wrappers.py compares it with the numpy expressions)."""
         obs = _float_rows(observation)
-        base, correction, _ = self._evaluate(obs, action)
+        evaluated = self._evaluate(obs, action)
+        assert evaluated is not None  # the actions are not checked
+        base, correction, _ = evaluated
         shape = obs.shape[:-1] + (3,)
         return base.reshape(shape), correction.reshape(shape)
 
@@ -146,9 +149,23 @@ class BoundedFeedback(Residual):
         """The commanded torques as the wrappers send them, ``float32(base + correction)`` (N·m),
         and the correction (see :meth:`torques`), computed together."""
         obs = _float_rows(observation)
-        _, correction, command = self._evaluate(obs, action)
+        evaluated = self._evaluate(obs, action)
+        assert evaluated is not None  # the actions are not checked
+        _, correction, command = evaluated
         shape = obs.shape[:-1] + (3,)
         return command.reshape(shape), correction.reshape(shape)
+
+    def finite_command(
+        self, observation: NDArray[Any], action: NDArray[Any]
+    ) -> tuple[NDArray[np.float32], FloatArray] | None:
+        """:meth:`command`, or None if an action is not finite (checked in the law's kernel, with
+        nothing computed after the check; :meth:`Residual.finite_command`)."""
+        obs = _float_rows(observation)
+        evaluated = self._evaluate(obs, action, check_actions=True)
+        if evaluated is None:
+            return None
+        shape = obs.shape[:-1] + (3,)
+        return evaluated[2].reshape(shape), evaluated[1].reshape(shape)
 
     def _work(self, k: int) -> tuple[FloatArray, ...]:
         """Scratch arrays of :meth:`_evaluate` for k rows, allocated once per k (nothing returned
@@ -163,10 +180,11 @@ class BoundedFeedback(Residual):
         return work[k]  # type: ignore[no-any-return]
 
     def _evaluate(
-        self, obs: NDArray[np.floating[Any]], action: NDArray[Any]
-    ) -> tuple[FloatArray, FloatArray, NDArray[np.float32]]:
+        self, obs: NDArray[np.floating[Any]], action: NDArray[Any], check_actions: bool = False
+    ) -> tuple[FloatArray, FloatArray, NDArray[np.float32]] | None:
         """(base, correction, float32 command) torques (N·m) as (k, 3) rows for the observation
-        rows (float32 or float64: the kernels read each entry as float64)."""
+        rows (float32 or float64: the kernels read each entry as float64); with
+        ``check_actions``, None if an action is not finite."""
         rows = obs if obs.ndim == 2 and obs.flags.c_contiguous else np.ascontiguousarray(obs.reshape(-1, obs.shape[-1]))
         k = rows.shape[0]
         actions = np.asarray(action, dtype=np.float64)
@@ -174,7 +192,10 @@ class BoundedFeedback(Residual):
             actions = np.ascontiguousarray(actions.reshape(k, 3))
         units, feedforward, forces, pose, speed, accel, scratch, tensions, matrix, rhs = self._work(k)
         outputs = (units, feedforward, forces, pose, speed, accel, scratch)
-        if not _feedback_rows(rows, actions, self._columns, self._gains, self._packed, *outputs):
+        status = _feedback_rows(rows, actions, self._columns, self._gains, self._packed, *outputs, check_actions)
+        if status == _ACTION_NOT_FINITE:
+            return None
+        if status == _SINGULAR:
             raise np.linalg.LinAlgError("Singular matrix: the structure matrix V(p) is singular")
         extra = _solve(matrix, rhs)  # V·ΔT = -F (Eq. 1)
         base, correction, command = np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3), dtype=np.float32)
@@ -216,8 +237,14 @@ def _solve(matrix: FloatArray, rhs: FloatArray) -> FloatArray:
     right by construction)."""
     if _SOLVE is None:
         return np.asarray(np.linalg.solve(matrix, rhs)[..., 0], dtype=np.float64)
-    with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
+    if _ERRORS_VARIABLE is None:
+        with np.errstate(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
+            return _SOLVE(matrix, rhs, signature="dd->d")[..., 0]  # type: ignore[no-any-return]
+    token = _ERRORS_VARIABLE.set(_SOLVE_ERRORS)  # numpy.errstate(call=_singular, invalid="call", ...)
+    try:
         return _SOLVE(matrix, rhs, signature="dd->d")[..., 0]  # type: ignore[no-any-return]
+    finally:
+        _ERRORS_VARIABLE.reset(token)
 
 
 def _singular(err: str, flag: int) -> None:
@@ -226,6 +253,26 @@ def _singular(err: str, flag: int) -> None:
 
 #: numpy's gufunc behind ``numpy.linalg.solve`` (a private module: None if it moved).
 _SOLVE = getattr(getattr(np.linalg, "_umath_linalg", None), "solve", None)
+#: A status of :func:`_feedback_rows`: a feed-forward tension is not finite (V(p) singular).
+_SINGULAR = 1
+#: A status of :func:`_feedback_rows`: an action is not finite.
+_ACTION_NOT_FINITE = 2
+
+
+def _solve_errors() -> tuple[Any, Any]:
+    """The error state of :func:`_solve` (numpy's object) made once, and the context variable
+    ``numpy.errstate`` sets: what ``errstate.__enter__`` does at every call, without its Python
+    (a private part of numpy: (None, None) if it moved, and :func:`_solve` then uses
+    ``numpy.errstate``)."""
+    try:
+        config: Any = importlib.import_module("numpy._core._ufunc_config")
+        errors = config._make_extobj(call=_singular, invalid="call", over="ignore", divide="ignore", under="ignore")
+        return config._extobj_contextvar, errors
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return None, None
+
+
+_ERRORS_VARIABLE, _SOLVE_ERRORS = _solve_errors()
 
 
 @njit_noalloc_using(physics, wrappers)
@@ -242,20 +289,28 @@ def _feedback_rows(
     velocity: FloatArray,
     accel: FloatArray,
     scratch: FloatArray,
-) -> bool:
+    check_actions: bool,
+) -> int:
     """Per row n of raw observations (float32 or float64, each entry read as float64): the
     negated forces (N) of the PD law alone (``forces[0, n]``) and with the agent's action
     (``forces[1, n]``), the unit vectors ``units[n, i]`` from anchor i to the mass (the columns
     of the structure matrix V) and the feed-forward tensions (Eq. 1, N) at the measured pose
     (the reference's for a reading that is not finite), that pose and velocity in ``pose[n]``,
     ``velocity[n]``, and the reference acceleration in ``accel[n]``; ``scratch``: 8 rows. False
-    if a feed-forward tension is not finite (V(p) singular).
+    if a feed-forward tension is not finite (V(p) singular). Returns :data:`_SINGULAR` if a
+    feed-forward tension is not finite (V(p) singular), with ``check_actions``
+    :data:`_ACTION_NOT_FINITE` (before anything is computed) if an action is not finite, else 0.
 
     ``columns``: where position, velocity, reference position, velocity and acceleration start
     in a row; ``gains``: K_p, K_d, the error limit (m), the force of a full action (N).
     """
     cp, cv, crp, crv, cra = columns[0], columns[1], columns[2], columns[3], columns[4]
     kp, kd, error_limit, limit = gains[0], gains[1], gains[2], gains[3]
+    if check_actions:
+        for n in range(actions.shape[0]):
+            for i in range(3):
+                if not math.isfinite(actions[n, i]):
+                    return _ACTION_NOT_FINITE
     for n in range(obs.shape[0]):
         for i in range(3):
             forces[0, n, i] = _finite(np.float64(obs[n, crp + i]) - np.float64(obs[n, cp + i]))  # the error, for now
@@ -284,8 +339,8 @@ def _feedback_rows(
     for n in range(obs.shape[0]):
         for i in range(3):
             if not math.isfinite(feedforward[n, i]):
-                return False
-    return True
+                return _SINGULAR
+    return 0
 
 
 @njit_noalloc_using(wrappers)

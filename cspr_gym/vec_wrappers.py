@@ -81,9 +81,10 @@ class VecResidualFeedForward(VecEnvWrapper):
         if self._last_obs is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (self.num_envs, 3) or not np.isfinite(a).all():
+        result = self.residual.finite_command(self._last_obs, a) if a.shape == (self.num_envs, 3) else None
+        if result is None:
             raise ValueError(f"actions must be finite numbers in [-1, 1] of shape ({self.num_envs}, 3), got {a!r}")
-        command, self._correction = self.residual.command(self._last_obs, a)
+        command, self._correction = result
         self.venv.step_async(command)
 
     def step_wait(self) -> VecEnvStepReturn:

@@ -121,6 +121,14 @@ class Residual:
         feedforward, correction = self.torques(observation, action)
         return (feedforward + correction).astype(np.float32), correction
 
+    def finite_command(
+        self, observation: NDArray[Any], action: NDArray[Any]
+    ) -> tuple[NDArray[np.float32], FloatArray] | None:
+        """:meth:`command`, or None (nothing computed) if an action is not finite."""
+        if not np.isfinite(action).all():
+            return None
+        return self.command(observation, action)
+
 
 class ResidualFeedForward(gym.Wrapper[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], Any]):
     """The agent corrects the nominal inverse-dynamics feed-forward instead of commanding raw torques.

@@ -12,8 +12,9 @@ from cspr_gym.commands.train import (
     load_hyperparams,
     make_envs,
 )
+from cspr_gym.envs.sb3 import CSPRVecEnv
 from cspr_gym.scenarios import scenario_env_kwargs
-from cspr_gym.vec_wrappers import VecAliveBonus, apply_vec_wrappers
+from cspr_gym.vec_wrappers import VecAliveBonus, VecBoundedResidualFeedback, apply_vec_wrappers
 
 PPO = load_hyperparams(HYPERPARAMS_DIR / "ppo-residual.yml")  # the native pipeline's wrappers
 
@@ -52,6 +53,14 @@ def test_vec_wrappers_reject_bad_input() -> None:
         native.step(np.full((2, 3), np.nan, dtype=np.float32))
     with pytest.raises(ValueError, match=r"actions must be finite numbers in \[-1, 1\] of shape \(2, 3\)"):
         native.step(np.zeros((3, 3), dtype=np.float32))
+    one = np.zeros((2, 3), dtype=np.float32)
+    one[1, 2] = np.inf  # one entry of one robot (the bounded law's kernel checks each)
+    bounded = VecBoundedResidualFeedback(CSPRVecEnv.make(2, reference="circle"))
+    for venv in (native, bounded):
+        venv.reset()
+        with pytest.raises(ValueError, match=r"actions must be finite numbers in \[-1, 1\] of shape \(2, 3\)"):
+            venv.step(one)
+        assert np.all(np.isfinite(venv.step(np.zeros((2, 3), dtype=np.float32))[0]))  # nothing moved: it steps
     with pytest.raises(ValueError, match="has no VecEnv form"):
         make_envs({"reference": "random"}, ["gymnasium.wrappers.ClipAction"], 2, 0, None, None, "native")
     with pytest.raises(ValueError, match="termination_penalty must be a finite number >= 0"):
@@ -291,6 +300,34 @@ def test_compiled_bounded_feedback_is_numpys_arithmetic(projection: str, motor_m
     for torques in (law.torques, lambda o, a: _bounded_feedback_in_numpy(law, o, a)):
         with pytest.raises(ValueError, match="tensions must be finite"):
             torques(observations[5], actions[5])
+
+
+def test_bounded_feedbacks_solve_is_numpys(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The solve of Eq. 1 under numpy's error state set once (and under numpy.errstate, where
+    numpy's private parts moved): numpy.linalg.solve's bytes, its LinAlgError for a singular V,
+    no warning for an overflow, and the caller's error state unchanged after."""
+    import warnings
+
+    from cspr_gym import bounded_residual
+
+    rng = np.random.default_rng(11)
+    units = rng.normal(size=(8, 3, 3))
+    units /= np.linalg.norm(units, axis=-1, keepdims=True)
+    matrix, rhs = units.swapaxes(-1, -2), rng.normal(0.0, 30.0, (2, 8, 3, 1))
+    singular = matrix.copy()
+    singular[3, :, 2] = singular[3, :, 0]
+    huge = np.full((1, 3, 1), 1e308)
+    before = np.geterr()
+    for variable in (bounded_residual._ERRORS_VARIABLE, None):
+        monkeypatch.setattr(bounded_residual, "_ERRORS_VARIABLE", variable)
+        got = bounded_residual._solve(matrix, rhs)
+        assert got.tobytes() == np.linalg.solve(matrix, rhs)[..., 0].tobytes()
+        with pytest.raises(np.linalg.LinAlgError, match="Singular matrix"):
+            bounded_residual._solve(singular, rhs)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            bounded_residual._solve(np.eye(3)[None] * 1e-10, huge)  # overflows to inf, silently
+        assert np.geterr() == before
 
 
 def _features_in_numpy(features: Any, integral: Any, observation: Any, rows: Any = None) -> tuple[Any, Any]:

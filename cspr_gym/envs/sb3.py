@@ -157,8 +157,10 @@ def _info_list(
         names = [k for k in keys if k in infos]
     columns = [infos[k].tolist() if infos[k].ndim == 1 else list(infos[k]) for k in names]
     masks = [infos[f"_{k}"] for k in names]
-    distinct = {id(mask): mask for mask in masks}.values()
-    if all(all(mask.tolist()) for mask in distinct):  # every robot, every entry
+    first = masks[0] if masks else None
+    # the vector env's step entries share one mask: checked once
+    distinct = [first] if all(mask is first for mask in masks) else {id(m): m for m in masks}.values()
+    if all(mask is None or all(mask.tolist()) for mask in distinct):  # every robot, every entry
         if last is not None:
             names, columns = [*names, last[0]], [*columns, last[1]]
         rows_of_values = list(zip(*columns, strict=True)) if names else [()] * num_envs
