@@ -485,6 +485,22 @@ def test_bench_threads_and_busy_cores(tmp_path: Any) -> None:
     assert main([*argv, "--busy-cores", "-1"]) == 2
 
 
+def test_bench_times_the_compiled_steps_parts(tmp_path: Any) -> None:
+    import json
+
+    from cspr_gym.cli import main
+
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--steps", "20", "--vector-sizes", "1", "--vector-robot-steps", "30", "--repeats", "1"]
+    argv += ["--train-timesteps", "0", "--controllers", ""]
+    assert main([*argv, "--kernel-parts", "40", "--json", str(out)]) == 0
+    record = json.loads(out.read_text())
+    parts = record["kernel_parts_ns"]
+    assert set(parts) == {"step", "advance", "evaluate", "observe"} and min(parts.values()) > 0
+    assert record["kernel_parts_num_envs"] == 40
+    assert main([*argv, "--kernel-parts", "-1"]) == 2
+
+
 def test_bench_profile_writes_reports(tmp_path: Any) -> None:
     pytest.importorskip("pyinstrument")
     from cspr_gym.cli import main

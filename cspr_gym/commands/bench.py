@@ -54,6 +54,9 @@ BUDGET_S = RobotParams().control_period
 TRAIN_HYPERPARAMS = "ppo.yml"
 #: The pool of the pooled training-path measurement (``TrainingPaths(pool=...)``).
 POOL_SIZE = 256
+#: Steps of random actions before ``--kernel-parts`` times the kernels (the robots far from the
+#: path by then, as in the vector env's measurement).
+KERNEL_PARTS_STEPS = 150
 #: Steps of the training envs before their measurement (``--paths-vector-size``).
 PATHS_WARM_UP = 600
 #: The targets the report prints next to each figure: (comparison, value).
@@ -107,6 +110,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="also step the native SB3 training envs of N robots on random training paths, new ones and "
         "from a pool (TrainingPaths and the shipped agent's bounded PD law at zero action), 400 steps "
         "after 600; 0 skips it (default)",
+    )
+    p.add_argument(
+        "--kernel-parts",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also time the compiled step's parts for N robots in one thread (CPU time a robot: the "
+        "whole step, the physics, the errors with the contour search and reward, the observation), "
+        f"from the state after {KERNEL_PARTS_STEPS} steps of random actions; 0 skips it (default)",
     )
     p.add_argument(
         "--train-vec-env",
@@ -195,6 +207,65 @@ def vector_steps_per_s(
     choice = vector.thread_choice
     env.close()
     return num_envs * steps / elapsed, int(vector.num_threads), choice.parallel_steps / choice.steps
+
+
+def kernel_parts_ns(num_envs: int, steps: int, repeats: int, seed: int) -> dict[str, float]:
+    """CPU time (ns a robot, one thread, best of ``repeats``) of the compiled kernels of one
+    agent step of the native vector env with ``num_envs`` robots, from the state after ``steps``
+    steps of seeded random actions (restored before every call): ``step`` the whole one-call step
+    (:func:`~cspr_gym.envs.kernels.step_robots`), then its parts called one by one: ``advance``
+    (the physics), ``evaluate`` (clock, errors with the contour search, reward, end flags),
+    ``observe`` (the encoders' pose and the observation), the last two on the state the physics
+    left (their inputs in the step)."""
+    from cspr_gym.envs import kernels
+    from cspr_gym.envs.layout import END_FLAGS, N_FLAG_ROWS, N_FLOAT_ROWS, N_STEP_FLAGS, N_STEP_FLOATS
+
+    env = gym.make_vec("CSPR-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", num_threads=1)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(steps + 1)]
+    env.reset(seed=seed)
+    for a in actions[:steps]:
+        env.step(a)
+    sim: Any = env.unwrapped._sim  # type: ignore[attr-defined]
+    cfg, p, n = sim.config, sim.config.params, num_envs
+    flat = np.ascontiguousarray(actions[steps], dtype=np.float64).reshape(-1)
+    kept = sim._floats.copy(), sim._ints.copy(), sim.slack.copy()
+    out, flags = np.zeros((n, N_STEP_FLOATS)), np.zeros((n, N_STEP_FLAGS), dtype=np.bool_)
+    obs = np.empty((n, sim._obs_high.shape[0]), dtype=np.float32)
+    fused = (
+        np.empty((n, N_FLOAT_ROWS, 3)), np.empty((n, N_FLAG_ROWS, 3), dtype=np.bool_), obs, np.empty(n),
+        np.empty((len(END_FLAGS), n), dtype=np.bool_),
+    )  # fmt: skip
+    observe_args = sim._observe_args(obs, np.empty(n, dtype=np.bool_))
+    sim.torque[:] = flat.reshape(n, 3)  # the parts step under these torques (the one-call step saturates them)
+    parts: dict[str, Callable[[], Any]] = {
+        "step": lambda: kernels.step_robots(0, n, 0, flat, *sim._fused_args, *fused),
+        "advance": lambda: kernels.advance(
+            0, n, 0, sim.state, sim.torque, sim.force, sim.param_table, sim._param_row, p.control_period,
+            sim._substeps, cfg.frame_skip, p.tension_min, p.tension_max, sim.tensions, sim.slack, out, flags,
+            sim._work, sim._stages,
+        ),
+        "evaluate": lambda: kernels.evaluate(
+            0, n, 0, sim.state, sim.torque, sim._previous, sim.torque, sim.force, sim.tensions, sim.step_index,
+            sim.n_steps, sim._tables.data, sim._table_start, sim._paths.data, sim._path_start,
+            sim._path_vertices, sim._path_hint, sim._bounds, sim._weights, cfg.agent_period, out, flags,
+        ),
+        "observe": lambda: kernels.observe(0, n, 0, *observe_args),
+    }  # fmt: skip
+    kept = sim._floats.copy(), sim._ints.copy(), sim.slack.copy()
+    times: dict[str, float] = {}
+    for name, call in parts.items():
+        best = float("inf")
+        for _ in range(max(repeats, 1) * 10):
+            sim._floats[:], sim._ints[:], sim.slack[:] = kept
+            if name in ("evaluate", "observe"):  # on the state the physics left, as in the step
+                parts["advance"]()
+            t0 = time.thread_time()
+            call()
+            best = min(best, time.thread_time() - t0)
+        times[name] = 1e9 * best / n
+    env.close()
+    return times
 
 
 class _EnvClock:
@@ -476,6 +547,13 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             rate, resets = training_paths_vector_steps_per_s(paths_size, 400, repeats, args.seed, pool)
             record[f"paths_vector_steps_per_s_{key}"] = rate
             record[f"paths_vector_resets_per_step_{key}"] = resets
+    kernel_robots = args.kernel_parts
+    if not isinstance(kernel_robots, int) or kernel_robots < 0:
+        raise ValueError(f"--kernel-parts must be an integer >= 0, got {kernel_robots!r}")
+    if kernel_robots > 0:
+        record["kernel_parts_num_envs"] = kernel_robots
+        record["kernel_parts_after_steps"] = KERNEL_PARTS_STEPS
+        record["kernel_parts_ns"] = kernel_parts_ns(kernel_robots, KERNEL_PARTS_STEPS, repeats, args.seed)
     record["controller_reference"] = args.reference
     record["controllers_skipped"] = {}
     for name in [c for c in args.controllers.split(",") if c]:
@@ -565,6 +643,13 @@ def format_report(record: dict[str, Any]) -> str:
             f"training envs, N = {n:<5} {record['paths_vector_steps_per_s_new']:>12,.0f} robot-steps/s on new paths, "
             f"{record['paths_vector_steps_per_s_pool']:,.0f} from the pool "
             f"({record['paths_vector_resets_per_step_new']:.2f} resets a step)"
+        )
+    if "kernel_parts_ns" in record:
+        ns = record["kernel_parts_ns"]
+        lines.append(
+            f"compiled step, N = {record['kernel_parts_num_envs']:<5} {ns['step']:>8.0f} ns a robot (one thread, CPU "
+            f"time, after {record['kernel_parts_after_steps']} steps): physics {ns['advance']:.0f}, errors and reward "
+            f"{ns['evaluate']:.0f}, observation {ns['observe']:.0f}"
         )
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")
