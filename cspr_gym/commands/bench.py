@@ -238,8 +238,9 @@ def kernel_parts_ns(num_envs: int, steps: int, repeats: int, seed: int) -> dict[
     )  # fmt: skip
     observe_args = sim._observe_args(obs, np.empty(n, dtype=np.bool_))
     sim.torque[:] = flat.reshape(n, 3)  # the parts step under these torques (the one-call step saturates them)
+    step: Callable[..., bool] = kernels.step_robots  # its arguments packed by the simulation
     parts: dict[str, Callable[[], Any]] = {
-        "step": lambda: kernels.step_robots(0, n, 0, flat, *sim._fused_args, *fused),
+        "step": lambda: step(0, n, 0, flat, *sim._fused_args, *fused),
         "advance": lambda: kernels.advance(
             0, n, 0, sim.state, sim.torque, sim.force, sim.param_table, sim._param_row, p.control_period,
             sim._substeps, cfg.frame_skip, p.tension_min, p.tension_max, sim.tensions, sim.slack, out, flags,
