@@ -1043,22 +1043,43 @@ def load_block(
     (:func:`_specific_load`) and parameters (robot n's are row ``rows[n]`` of ``params``, rows
     of :func:`pack_params`). Returns whether any of them has rigid cables, and whether any has
     Coulomb friction."""
-    if _one_row(rows, lo, nb):  # robots that share their parameters: each row of z one number
+    shared = _one_row(rows, lo, nb)  # then each row of the parameters' lanes is one number
+    rigid = False
+    coulomb = False
+    for b in range(nb):
+        n = lo + b
+        prm = params[rows[n]]
+        for j in range(N_STATE):
+            z[Z_X + j, b] = states[n, j]
+        load = _specific_load(forces[n], prm)
+        for i in range(3):
+            z[Z_TORQUE + i, b] = torques[n, i]
+            z[Z_LOAD + i, b] = load[i]
+        if shared:
+            continue
+        for i in range(3):
+            z[Z_LENGTH0 + i, b] = prm[P_LENGTH0_1 + i]
+            z[Z_RADIUS + i, b] = prm[P_RADIUS_1 + i]
+            z[Z_INERTIA + i, b] = prm[P_INERTIA_1 + i]
+            z[Z_REFLECTED + i, b] = prm[P_REFLECTED_1 + i]
+            z[Z_VISCOUS + i, b] = prm[P_VISCOUS_1 + i]
+            coulomb = coulomb or prm[P_COULOMB_1 + i] != 0.0
+        for k in range(9):
+            z[Z_ANCHOR + k, b] = prm[P_ANCHOR_1 + k]
+        z[Z_MASS, b] = prm[P_MASS]
+        z[Z_STIFFNESS, b] = prm[P_STIFFNESS]
+        z[Z_DAMPING, b] = prm[P_DAMPING]
+        z[Z_RIGID, b] = 1.0 if prm[P_CABLE_MODEL] < 0.5 else 0.0
+        rigid = rigid or prm[P_CABLE_MODEL] < 0.5
+    if shared:
         prm = params[rows[lo]]
-        for b in range(nb):
-            n = lo + b
-            for j in range(N_STATE):
-                z[Z_X + j, b] = states[n, j]
-            load = _specific_load(forces[n], prm)
-            for i in range(3):
-                z[Z_TORQUE + i, b] = torques[n, i]
-                z[Z_LOAD + i, b] = load[i]
         for i in range(3):
             _fill_row(z, Z_LENGTH0 + i, nb, prm[P_LENGTH0_1 + i])
             _fill_row(z, Z_RADIUS + i, nb, prm[P_RADIUS_1 + i])
             _fill_row(z, Z_INERTIA + i, nb, prm[P_INERTIA_1 + i])
             _fill_row(z, Z_REFLECTED + i, nb, prm[P_REFLECTED_1 + i])
             _fill_row(z, Z_VISCOUS + i, nb, prm[P_VISCOUS_1 + i])
+            coulomb = coulomb or prm[P_COULOMB_1 + i] != 0.0
         for k in range(9):
             _fill_row(z, Z_ANCHOR + k, nb, prm[P_ANCHOR_1 + k])
         _fill_row(z, Z_MASS, nb, prm[P_MASS])
@@ -1066,8 +1087,7 @@ def load_block(
         _fill_row(z, Z_DAMPING, nb, prm[P_DAMPING])
         rigid = prm[P_CABLE_MODEL] < 0.5
         _fill_row(z, Z_RIGID, nb, 1.0 if rigid else 0.0)
-        coulomb = prm[P_COULOMB_1] != 0.0 or prm[P_COULOMB_1 + 1] != 0.0 or prm[P_COULOMB_1 + 2] != 0.0
-        return rigid, coulomb
+    return rigid, coulomb
     rigid = False
     coulomb = False
     for b in range(nb):

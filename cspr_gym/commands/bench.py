@@ -227,30 +227,24 @@ def kernel_parts_ns(num_envs: int, steps: int, repeats: int, seed: int) -> dict[
     for a in actions[:steps]:
         env.step(a)
     sim: Any = env.unwrapped._sim  # type: ignore[attr-defined]
-    cfg, p, n = sim.config, sim.config.params, num_envs
+    n = num_envs
     flat = np.ascontiguousarray(actions[steps], dtype=np.float64).reshape(-1)
-    kept = sim._floats.copy(), sim._ints.copy(), sim.slack.copy()
     out, flags = np.zeros((n, N_STEP_FLOATS)), np.zeros((n, N_STEP_FLAGS), dtype=np.bool_)
     obs = np.empty((n, sim._obs_high.shape[0]), dtype=np.float32)
     fused = (
         np.empty((n, N_FLOAT_ROWS, 3)), np.empty((n, N_FLAG_ROWS, 3), dtype=np.bool_), obs, np.empty(n),
         np.empty((len(END_FLAGS), n), dtype=np.bool_),
     )  # fmt: skip
+    # the kernels' arguments as the simulation's step passes them (the torques held: commanded = acting)
+    advance_args = sim._advance_args(sim.torque, sim.config.frame_skip, out, flags)
+    evaluate_args = sim._evaluate_args(sim.torque, sim._previous, sim.torque, out, flags)
     observe_args = sim._observe_args(obs, np.empty(n, dtype=np.bool_))
     sim.torque[:] = flat.reshape(n, 3)  # the parts step under these torques (the one-call step saturates them)
     step: Callable[..., bool] = kernels.step_robots  # its arguments packed by the simulation
     parts: dict[str, Callable[[], Any]] = {
         "step": lambda: step(0, n, 0, flat, *sim._fused_args, *fused),
-        "advance": lambda: kernels.advance(
-            0, n, 0, sim.state, sim.torque, sim.force, sim.param_table, sim._param_row, p.control_period,
-            sim._substeps, cfg.frame_skip, p.tension_min, p.tension_max, sim.tensions, sim.slack, out, flags,
-            sim._work, sim._stages,
-        ),
-        "evaluate": lambda: kernels.evaluate(
-            0, n, 0, sim.state, sim.torque, sim._previous, sim.torque, sim.force, sim.tensions, sim.step_index,
-            sim.n_steps, sim._tables.data, sim._table_start, sim._paths.data, sim._path_start,
-            sim._path_vertices, sim._path_hint, sim._bounds, sim._weights, cfg.agent_period, out, flags,
-        ),
+        "advance": lambda: kernels.advance(0, n, 0, *advance_args),
+        "evaluate": lambda: kernels.evaluate(0, n, 0, *evaluate_args),
         "observe": lambda: kernels.observe(0, n, 0, *observe_args),
     }  # fmt: skip
     kept = sim._floats.copy(), sim._ints.copy(), sim.slack.copy()

@@ -463,6 +463,34 @@ class Simulation:
             flags[i, _CLIPPED] = clipped[i]
         self._stale = []
 
+    def _advance_args(
+        self, acting: FloatArray, periods: int, out: FloatArray, flags: NDArray[np.bool_]
+    ) -> tuple[Any, ...]:
+        """The arguments of the advance kernel after the robot range and thread: ``periods``
+        control periods under the torques ``acting``, the worst violations and slack into
+        ``out`` and ``flags``."""
+        p = self.config.params
+        return (
+            self.state, acting, self.force, self.param_table, self._param_row, p.control_period, self._substeps,
+            periods, p.tension_min, p.tension_max, self.tensions, self.slack, out, flags, self._work, self._stages,
+        )  # fmt: skip
+
+    def _evaluate_args(
+        self,
+        commanded: FloatArray,
+        previous: FloatArray,
+        acting: FloatArray,
+        out: FloatArray,
+        flags: NDArray[np.bool_],
+    ) -> tuple[Any, ...]:
+        """The arguments of the evaluate kernel after the robot range and thread, into ``out``
+        and ``flags``."""
+        return (
+            self.state, commanded, previous, acting, self.force, self.tensions, self.step_index, self.n_steps,
+            self._tables.data, self._table_start, self._paths.data, self._path_start, self._path_vertices,
+            self._path_hint, self._bounds, self._weights, self.config.agent_period, out, flags,
+        )  # fmt: skip
+
     def _observe_args(self, obs: NDArray[np.float32], clipped: NDArray[np.bool_]) -> tuple[Any, ...]:
         """The arguments of the observe kernel after the robot range and thread, into ``obs``
         and ``clipped``."""
@@ -546,7 +574,6 @@ class Simulation:
         ValueError, before anything moves, if an action is not finite.
         """
         cfg = self.config
-        p = cfg.params
         n = self.num_envs
         if self._unset:
             raise RuntimeError("every robot needs reset_robot() before step()")
@@ -570,49 +597,10 @@ class Simulation:
                 acting = self._torque_line.push(commanded)
             if self.disturbance is not None:
                 self.force[:] = self.disturbance.at(self.step_index * cfg.frame_skip + j)
-            self._for_robots(
-                advance,
-                self.state,
-                acting,
-                self.force,
-                self.param_table,
-                self._param_row,
-                p.control_period,
-                self._substeps,
-                1 if hooks else cfg.frame_skip,
-                p.tension_min,
-                p.tension_max,
-                self.tensions,
-                self.slack,
-                out,
-                flags,
-                self._work,
-                self._stages,
-            )
+            self._for_robots(advance, *self._advance_args(acting, 1 if hooks else cfg.frame_skip, out, flags))
             if self.sensors is not None:
                 self.sensors.measure(self.state[:, physics.S_ANGLE], self.state[:, physics.S_SPEED])
-        self._for_robots(
-            evaluate,
-            self.state,
-            commanded,
-            previous,
-            acting,
-            self.force,
-            self.tensions,
-            self.step_index,
-            self.n_steps,
-            self._tables.data,
-            self._table_start,
-            self._paths.data,
-            self._path_start,
-            self._path_vertices,
-            self._path_hint,
-            self._bounds,
-            self._weights,
-            cfg.agent_period,
-            out,
-            flags,
-        )
+        self._for_robots(evaluate, *self._evaluate_args(commanded, previous, acting, out, flags))
         # the observation after the step, as the one-call step leaves it (its flags in ``flags``)
         self._pending = None
         obs = self.observe()
