@@ -145,3 +145,24 @@ def test_after_a_stall_parallel_is_probed_again_soon_when_it_had_held_long() -> 
     modes = _run(choice, 3 * ThreadChoice.PROBE_MIN, {True: 0.5e-3, False: 1.0e-3})
     assert 0 < modes.index(True) <= ThreadChoice.PROBE_MIN + 1
     assert sum(modes) >= len(modes) - ThreadChoice.PROBE_MIN - 2 * (ThreadChoice.PROBE_STEPS + 2)
+
+
+def test_the_first_steps_and_the_waking_steps_of_parallel_do_not_decide() -> None:
+    # an env's first steps touch its memory for the first time, and parallel's threads that slept
+    # through a probe start cold: both make parallel steps slower than one thread's for a while;
+    # the choice must stay parallel, leaving it only for probes
+    steady = {True: 0.55e-3, False: 1.0e-3}
+    step = [0]
+
+    def cost(par: bool, run: int) -> float:
+        step[0] += 1
+        slow = step[0] <= ThreadChoice.START_UP or run < ThreadChoice.WAKE_UP
+        return 1.6e-3 if par and slow else steady[par]
+
+    choice = ThreadChoice(parallel=True, adaptive=True)
+    modes = _run_with(choice, 600, cost)
+    runs, length = [], 0
+    for parallel in modes:
+        length = 0 if parallel else length + 1
+        runs.append(length)
+    assert max(runs) <= ThreadChoice.WAKE_UP + ThreadChoice.PROBE_STEPS  # one thread only for probes

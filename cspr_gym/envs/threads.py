@@ -73,14 +73,16 @@ class ThreadChoice:
     The kernel time of each step (``add``) is averaged for the current choice (exponential
     average, weight ``SMOOTHING`` for the newest step, of the median of its last ``RECENT``
     steps: one step that another process delayed does not move it; until there are ``RECENT``
-    steps, their median is the figure; the first ``WARM_UP`` steps of a choice, where its threads
-    start, do not count). Now and then the other choice runs instead for ``PROBE_STEPS`` steps (a
-    probe), after one more step that does not count (threads that slept wake up; ``WARM_UP``
-    steps for a choice not measured yet), and the probe's median time replaces that choice's
-    older figure: after ``FIRST_PROBE`` steps, then at intervals that double from ``PROBE_MIN``
+    steps, their median is the figure). Steps that are slow for reasons of their own do not
+    count: the first ``START_UP`` steps of all (the env's first steps touch its memory for the
+    first time, parallel ones the more), the first ``WARM_UP`` steps of a choice (its threads
+    start) and the first ``WAKE_UP`` steps after each change of choice (threads that slept wake
+    up, and fetch the robots that the other choice's threads moved last). Now and then the other
+    choice runs instead for ``PROBE_STEPS`` counted steps (a probe), and the probe's median time
+    replaces that choice's older figure: after ``FIRST_PROBE`` steps, then at intervals that double from ``PROBE_MIN``
     to ``PROBE_MAX`` steps while the probes confirm the choice, and from ``PROBE_MIN`` again when
     the choice changes. A probe that confirms the choice and was k times slower puts the next one
-    at least (``PROBE_STEPS`` + 1) · (k - 1) / ``OVERHEAD`` steps later, so that probing costs at
+    at least (``PROBE_STEPS`` + ``WAKE_UP``) · (k - 1) / ``OVERHEAD`` steps later, so that probing costs at
     most that share of the time while k stays below about 80 (the ``PROBE_MAX`` cap).
 
     The choice leans to one thread, whose worst case is mild: parallel is chosen only if it took
@@ -97,7 +99,9 @@ class ThreadChoice:
     SMOOTHING = 0.1
     RECENT = 3
     WARM_UP = 2
-    FIRST_PROBE = 6
+    WAKE_UP = 2
+    START_UP = 10
+    FIRST_PROBE = 16
     PROBE_STEPS = 3
     PROBE_MIN = 16
     PROBE_MAX = 16384
@@ -123,7 +127,7 @@ class ThreadChoice:
         self._probe_times: list[float] = []
         self._stall_backoff = self.PROBE_MIN  # steps to the probe after a stall's return to one thread
         self._stalls = 0  # bit k: the k-th last parallel step stalled
-        self._woke = False  # the current step is the first after a change of choice
+        self._waking = 0  # steps left that do not count after a change of choice
         #: Steps begun, and those of them run in parallel.
         self.steps = 0
         self.parallel_steps = 0
@@ -152,8 +156,8 @@ class ThreadChoice:
         self._spent, self._timed = 0.0, False
         if timed:
             self._seen[mode] += 1
-            counted = self._seen[mode] > self.WARM_UP and not self._woke
-            self._woke = False
+            counted = self.steps > self.START_UP and self._seen[mode] > self.WARM_UP and self._waking == 0
+            self._waking = max(self._waking - 1, 0)
             if counted and probing:
                 self._probe_times.append(spent)
             elif counted:
@@ -194,13 +198,14 @@ class ThreadChoice:
         self._until_probe -= 1
         if self._until_probe <= 0:
             other = not self._preferred
-            self._probe_left = (1 if self._seen[other] > self.WARM_UP else self.WARM_UP) + self.PROBE_STEPS
+            self._probe_left = (self.WAKE_UP if self._seen[other] > 0 else max(self.WAKE_UP, self.WARM_UP)) + self.PROBE_STEPS
             self._probe_times = []
             self._switch(other)
 
     def _switch(self, parallel: bool) -> None:
-        """Run the next step with ``parallel``; its first step after a change does not count."""
-        self._woke = self._woke or parallel != self.parallel
+        """Run the next step with ``parallel``; its first ``WAKE_UP`` steps after a change do not count."""
+        if parallel != self.parallel:
+            self._waking = self.WAKE_UP
         self.parallel = parallel
 
     def _judge(self) -> None:
@@ -213,7 +218,7 @@ class ThreadChoice:
             self._stall_backoff = self.PROBE_MIN
         if parallel == self._preferred:
             ratio = max(par, one) / max(min(par, one), 1e-12)
-            spaced = math.ceil((self.PROBE_STEPS + 1) * (ratio - 1.0) / self.OVERHEAD)
+            spaced = math.ceil((self.PROBE_STEPS + self.WAKE_UP) * (ratio - 1.0) / self.OVERHEAD)
             self._interval = min(max(2 * self._interval, spaced), self.PROBE_MAX)
         else:
             self._preferred = parallel
