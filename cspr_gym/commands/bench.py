@@ -57,6 +57,8 @@ POOL_SIZE = 256
 #: Steps of random actions before ``--kernel-parts`` times the kernels (the robots far from the
 #: path by then, as in the vector env's measurement).
 KERNEL_PARTS_STEPS = 150
+#: Consecutive steps timed by ``--kernel-parts`` (their medians count).
+KERNEL_PARTS_SAMPLES = 50
 #: Steps of the training envs before their measurement (``--paths-vector-size``).
 PATHS_WARM_UP = 600
 #: The targets the report prints next to each figure: (comparison, value).
@@ -118,7 +120,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         metavar="N",
         help="also time the compiled step's parts for N robots in one thread (CPU time a robot: the "
         "whole step, the physics, the errors with the contour search and reward, the observation), "
-        f"from the state after {KERNEL_PARTS_STEPS} steps of random actions; 0 skips it (default)",
+        f"the median of {KERNEL_PARTS_SAMPLES} consecutive steps after {KERNEL_PARTS_STEPS} steps of random "
+        "actions; 0 skips it (default)",
     )
     p.add_argument(
         "--train-vec-env",
@@ -209,26 +212,26 @@ def vector_steps_per_s(
     return num_envs * steps / elapsed, int(vector.num_threads), choice.parallel_steps / choice.steps
 
 
-def kernel_parts_ns(num_envs: int, steps: int, repeats: int, seed: int) -> dict[str, float]:
-    """CPU time (ns a robot, one thread, best of ``repeats``) of the compiled kernels of one
-    agent step of the native vector env with ``num_envs`` robots, from the state after ``steps``
-    steps of seeded random actions (restored before every call): ``step`` the whole one-call step
-    (:func:`~cspr_gym.envs.kernels.step_robots`), then its parts called one by one: ``advance``
-    (the physics), ``evaluate`` (clock, errors with the contour search, reward, end flags),
-    ``observe`` (the encoders' pose and the observation), the last two on the state the physics
-    left (their inputs in the step)."""
+def kernel_parts_ns(num_envs: int, steps: int, samples: int, seed: int) -> dict[str, float]:
+    """CPU time (ns a robot, one thread, median over ``samples`` consecutive steps) of the
+    compiled kernels of one agent step of the native vector env with ``num_envs`` robots, on
+    seeded random actions after ``steps`` steps of them: ``step`` the whole one-call step
+    (:func:`~cspr_gym.envs.kernels.step_robots`), then on the same state and action its parts
+    called one by one: ``advance`` (the physics), ``evaluate`` (clock, errors with the contour
+    search, reward, end flags), ``observe`` (the encoders' pose and the observation), which leave
+    the state the step left. Every sample is a new step on a new state (the robots' cost changes
+    as they move, and a state timed again and again would find its branches and memory warm)."""
     from cspr_gym.envs import kernels
     from cspr_gym.envs.layout import END_FLAGS, N_FLAG_ROWS, N_FLOAT_ROWS, N_STEP_FLAGS, N_STEP_FLOATS
 
     env = gym.make_vec("CSPR-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", num_threads=1)
     env.action_space.seed(seed)
-    actions = [env.action_space.sample() for _ in range(steps + 1)]
+    actions = [env.action_space.sample() for _ in range(steps + samples)]
     env.reset(seed=seed)
     for a in actions[:steps]:
         env.step(a)
     sim: Any = env.unwrapped._sim  # type: ignore[attr-defined]
     n = num_envs
-    flat = np.ascontiguousarray(actions[steps], dtype=np.float64).reshape(-1)
     out, flags = np.zeros((n, N_STEP_FLOATS)), np.zeros((n, N_STEP_FLAGS), dtype=np.bool_)
     obs = np.empty((n, sim._obs_high.shape[0]), dtype=np.float32)
     fused = (
@@ -239,28 +242,26 @@ def kernel_parts_ns(num_envs: int, steps: int, repeats: int, seed: int) -> dict[
     advance_args = sim._advance_args(sim.torque, sim.config.frame_skip, out, flags)
     evaluate_args = sim._evaluate_args(sim.torque, sim._previous, sim.torque, out, flags)
     observe_args = sim._observe_args(obs, np.empty(n, dtype=np.bool_))
-    sim.torque[:] = flat.reshape(n, 3)  # the parts step under these torques (the one-call step saturates them)
     step: Callable[..., bool] = kernels.step_robots  # its arguments packed by the simulation
-    parts: dict[str, Callable[[], Any]] = {
-        "step": lambda: step(0, n, 0, flat, *sim._fused_args, *fused),
-        "advance": lambda: kernels.advance(0, n, 0, *advance_args),
-        "evaluate": lambda: kernels.evaluate(0, n, 0, *evaluate_args),
-        "observe": lambda: kernels.observe(0, n, 0, *observe_args),
-    }  # fmt: skip
-    kept = sim._floats.copy(), sim._ints.copy(), sim.slack.copy()
-    times: dict[str, float] = {}
-    for name, call in parts.items():
-        best = float("inf")
-        for _ in range(max(repeats, 1) * 10):
-            sim._floats[:], sim._ints[:], sim.slack[:] = kept
-            if name in ("evaluate", "observe"):  # on the state the physics left, as in the step
-                parts["advance"]()
+    times: dict[str, list[float]] = {"step": [], "advance": [], "evaluate": [], "observe": []}
+    for a in actions[steps:]:
+        flat = np.ascontiguousarray(a, dtype=np.float64).reshape(-1)
+        kept = sim._floats.copy(), sim._ints.copy(), sim.slack.copy()
+        t0 = time.thread_time()
+        step(0, n, 0, flat, *sim._fused_args, *fused)
+        times["step"].append(time.thread_time() - t0)
+        sim._floats[:], sim._ints[:], sim.slack[:] = kept
+        sim.torque[:] = flat.reshape(n, 3)  # the parts step under these torques (the one-call step saturates them)
+        for name, kernel, args in (
+            ("advance", kernels.advance, advance_args),
+            ("evaluate", kernels.evaluate, evaluate_args),
+            ("observe", kernels.observe, observe_args),
+        ):
             t0 = time.thread_time()
-            call()
-            best = min(best, time.thread_time() - t0)
-        times[name] = 1e9 * best / n
+            kernel(0, n, 0, *args)
+            times[name].append(time.thread_time() - t0)
     env.close()
-    return times
+    return {name: 1e9 * float(np.median(t)) / n for name, t in times.items()}
 
 
 class _EnvClock:
@@ -548,7 +549,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     if kernel_robots > 0:
         record["kernel_parts_num_envs"] = kernel_robots
         record["kernel_parts_after_steps"] = KERNEL_PARTS_STEPS
-        record["kernel_parts_ns"] = kernel_parts_ns(kernel_robots, KERNEL_PARTS_STEPS, repeats, args.seed)
+        record["kernel_parts_samples"] = KERNEL_PARTS_SAMPLES
+        record["kernel_parts_ns"] = kernel_parts_ns(kernel_robots, KERNEL_PARTS_STEPS, KERNEL_PARTS_SAMPLES, args.seed)
     record["controller_reference"] = args.reference
     record["controllers_skipped"] = {}
     for name in [c for c in args.controllers.split(",") if c]:
@@ -643,7 +645,8 @@ def format_report(record: dict[str, Any]) -> str:
         ns = record["kernel_parts_ns"]
         lines.append(
             f"compiled step, N = {record['kernel_parts_num_envs']:<5} {ns['step']:>8.0f} ns a robot (one thread, CPU "
-            f"time, after {record['kernel_parts_after_steps']} steps): physics {ns['advance']:.0f}, errors and reward "
+            f"time, median of {record['kernel_parts_samples']} steps after {record['kernel_parts_after_steps']}): "
+            f"physics {ns['advance']:.0f}, errors and reward "
             f"{ns['evaluate']:.0f}, observation {ns['observe']:.0f}"
         )
     for name, reason in record["controllers_skipped"].items():
