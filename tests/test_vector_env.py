@@ -498,6 +498,11 @@ def test_bench_times_the_compiled_steps_parts(tmp_path: Any) -> None:
     parts = record["kernel_parts_ns"]
     assert set(parts) == {"step", "advance", "evaluate", "observe"} and min(parts.values()) > 0
     assert record["kernel_parts_num_envs"] == 40
+    from cspr_gym.envs.threads import usable_cpus
+
+    if usable_cpus() >= 2:  # the one-call step's two robot ranges, alone and in two threads
+        halves = record["kernel_halves_us"]
+        assert set(halves) == {"first_half", "second_half", "both_in_threads"} and min(halves.values()) > 0
     assert main([*argv, "--kernel-parts", "-1"]) == 2
 
 

@@ -44,6 +44,7 @@ import numpy as np
 
 import cspr_gym
 from cspr_gym.commands._output import output_file, output_folder, seed_argument
+from cspr_gym.envs.threads import usable_cpus
 from cspr_gym.params import RobotParams
 from cspr_gym.sensors import check_count
 
@@ -212,6 +213,30 @@ def vector_steps_per_s(
     return num_envs * steps / elapsed, int(vector.num_threads), choice.parallel_steps / choice.steps
 
 
+def _stepped_env(num_envs: int, threads: int, steps: int, drawn: int, seed: int) -> tuple[Any, Any, list[Any]]:
+    """The native vector env of ``num_envs`` robots in ``threads`` threads after ``steps`` steps
+    of seeded random actions, its simulation, and the ``drawn`` actions (those steps' first)."""
+    env = gym.make_vec("CSPR-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", num_threads=threads)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(drawn)]
+    env.reset(seed=seed)
+    for a in actions[:steps]:
+        env.step(a)
+    return env, env.unwrapped._sim, actions  # type: ignore[attr-defined]
+
+
+def _step_outputs(sim: Any) -> tuple[Any, ...]:
+    """New output arrays of :func:`~cspr_gym.envs.kernels.step_robots` for the robots of ``sim``
+    (results and flags in rows of 3, observation, rewards, end flags), as its step makes them."""
+    from cspr_gym.envs.layout import END_FLAGS, N_FLAG_ROWS, N_FLOAT_ROWS
+
+    n, size = sim.num_envs, sim._obs_high.shape[0]
+    return (
+        np.empty((n, N_FLOAT_ROWS, 3)), np.empty((n, N_FLAG_ROWS, 3), dtype=np.bool_),
+        np.empty((n, size), dtype=np.float32), np.empty(n), np.empty((len(END_FLAGS), n), dtype=np.bool_),
+    )  # fmt: skip
+
+
 def kernel_parts_ns(num_envs: int, steps: int, samples: int, seed: int) -> dict[str, float]:
     """CPU time (ns a robot, one thread, median over ``samples`` consecutive steps) of the
     compiled kernels of one agent step of the native vector env with ``num_envs`` robots, on
@@ -222,22 +247,13 @@ def kernel_parts_ns(num_envs: int, steps: int, samples: int, seed: int) -> dict[
     the state the step left. Every sample is a new step on a new state (the robots' cost changes
     as they move, and a state timed again and again would find its branches and memory warm)."""
     from cspr_gym.envs import kernels
-    from cspr_gym.envs.layout import END_FLAGS, N_FLAG_ROWS, N_FLOAT_ROWS, N_STEP_FLAGS, N_STEP_FLOATS
+    from cspr_gym.envs.layout import N_STEP_FLAGS, N_STEP_FLOATS
 
-    env = gym.make_vec("CSPR-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", num_threads=1)
-    env.action_space.seed(seed)
-    actions = [env.action_space.sample() for _ in range(steps + samples)]
-    env.reset(seed=seed)
-    for a in actions[:steps]:
-        env.step(a)
-    sim: Any = env.unwrapped._sim  # type: ignore[attr-defined]
+    env, sim, actions = _stepped_env(num_envs, 1, steps, steps + samples, seed)
     n = num_envs
     out, flags = np.zeros((n, N_STEP_FLOATS)), np.zeros((n, N_STEP_FLAGS), dtype=np.bool_)
-    obs = np.empty((n, sim._obs_high.shape[0]), dtype=np.float32)
-    fused = (
-        np.empty((n, N_FLOAT_ROWS, 3)), np.empty((n, N_FLAG_ROWS, 3), dtype=np.bool_), obs, np.empty(n),
-        np.empty((len(END_FLAGS), n), dtype=np.bool_),
-    )  # fmt: skip
+    fused = _step_outputs(sim)
+    obs = fused[2]
     # the kernels' arguments as the simulation's step passes them (the torques held: commanded = acting)
     advance_args = sim._advance_args(sim.torque, sim.config.frame_skip, out, flags)
     evaluate_args = sim._evaluate_args(sim.torque, sim._previous, sim.torque, out, flags)
@@ -262,6 +278,39 @@ def kernel_parts_ns(num_envs: int, steps: int, samples: int, seed: int) -> dict[
             times[name].append(time.thread_time() - t0)
     env.close()
     return {name: 1e9 * float(np.median(t)) / n for name, t in times.items()}
+
+
+def thread_split_us(num_envs: int, steps: int, samples: int, seed: int) -> dict[str, float]:
+    """Wall time (µs, median over ``samples`` consecutive steps after ``steps``, as
+    :func:`kernel_parts_ns`) of the one-call step of the vector env's two robot ranges: each
+    alone in one thread (``first_half``, ``second_half``), then both in numba's two threads
+    (``both_in_threads``, what a two-thread step runs). With two cores of their own, the last
+    is the slower half and a little for the hand-off; more is each thread running slower while
+    the other runs (shared caches, memory, or cores that are not wholly the process's)."""
+    from cspr_gym.envs import kernels
+    from cspr_gym.envs.simulation import IN_RANGES
+
+    env, sim, actions = _stepped_env(num_envs, 2, steps, steps + samples, seed)
+    bounds = sim._range_bounds
+    fused = _step_outputs(sim)
+    step: Callable[..., bool] = kernels.step_robots
+    both: Callable[..., bool] = IN_RANGES[kernels.step_robots]
+    calls: dict[str, Callable[[Any], Any]] = {
+        "first_half": lambda flat: step(bounds[0], bounds[1], 0, flat, *sim._fused_args, *fused),
+        "second_half": lambda flat: step(bounds[1], bounds[2], 1, flat, *sim._fused_args, *fused),
+        "both_in_threads": lambda flat: both(bounds, flat, *sim._fused_args, *fused),
+    }
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for a in actions[steps:]:
+        flat = np.ascontiguousarray(a, dtype=np.float64).reshape(-1)
+        kept = sim._floats.copy(), sim._ints.copy(), sim.slack.copy()
+        for name, call in calls.items():  # the last leaves the state the step leaves
+            sim._floats[:], sim._ints[:], sim.slack[:] = kept
+            t0 = time.perf_counter()
+            call(flat)
+            times[name].append(time.perf_counter() - t0)
+    env.close()
+    return {name: 1e6 * float(np.median(t)) for name, t in times.items()}
 
 
 class _EnvClock:
@@ -551,6 +600,10 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         record["kernel_parts_after_steps"] = KERNEL_PARTS_STEPS
         record["kernel_parts_samples"] = KERNEL_PARTS_SAMPLES
         record["kernel_parts_ns"] = kernel_parts_ns(kernel_robots, KERNEL_PARTS_STEPS, KERNEL_PARTS_SAMPLES, args.seed)
+        if kernel_robots >= 2 and usable_cpus() >= 2:
+            record["kernel_halves_us"] = thread_split_us(
+                kernel_robots, KERNEL_PARTS_STEPS, KERNEL_PARTS_SAMPLES, args.seed
+            )
     record["controller_reference"] = args.reference
     record["controllers_skipped"] = {}
     for name in [c for c in args.controllers.split(",") if c]:
@@ -648,6 +701,14 @@ def format_report(record: dict[str, Any]) -> str:
             f"time, median of {record['kernel_parts_samples']} steps after {record['kernel_parts_after_steps']}): "
             f"physics {ns['advance']:.0f}, errors and reward "
             f"{ns['evaluate']:.0f}, observation {ns['observe']:.0f}"
+        )
+    if "kernel_halves_us" in record:
+        us = record["kernel_halves_us"]
+        slower = max(us["first_half"], us["second_half"])
+        lines.append(
+            f"two threads, N = {record['kernel_parts_num_envs']:<5} {us['both_in_threads']:>8.0f} µs a step, each half "
+            f"alone {us['first_half']:.0f} and {us['second_half']:.0f} µs ({us['both_in_threads'] / slower:.2f}x the "
+            "slower half; 1 would be a perfect split)"
         )
     for name, reason in record["controllers_skipped"].items():
         lines.append(f"{name}: skipped ({reason})")
