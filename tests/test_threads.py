@@ -3,6 +3,7 @@
 from typing import Any
 
 import numpy as np
+import pytest
 
 from cspr_gym.envs import CSPRVectorEnv
 from cspr_gym.envs.simulation import PARALLEL_MIN_ROBOTS
@@ -147,10 +148,10 @@ def test_after_a_stall_parallel_is_probed_again_soon_when_it_had_held_long() -> 
     assert sum(modes) >= len(modes) - ThreadChoice.PROBE_MIN - 2 * (ThreadChoice.PROBE_STEPS + 2)
 
 
-def test_the_first_steps_and_the_waking_steps_of_parallel_do_not_decide() -> None:
-    # an env's first steps touch its memory for the first time, and parallel's threads that slept
-    # through a probe start cold: both make parallel steps slower than one thread's for a while;
-    # the choice must stay parallel, leaving it only for probes
+def test_the_first_steps_of_an_env_do_not_decide() -> None:
+    # an env's first steps touch its memory for the first time, parallel ones the more: parallel
+    # steps slower than one thread's then (and in the waking steps after each probe) must not
+    # make the choice one thread; it stays parallel, leaving it only for probes
     steady = {True: 0.55e-3, False: 1.0e-3}
     step = [0]
 
@@ -166,3 +167,24 @@ def test_the_first_steps_and_the_waking_steps_of_parallel_do_not_decide() -> Non
         length = 0 if parallel else length + 1
         runs.append(length)
     assert max(runs) <= ThreadChoice.WAKE_UP + ThreadChoice.PROBE_STEPS  # one thread only for probes
+
+
+def test_a_probe_counts_its_steps_after_the_waking_ones() -> None:
+    # each step of a probe of one thread costs a little more than the one before it (its threads
+    # waking): the figure of a probe after the first (whose threads had run before) is the median
+    # of its steps 3 to 5, WAKE_UP = 2 not counted (1.02e-3 with one not counted)
+    assert ThreadChoice.WAKE_UP == 2 and ThreadChoice.PROBE_STEPS == 3
+    choice = ThreadChoice(parallel=True, adaptive=True)
+    probes, run = 0, 0
+    for _ in range(5000):  # to the end of the second probe of one thread
+        if probes == 2 and run == 0:
+            break
+        choice.begin_step()
+        if choice.parallel:
+            run = 0
+            choice.add(0.5e-3)
+        else:
+            probes += run == 0
+            choice.add(1e-3 + run * 1e-5)
+            run += 1
+    assert probes == 2 and choice.averages()["one_thread"] == pytest.approx(1.03e-3)

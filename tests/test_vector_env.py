@@ -503,6 +503,8 @@ def test_bench_times_the_compiled_steps_parts(tmp_path: Any) -> None:
     if usable_cpus() >= 2:  # the one-call step's two robot ranges, alone and in two threads
         halves = record["kernel_halves_us"]
         assert set(halves) == {"first_half", "second_half", "both_in_threads"} and min(halves.values()) > 0
+    else:
+        assert "kernel_halves_us" not in record
     assert main([*argv, "--kernel-parts", "-1"]) == 2
 
 

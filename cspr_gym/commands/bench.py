@@ -22,7 +22,8 @@ Measures, on this machine and in this run:
 
 Each figure is printed with its target (:data:`TARGETS`, issue 15). Each timing is the best of
 ``--repeats`` runs (other processes on the machine only ever slow a run down; the two trainings
-alternate, so that both meet the same load); the load average before and after is reported,
+alternate, so that both meet the same load), except ``--kernel-parts``' medians over consecutive
+steps (each a new state); the load average before and after is reported,
 because it is what makes numbers from a busy machine low. A
 controller that is missing or fails is reported as skipped.
 """
@@ -267,6 +268,7 @@ def kernel_parts_ns(num_envs: int, steps: int, samples: int, seed: int) -> dict[
         step(0, n, 0, flat, *sim._fused_args, *fused)
         times["step"].append(time.thread_time() - t0)
         sim._floats[:], sim._ints[:], sim.slack[:] = kept
+        sim._previous[:] = sim.torque  # as the step leaves them
         sim.torque[:] = flat.reshape(n, 3)  # the parts step under these torques (the one-call step saturates them)
         for name, kernel, args in (
             ("advance", kernels.advance, advance_args),

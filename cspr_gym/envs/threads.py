@@ -83,7 +83,7 @@ class ThreadChoice:
     to ``PROBE_MAX`` steps while the probes confirm the choice, and from ``PROBE_MIN`` again when
     the choice changes. A probe that confirms the choice and was k times slower puts the next one
     at least (``PROBE_STEPS`` + ``WAKE_UP``) · (k - 1) / ``OVERHEAD`` steps later, so that probing costs at
-    most that share of the time while k stays below about 80 (the ``PROBE_MAX`` cap).
+    most that share of the time while k stays below about 65 (the ``PROBE_MAX`` cap).
 
     The choice leans to one thread, whose worst case is mild: parallel is chosen only if it took
     less than ``MARGIN`` times one thread's time, and two of the last ``STALL_WINDOW`` parallel
