@@ -129,6 +129,23 @@ def test_agent_report_checks_to(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert code == 2 and "--to" in err and str(a_file) in err
 
 
+def test_agent_report_takes_transform_options(capsys: pytest.CaptureFixture[str]) -> None:
+    from cspr_gym.baselines.rl import BOUNDED_AGENT
+    from cspr_gym.commands.train import transform_options_argument
+
+    assert transform_options_argument(["fall_ratio=0.5", "flag=true", "name=x"]) == {
+        "fall_ratio": 0.5,
+        "flag": True,
+        "name": "x",
+    }
+    # the options reach the agent's controller (ppo-bounded's transform takes none), before any episode
+    for extra in ([], ["--test-paths", "1"]):
+        code, err = _run(["agent-report", str(BOUNDED_AGENT), *extra, "--transform-option", "fall_ratio=0.5"], capsys)
+        assert code == 2 and "fall_ratio" in err and "controller_transform" in err
+    code, err = _run(["agent-report", str(BOUNDED_AGENT), "--transform-option", "fall_ratio"], capsys)
+    assert code == 2 and "KEY=VALUE" in err
+
+
 def test_output_path_error_is_a_value_error() -> None:
     assert issubclass(OutputPathError, ValueError)
     with pytest.raises(OutputPathError, match="--json"):

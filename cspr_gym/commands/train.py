@@ -744,10 +744,13 @@ def export_agent(run_dir: str | Path, agent_dir: str | Path) -> Path:
     return agent
 
 
-def agent_report(agent_dir: str | Path, seed: int = 0) -> dict[str, Any]:
+def agent_report(
+    agent_dir: str | Path, seed: int = 0, transform_options: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """The agent (``rl``) and its base law alone (a zero action: ``feedforward`` for a residual on the
     feed-forward, ``bounded-pd`` for a residual on the bounded PD law) on the paper's four paths in
-    ``nominal`` and ``realistic`` (``cspr_gym.baselines.evaluate``); written to ``<agent_dir>/metrics.json``."""
+    ``nominal`` and ``realistic`` (``cspr_gym.baselines.evaluate``); written to ``<agent_dir>/metrics.json``.
+    ``transform_options``: the action transform's options at deployment, for both (``RLController``'s)."""
     from cspr_gym.baselines.registry import evaluate
     from cspr_gym.baselines.rl import RLController, agent_env_requirements
     from cspr_gym.bounded_residual import BoundedFeedback
@@ -760,11 +763,11 @@ def agent_report(agent_dir: str | Path, seed: int = 0) -> dict[str, Any]:
         env = make_env(PAPER_REFERENCES[0], **kwargs)  # the agent sees the scenario's nominal robot, whatever the path
         nominal, structure = env.unwrapped.nominal_params, env.unwrapped.observation_structure  # type: ignore[attr-defined]
         env.close()
-        agent = RLController(nominal, structure, agent_dir)
+        agent = RLController(nominal, structure, agent_dir, transform_options=transform_options)
         base: Any = "feedforward"
         base_name = "feedforward"
         if isinstance(agent.residual, BoundedFeedback) or hasattr(agent.residual, "env_requirements"):
-            base = RLController(nominal, structure, agent_dir, base_only=True)
+            base = RLController(nominal, structure, agent_dir, base_only=True, transform_options=transform_options)
             base_name = str(getattr(agent.residual, "base", "bounded-pd"))  # mpc-ff for rl-mpc
         for reference in PAPER_REFERENCES:
             for name, controller in (("rl", agent), (base_name, base)):
@@ -779,7 +782,9 @@ def agent_report(agent_dir: str | Path, seed: int = 0) -> dict[str, Any]:
                         "metrics": metrics,
                     }
                 )
-    report = {"agent": str(agent_dir), "results": results}
+    report: dict[str, Any] = {"agent": str(agent_dir), "results": results}
+    if transform_options:
+        report["transform_options"] = dict(transform_options)
     (Path(agent_dir) / "metrics.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
 
@@ -809,9 +814,10 @@ def report_table(report: dict[str, Any]) -> str:
 COMPARISON_METRICS = ("contour_error_rms_m", "time_outside_bounds_s", "time_slack_s", "tension_min_n", "overshoot_pct")
 
 
-def _comparison_controller(spec: str) -> tuple[str, Any]:
+def _comparison_controller(spec: str, transform_options: dict[str, Any] | None = None) -> tuple[str, Any]:
     """A controller of the test-path report: a registered name, an agent directory, or
-    ``base:<agent directory>`` (the agent's residual transform with a zero action)."""
+    ``base:<agent directory>`` (the agent's residual transform with a zero action), an agent's
+    with ``transform_options`` (``RLController``'s) if given."""
     from cspr_gym.baselines.registry import check_controller
     from cspr_gym.baselines.rl import RLController
 
@@ -821,7 +827,7 @@ def _comparison_controller(spec: str) -> tuple[str, Any]:
         name = f"{path.name} (base law)" if base else path.name
 
         def factory(params: Any, structure: dict[str, slice]) -> Any:
-            return RLController(params, structure, path, base_only=base)
+            return RLController(params, structure, path, base_only=base, transform_options=transform_options)
 
         return name, factory
     if base:
@@ -836,12 +842,14 @@ def compare_on_test_paths(
     scenario: str = "realistic",
     first_seed: int | None = None,
     wrappers: object = None,
+    transform_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Each controller on ``count`` paths of the training distribution drawn with seeds
     ``first_seed + k`` (default :data:`cspr_gym.training_paths.TEST_SEED`), episode k seeded
     ``first_seed + k`` too; never trained or selected on (with the ``top`` family if the agent's
     ``env_wrapper`` chain ``wrappers`` draws it, :func:`path_config_of`). Rows: controller, path,
-    family, metrics."""
+    family, metrics. ``transform_options`` go to the first controller, an agent directory, and to
+    ``base:`` of it."""
     from cspr_gym.baselines.registry import evaluate
     from cspr_gym.baselines.rl import agent_env_requirements
     from cspr_gym.training_paths import TEST_SEED, validation_paths
@@ -851,7 +859,8 @@ def compare_on_test_paths(
     paths = validation_paths(seed0, count, kwargs.get("nominal_params"), path_config_of(wrappers))
     rows: list[dict[str, Any]] = []
     for spec in controllers:
-        name, controller = _comparison_controller(spec)
+        own = spec.removeprefix("base:") == controllers[0]
+        name, controller = _comparison_controller(spec, transform_options if own else None)
         folder = Path(spec.removeprefix("base:"))
         extra = agent_env_requirements(folder) if (folder / "config.yml").is_file() else {}
         for k, reference in enumerate(paths):
@@ -865,7 +874,10 @@ def compare_on_test_paths(
                     **{key: metrics.get(key) for key in COMPARISON_METRICS},
                 }
             )
-    return {"scenario": scenario, "first_seed": seed0, "count": count, "rows": rows}
+    report: dict[str, Any] = {"scenario": scenario, "first_seed": seed0, "count": count, "rows": rows}
+    if transform_options:
+        report["transform_options"] = dict(transform_options)
+    return report
 
 
 def comparison_table(report: dict[str, Any]) -> str:
@@ -922,24 +934,47 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "agent's base law with a zero action) (default: pid-antiwindup)",
     )
     q.add_argument("--scenario", default="realistic", help="with --test-paths: the scenario (default: realistic)")
+    q.add_argument(
+        "--transform-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an option of the agent's action transform at deployment (repeatable; a YAML value), as the "
+        "registry gives it: e.g. fall_ratio=0.5 for baselines/agents/ppo-supervisor as rl-supervisor",
+    )
     q.set_defaults(func=run_report)
+
+
+def transform_options_argument(entries: list[str]) -> dict[str, Any]:
+    """``--transform-option KEY=VALUE`` entries as a dict (each value read as YAML: numbers,
+    booleans, strings); ValueError for an entry without ``=`` or with an empty key."""
+    options: dict[str, Any] = {}
+    for entry in entries:
+        key, sep, value = entry.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--transform-option must be KEY=VALUE, got {entry!r}")
+        options[key.strip()] = yaml.safe_load(value)
+    return options
 
 
 def run_report(ns: argparse.Namespace) -> int:
     """Run ``cspr agent-report``."""
     if ns.to:
         output_folder(ns.to, "--to")
+    options = transform_options_argument(ns.transform_option)
     agent = export_agent(ns.agent, ns.to) if ns.to else Path(ns.agent)
     if ns.test_paths:
         if ns.test_paths < 1:
             raise ValueError(f"--test-paths must be >= 1, got {ns.test_paths}")
         wrappers = (yaml.safe_load((agent / "config.yml").read_text()) or {}).get("env_wrapper")
-        report = compare_on_test_paths([str(agent), *ns.compare], ns.test_paths, ns.scenario, wrappers=wrappers)
+        report = compare_on_test_paths(
+            [str(agent), *ns.compare], ns.test_paths, ns.scenario, wrappers=wrappers, transform_options=options
+        )
         (agent / "test_paths.json").write_text(json.dumps(report, indent=2) + "\n")
         print(comparison_table(report))
         print(f"wrote {agent / 'test_paths.json'}")
         return 0
-    print(report_table(agent_report(agent, seed=ns.seed)))
+    print(report_table(agent_report(agent, seed=ns.seed, transform_options=options)))
     print(f"wrote {agent / 'metrics.json'}")
     return 0
 
