@@ -1088,31 +1088,6 @@ def load_block(
         rigid = prm[P_CABLE_MODEL] < 0.5
         _fill_row(z, Z_RIGID, nb, 1.0 if rigid else 0.0)
     return rigid, coulomb
-    rigid = False
-    coulomb = False
-    for b in range(nb):
-        n = lo + b
-        prm = params[rows[n]]
-        for j in range(N_STATE):
-            z[Z_X + j, b] = states[n, j]
-        load = _specific_load(forces[n], prm)
-        for i in range(3):
-            z[Z_TORQUE + i, b] = torques[n, i]
-            z[Z_LOAD + i, b] = load[i]
-            z[Z_LENGTH0 + i, b] = prm[P_LENGTH0_1 + i]
-            z[Z_RADIUS + i, b] = prm[P_RADIUS_1 + i]
-            z[Z_INERTIA + i, b] = prm[P_INERTIA_1 + i]
-            z[Z_REFLECTED + i, b] = prm[P_REFLECTED_1 + i]
-            z[Z_VISCOUS + i, b] = prm[P_VISCOUS_1 + i]
-            coulomb = coulomb or prm[P_COULOMB_1 + i] != 0.0
-        for k in range(9):
-            z[Z_ANCHOR + k, b] = prm[P_ANCHOR_1 + k]
-        z[Z_MASS, b] = prm[P_MASS]
-        z[Z_STIFFNESS, b] = prm[P_STIFFNESS]
-        z[Z_DAMPING, b] = prm[P_DAMPING]
-        z[Z_RIGID, b] = 1.0 if prm[P_CABLE_MODEL] < 0.5 else 0.0
-        rigid = rigid or prm[P_CABLE_MODEL] < 0.5
-    return rigid, coulomb
 
 
 @njit_noalloc
