@@ -198,8 +198,8 @@ class ThreadChoice:
         self._until_probe -= 1
         if self._until_probe <= 0:
             other = not self._preferred
-            uncounted = self.WAKE_UP if self._seen[other] > 0 else max(self.WAKE_UP, self.WARM_UP)  # threads start
-            self._probe_left = uncounted + self.PROBE_STEPS
+            # the waking steps, or those of its threads' warm-up still to come if more
+            self._probe_left = max(self.WAKE_UP, self.WARM_UP - self._seen[other]) + self.PROBE_STEPS
             self._probe_times = []
             self._switch(other)
 
