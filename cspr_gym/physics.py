@@ -995,7 +995,9 @@ def mechanical_energy(state: ArrayLike, params: RobotParams) -> float:
 # compiler turns into packed instructions. Every lane's arithmetic is the scalar kernels'
 # operation for operation (numba without fastmath neither reorders nor contracts them), so a
 # block gives the bits of step_robot. The LCP runs in lanes for the index sets it meets most
-# (no cable, one, all three) and falls back to the scalar _lcp3 per lane for the others.
+# (no cable, one, all three) and falls back to the scalar _lcp3 per lane for the others. A
+# block in which no lane has a taut cable (robots falling) skips the LCPs and their matrix:
+# their answer is 0 in every lane, which is what the lanes would compute.
 # =========================================================================================
 
 #: Robots of one block (lanes of ``z``).
@@ -1262,6 +1264,16 @@ def _lcp_block(z: FloatArray, nb: int, masks: int, out: int, w: FloatArray) -> N
 
 
 @njit_noalloc
+def _any_candidate(z: FloatArray, nb: int) -> bool:
+    """Whether some rigid lane has a candidate cable (row ``Z_CANDIDATE``; elastic lanes' rows hold all three)."""
+    mask, rigid = z[Z_CANDIDATE], z[Z_RIGID]
+    found = False
+    for b in range(nb):
+        found = found or (rigid[b] != 0.0 and mask[b] != 0.0)
+    return found
+
+
+@njit_noalloc
 def _derivative_block(
     z: FloatArray,
     xr: int,
@@ -1294,7 +1306,7 @@ def _derivative_block(
                 z[Z_TAU + i, b] = z[Z_TORQUE + i, b] - _friction(i, z[xr + 9 + i, b], params[rows[lo + b]])
     vx, vy, vz = z[xr + 3], z[xr + 4], z[xr + 5]
     gx, gy, gz = z[Z_LOAD], z[Z_LOAD + 1], z[Z_LOAD + 2]
-    if rigid:
+    if rigid and _any_candidate(z, nb):
         for i in range(3):
             ux, uy, uz = z[Z_UNIT + 3 * i], z[Z_UNIT + 3 * i + 1], z[Z_UNIT + 3 * i + 2]
             length, r, j_m, tau, rhs = z[Z_LENGTH + i], z[Z_RADIUS + i], z[Z_INERTIA + i], z[Z_TAU + i], z[Z_B + i]
@@ -1307,6 +1319,9 @@ def _derivative_block(
         if not matrix:
             _matrix_block(z, nb)
         _lcp_block(z, nb, Z_CANDIDATE, Z_TENSION, w)
+    elif rigid:  # no rigid lane has a candidate: the LCP's y = 0 in every lane (_lcp_block's for the empty set)
+        for i in range(3):
+            _fill_row(z, Z_TENSION + i, nb, 0.0)
     for b in range(nb):
         if z[Z_RIGID, b] != 0.0:
             continue
@@ -1339,13 +1354,23 @@ def _derivative_block(
 
 
 @njit_noalloc
-def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> None:
+def _any_taut(z: FloatArray, nb: int) -> bool:
+    """Whether some lane has a taut rigid cable (row ``Z_MASK`` of :func:`_enforce_block`)."""
+    mask = z[Z_MASK]
+    found = False
+    for b in range(nb):
+        found = found or mask[b] != 0.0
+    return found
+
+
+@njit_noalloc
+def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> bool:
     """:func:`_enforce_cables` of the rigid lanes at state ``Z_X`` (the geometry of every lane's
     position is left in ``z``), lane by lane with its operations: the taut tests as 0/1 rows
     (``Z_BITS``), what it skips (the cables not constrained, a zero impulse) as selections, the
-    LCP in lanes (:func:`_lcp_block`)."""
+    LCP in lanes (:func:`_lcp_block`). Returns whether it left the LCP's matrix K of the
+    position in ``z``: only a block with a taut cable needs it (with none, nothing moves)."""
     _geometry_block(z, Z_X, nb)
-    _matrix_block(z, nb)
     rigid, mask, mass = z[Z_RIGID], z[Z_MASK], z[Z_MASS]
     vx, vy, vz = z[Z_X + 3], z[Z_X + 4], z[Z_X + 5]
     for b in range(nb):
@@ -1364,6 +1389,9 @@ def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> None:
             uv = ux[b] * vx[b] + uy[b] * vy[b] + uz[b] * vz[b]
             rate = -r[b] * speed[b] - uv  # d(gap)/dt
             rhs[b] = -rate
+    if not _any_taut(z, nb):  # no impulse in any lane: the velocities stay as they are
+        return False
+    _matrix_block(z, nb)
     # LCP in Q: v = K·(Q - carried) + rate >= 0, Q >= 0, Q·v = 0
     for i in range(3):
         rhs = z[Z_B + i]
@@ -1388,6 +1416,7 @@ def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> None:
             vy[b] = ny if moved else vy[b]
             vz[b] = nz if moved else vz[b]
             speed[b] = ns if moved else speed[b]
+    return True
 
 
 #: Rows of the frame of the anchors (P_FRAME's 12 entries) in a block of :func:`encoder_pose_block`.
@@ -1511,13 +1540,13 @@ def step_block(
     ``params``/``rows``: the lanes' parameters, as for :func:`load_block`; ``w`` is a scalar
     (WORK_ROWS, 3) scratch for the LCPs."""
     h = dt / substeps
+    matrix = False  # the LCP's matrix K of the state's position is in z (the cable enforcement's)
     for k in range(substeps):
         if not (known and k == 0):
             if k == 0:  # later sub-steps: the cable enforcement left the geometry
                 _geometry_block(z, Z_X, nb)
             _candidates_block(z, nb)
-            # a later sub-step: the cable enforcement (rigid lanes) left K at this position too
-            _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, params, rows, lo, w, True, k > 0)
+            _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, params, rows, lo, w, True, matrix)
         _carry(z, nb, h / 6.0, True)
         _add_stage(z, nb, Z_PROBE, Z_K1, 0.5 * h)
         _derivative_block(z, Z_PROBE, Z_K2, nb, rigid, coulomb, params, rows, lo, w, False)
@@ -1534,8 +1563,8 @@ def step_block(
             for b in range(nb):
                 x[b] += weight * (k1[b] + 2.0 * k2[b] + 2.0 * k3[b] + k4[b])
         if rigid:
-            _enforce_block(z, nb, w)
+            matrix = _enforce_block(z, nb, w)
         else:
             _geometry_block(z, Z_X, nb)
     _candidates_block(z, nb)
-    _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, params, rows, lo, w, True, True)
+    _derivative_block(z, Z_X, Z_K1, nb, rigid, coulomb, params, rows, lo, w, True, matrix)

@@ -509,6 +509,41 @@ def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int)
     assert slackened > 0 and np.isfinite(scalar).all()
 
 
+def test_blocks_whose_cables_are_all_slack_equal_step_robot() -> None:
+    # a block in which no lane has a taut or candidate cable skips the LCPs and their matrix
+    # (physics._any_candidate, _any_taut): the bits of step_robot all the same, through the fall
+    # with every cable slack, from a scratch full of NaN (a skipped row that were read stale
+    # would show), in blocks with taut cables before and after
+    n = physics.BLOCK + 5
+    table = np.array([physics.pack_params(PARAMS)])
+    rows = np.zeros(n, dtype=np.int64)
+    rng = np.random.default_rng(21)
+    starts = rng.uniform(-0.05, 0.05, (n, 3)) + np.array(POSES[0])
+    hold = np.array([physics.holding_torques(q, PARAMS) for q in starts])
+    scalar = np.array([physics.initial_state(q, PARAMS) for q in starts])
+    lanes = scalar.copy()
+    tensions, slack = np.empty((n, 3)), np.empty((n, 3), dtype=bool)
+    w, s = np.empty((physics.WORK_ROWS, 3)), np.empty((physics.N_STAGES, physics.N_STATE))
+    z = np.full((physics.BLOCK_ROWS, physics.BLOCK), np.nan)
+    forces = np.zeros((n, 3))
+    all_slack, some_taut = 0, 0
+    for step in range(40):
+        # unwinding drums let the mass fall on slack cables, then winding drums take it up again
+        torques = -2.0 * np.abs(hold) if 5 <= step < 15 else 3.0 * hold * (1.0 + rng.normal(0.0, 0.2, (n, 3)))
+        for k in range(n):
+            physics.step_robot(scalar, k, torques[k], forces[k], table[0], 2e-3, 2, tensions, slack, w, s, -1)
+        for lo in range(0, n, physics.BLOCK):
+            nb = min(physics.BLOCK, n - lo)
+            rigid, coulomb = physics.load_block(z, lanes, torques, forces, table, rows, lo, nb)
+            physics.step_block(z, nb, rigid, coulomb, 2e-3, 2, table, rows, lo, w, False)
+            np.testing.assert_array_equal(z[physics.Z_TENSION : physics.Z_TENSION + 3, :nb].T, tensions[lo : lo + nb])
+            all_slack += int(not z[physics.Z_CANDIDATE, :nb].any())
+            some_taut += int(z[physics.Z_TENSION : physics.Z_TENSION + 3, :nb].any())
+            lanes[lo : lo + nb] = z[physics.Z_X : physics.Z_X + physics.N_STATE, :nb].T
+        np.testing.assert_array_equal(lanes, scalar)
+    assert all_slack > 0 and some_taut > 0 and not slack.all() and np.isfinite(scalar).all()
+
+
 def test_encoder_pose_in_lanes_equals_encoder_pose() -> None:
     # the observation's forward kinematics over a block's lanes (physics.encoder_pose_block)
     # gives encoder_pose's bits: two robots, a last block that is not full, angles of slack
