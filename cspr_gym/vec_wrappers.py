@@ -355,7 +355,7 @@ class CompiledVecNormalize(VecNormalize):
     the same statistics, observations and rewards to the bit, and :meth:`save` writes the bytes
     SB3's ``VecNormalize`` writes (a plain ``VecNormalize`` with the same state, loaded by
     ``VecNormalize.load``). SB3's step costs some 25 numpy calls on (N, D) arrays (what that costs
-    a PPO learn: docs/speed.md, training).
+    a PPO learn: docs/speed-history.md, training).
 
     The kernels reproduce ``RunningMeanStd.update`` (``numpy.mean`` and ``numpy.var`` along
     the envs: float32 sums of the observations row after row, the returns' float64 sum in

@@ -43,7 +43,7 @@ _FLOAT_DTYPES = (np.dtype(np.float64), np.dtype(np.float32))
 _CLIPPED = STEP_FLAGS["observation_clipped"].start
 
 #: From this many robots on, a Simulation steps them in threads by default (at most MAX_THREADS;
-#: docs/speed.md shows the measurements behind it).
+#: docs/speed-history.md shows the measurements behind it).
 PARALLEL_MIN_ROBOTS = 256
 MAX_THREADS = 8
 

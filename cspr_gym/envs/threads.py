@@ -4,9 +4,9 @@ The robots are split into contiguous ranges, one per thread; the compiled kernel
 in numba's parallel loops (``prange``). The results never depend on the thread count: each robot
 is stepped by the same code whatever range it is in. More threads pay off on an idle machine
 from a few hundred robots on, but when another process keeps a core busy a parallel step waits
-for the thread that lost its core and can be much *slower* than one thread (the speed page,
-docs/speed.md, has the measurements). :class:`ThreadChoice` therefore measures both while the
-simulation runs and keeps the faster one.
+for the thread that lost its core and can be much *slower* than one thread (the rounds of issue
+15, docs/speed-history.md, have the measurements). :class:`ThreadChoice` therefore measures both
+while the simulation runs and keeps the faster one.
 """
 
 from __future__ import annotations
