@@ -996,8 +996,9 @@ def mechanical_energy(state: ArrayLike, params: RobotParams) -> float:
 # operation for operation (numba without fastmath neither reorders nor contracts them), so a
 # block gives the bits of step_robot. The LCP runs in lanes for the index sets it meets most
 # (no cable, one, all three) and falls back to the scalar _lcp3 per lane for the others. A
-# block in which no lane has a taut cable (robots falling) skips the LCPs and their matrix:
-# their answer is 0 in every lane, which is what the lanes would compute.
+# block of robots falling on slack cables skips the LCPs and their matrix: the derivative's
+# where no rigid lane has a candidate cable, the cable enforcement's where none is taut;
+# their answer is +0.0 in every lane, which is what the lanes would compute.
 # =========================================================================================
 
 #: Robots of one block (lanes of ``z``).
@@ -1293,7 +1294,8 @@ def _derivative_block(
     ``rigid``: some lane has rigid cables; ``params``/``rows``/``lo``: the lanes' parameters (friction; lane b's
     are ``params[rows[lo + b]]``).
     ``geometry``: the geometry of the position is in ``z`` already; ``matrix``: and the LCP's
-    matrix K of it too (the cable enforcement's, at the same position: the same numbers)."""
+    matrix K of it too (the cable enforcement's, at the same position: the same numbers); K
+    and the LCP are computed only if some rigid lane has a candidate cable."""
     if not geometry:
         _geometry_block(z, xr, nb)
     for i in range(3):  # C_m - friction (_friction: viscous in lanes, then the Coulomb lanes' own)
@@ -1369,7 +1371,9 @@ def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> bool:
     position is left in ``z``), lane by lane with its operations: the taut tests as 0/1 rows
     (``Z_BITS``), what it skips (the cables not constrained, a zero impulse) as selections, the
     LCP in lanes (:func:`_lcp_block`). Returns whether it left the LCP's matrix K of the
-    position in ``z``: only a block with a taut cable needs it (with none, nothing moves)."""
+    position in ``z``: only a block with a taut cable needs it (with none, nothing moves). A
+    candidate cable of the derivative that follows at this position is a taut one, so that
+    derivative never needs K when this one skipped it; the flag keeps that from being assumed."""
     _geometry_block(z, Z_X, nb)
     rigid, mask, mass = z[Z_RIGID], z[Z_MASK], z[Z_MASS]
     vx, vy, vz = z[Z_X + 3], z[Z_X + 4], z[Z_X + 5]

@@ -509,39 +509,49 @@ def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int)
     assert slackened > 0 and np.isfinite(scalar).all()
 
 
-def test_blocks_whose_cables_are_all_slack_equal_step_robot() -> None:
-    # a block in which no lane has a taut or candidate cable skips the LCPs and their matrix
-    # (physics._any_candidate, _any_taut): the bits of step_robot all the same, through the fall
-    # with every cable slack, from a scratch full of NaN (a skipped row that were read stale
-    # would show), in blocks with taut cables before and after
+@pytest.mark.parametrize("mixed", [False, True], ids=["rigid", "rigid-elastic-coulomb"])
+def test_blocks_whose_cables_are_all_slack_equal_step_robot(mixed: bool) -> None:
+    # a block in which no rigid lane has a candidate cable skips the derivative's LCP and its
+    # matrix (physics._any_candidate), and the cable enforcement with no taut cable its LCP
+    # (_any_taut): the bits of step_robot all the same (+0.0 tensions, not -0.0), through a fall
+    # with every cable slack and back; the scratch is NaN before every block (a row that a
+    # skipped path left and a later one read would show); rigid robots alone, or mixed with
+    # elastic cables and Coulomb friction
+    kinds = [PARAMS, PARAMS.replace(cable_model="elastic"), PARAMS.replace(coulomb_friction=(0.02, 0.0, 0.01))]
     n = physics.BLOCK + 5
-    table = np.array([physics.pack_params(PARAMS)])
-    rows = np.zeros(n, dtype=np.int64)
+    rows = np.array([k % 3 if mixed else 0 for k in range(n)], dtype=np.int64)
+    table = np.array([physics.pack_params(prm) for prm in (kinds if mixed else kinds[:1])])
+    params = [kinds[r] for r in rows]
     rng = np.random.default_rng(21)
     starts = rng.uniform(-0.05, 0.05, (n, 3)) + np.array(POSES[0])
-    hold = np.array([physics.holding_torques(q, PARAMS) for q in starts])
-    scalar = np.array([physics.initial_state(q, PARAMS) for q in starts])
+    hold = np.array([physics.holding_torques(q, prm) for q, prm in zip(starts, params, strict=True)])
+    scalar = np.array([physics.initial_state(q, prm) for q, prm in zip(starts, params, strict=True)])
     lanes = scalar.copy()
     tensions, slack = np.empty((n, 3)), np.empty((n, 3), dtype=bool)
     w, s = np.empty((physics.WORK_ROWS, 3)), np.empty((physics.N_STAGES, physics.N_STATE))
-    z = np.full((physics.BLOCK_ROWS, physics.BLOCK), np.nan)
+    z = np.empty((physics.BLOCK_ROWS, physics.BLOCK))
     forces = np.zeros((n, 3))
-    all_slack, some_taut = 0, 0
+    no_candidate, none_taut, some_tension = 0, 0, 0
     for step in range(40):
         # unwinding drums let the mass fall on slack cables, then winding drums take it up again
         torques = -2.0 * np.abs(hold) if 5 <= step < 15 else 3.0 * hold * (1.0 + rng.normal(0.0, 0.2, (n, 3)))
         for k in range(n):
-            physics.step_robot(scalar, k, torques[k], forces[k], table[0], 2e-3, 2, tensions, slack, w, s, -1)
+            physics.step_robot(scalar, k, torques[k], forces[k], table[rows[k]], 2e-3, 2, tensions, slack, w, s, -1)
         for lo in range(0, n, physics.BLOCK):
             nb = min(physics.BLOCK, n - lo)
+            z[:] = np.nan
             rigid, coulomb = physics.load_block(z, lanes, torques, forces, table, rows, lo, nb)
             physics.step_block(z, nb, rigid, coulomb, 2e-3, 2, table, rows, lo, w, False)
-            np.testing.assert_array_equal(z[physics.Z_TENSION : physics.Z_TENSION + 3, :nb].T, tensions[lo : lo + nb])
-            all_slack += int(not z[physics.Z_CANDIDATE, :nb].any())
-            some_taut += int(z[physics.Z_TENSION : physics.Z_TENSION + 3, :nb].any())
+            block = z[physics.Z_TENSION : physics.Z_TENSION + 3, :nb].T
+            np.testing.assert_array_equal(block.view(np.uint64), tensions[lo : lo + nb].view(np.uint64))
+            rigid_lanes = z[physics.Z_RIGID, :nb] != 0.0
+            no_candidate += int(not z[physics.Z_CANDIDATE, :nb][rigid_lanes].any())
+            none_taut += int(not z[physics.Z_BITS : physics.Z_BITS + 3, :nb].any())
+            some_tension += int(block.any())
             lanes[lo : lo + nb] = z[physics.Z_X : physics.Z_X + physics.N_STATE, :nb].T
-        np.testing.assert_array_equal(lanes, scalar)
-    assert all_slack > 0 and some_taut > 0 and not slack.all() and np.isfinite(scalar).all()
+        np.testing.assert_array_equal(lanes.view(np.uint64), scalar.view(np.uint64))
+    assert no_candidate > 0 and none_taut > 0 and some_tension > 0
+    assert not slack.all() and np.isfinite(scalar).all()
 
 
 def test_encoder_pose_in_lanes_equals_encoder_pose() -> None:
