@@ -1265,9 +1265,10 @@ def _lcp_block(z: FloatArray, nb: int, masks: int, out: int, w: FloatArray) -> N
 
 
 @njit_noalloc
-def _any_candidate(z: FloatArray, nb: int) -> bool:
-    """Whether some rigid lane has a candidate cable (row ``Z_CANDIDATE``; elastic lanes' rows hold all three)."""
-    mask, rigid = z[Z_CANDIDATE], z[Z_RIGID]
+def _any_rigid_cable(z: FloatArray, nb: int, masks: int) -> bool:
+    """Whether some rigid lane has a cable in its index set of row ``masks`` (the candidates of
+    ``Z_CANDIDATE``, whose elastic lanes hold all three; the taut cables of ``Z_MASK``)."""
+    mask, rigid = z[masks], z[Z_RIGID]
     found = False
     for b in range(nb):
         found = found or (rigid[b] != 0.0 and mask[b] != 0.0)
@@ -1308,7 +1309,7 @@ def _derivative_block(
                 z[Z_TAU + i, b] = z[Z_TORQUE + i, b] - _friction(i, z[xr + 9 + i, b], params[rows[lo + b]])
     vx, vy, vz = z[xr + 3], z[xr + 4], z[xr + 5]
     gx, gy, gz = z[Z_LOAD], z[Z_LOAD + 1], z[Z_LOAD + 2]
-    if rigid and _any_candidate(z, nb):
+    if rigid and _any_rigid_cable(z, nb, Z_CANDIDATE):
         for i in range(3):
             ux, uy, uz = z[Z_UNIT + 3 * i], z[Z_UNIT + 3 * i + 1], z[Z_UNIT + 3 * i + 2]
             length, r, j_m, tau, rhs = z[Z_LENGTH + i], z[Z_RADIUS + i], z[Z_INERTIA + i], z[Z_TAU + i], z[Z_B + i]
@@ -1356,16 +1357,6 @@ def _derivative_block(
 
 
 @njit_noalloc
-def _any_taut(z: FloatArray, nb: int) -> bool:
-    """Whether some lane has a taut rigid cable (row ``Z_MASK`` of :func:`_enforce_block`)."""
-    mask = z[Z_MASK]
-    found = False
-    for b in range(nb):
-        found = found or mask[b] != 0.0
-    return found
-
-
-@njit_noalloc
 def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> bool:
     """:func:`_enforce_cables` of the rigid lanes at state ``Z_X`` (the geometry of every lane's
     position is left in ``z``), lane by lane with its operations: the taut tests as 0/1 rows
@@ -1393,7 +1384,7 @@ def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> bool:
             uv = ux[b] * vx[b] + uy[b] * vy[b] + uz[b] * vz[b]
             rate = -r[b] * speed[b] - uv  # d(gap)/dt
             rhs[b] = -rate
-    if not _any_taut(z, nb):  # no impulse in any lane: the velocities stay as they are
+    if not _any_rigid_cable(z, nb, Z_MASK):  # no impulse in any lane: the velocities stay as they are
         return False
     _matrix_block(z, nb)
     # LCP in Q: v = K·(Q - carried) + rate >= 0, Q >= 0, Q·v = 0
