@@ -463,13 +463,33 @@ def test_step_batch_equals_single_steps() -> None:
         np.testing.assert_array_equal(slack[i], singles[i][2])
 
 
+#: Robots of the block tests: rigid cables, elastic cables, Coulomb friction.
+BLOCK_KINDS = [PARAMS, PARAMS.replace(cable_model="elastic"), PARAMS.replace(coulomb_friction=(0.02, 0.0, 0.01))]
+
+
+def _robots_at_rest(
+    starts: np.ndarray, params: list[RobotParams]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+    """Robot k of ``params`` at rest at ``starts[k]``: the holding torques, the state for
+    step_robot and a copy for the blocks' lanes, and step_robot's outputs and scratch
+    (tensions, slack, w, s)."""
+    n = len(params)
+    hold = np.array([physics.holding_torques(q, prm) for q, prm in zip(starts, params, strict=True)])
+    scalar = np.array([physics.initial_state(q, prm) for q, prm in zip(starts, params, strict=True)])
+    scratch = (
+        np.empty((n, 3)), np.empty((n, 3), dtype=bool),
+        np.empty((physics.WORK_ROWS, 3)), np.empty((physics.N_STAGES, physics.N_STATE)),
+    )  # fmt: skip
+    return hold, scalar, scalar.copy(), scratch
+
+
 @pytest.mark.parametrize(("substeps", "periods"), [(1, 1), (3, 2)])
 def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int) -> None:
     # the env steps robots physics.BLOCK at a time in SIMD lanes: the bits of step_robot, lane by
     # lane, for a last block that is not full, rigid and elastic cables and Coulomb friction mixed
     # in one block, external forces, and torques that slacken and re-tauten the cables; each lane
     # reads its robot's row of a parameter table (rows shared and in another order than the robots)
-    kinds = [PARAMS, PARAMS.replace(cable_model="elastic"), PARAMS.replace(coulomb_friction=(0.02, 0.0, 0.01))]
+    kinds = BLOCK_KINDS
     n = 2 * physics.BLOCK + 3
     params = [kinds[k % 3] for k in range(n)]
     table = np.array([physics.pack_params(prm) for prm in (PARAMS.replace(mass=9.0), *kinds[::-1])])
@@ -477,11 +497,7 @@ def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int)
     packed = table[rows]
     rng = np.random.default_rng(15)
     starts = rng.uniform(-0.1, 0.1, (n, 3)) + np.array(POSES[0])
-    hold = np.array([physics.holding_torques(q, prm) for q, prm in zip(starts, params, strict=True)])
-    scalar = np.array([physics.initial_state(q, prm) for q, prm in zip(starts, params, strict=True)])
-    lanes = scalar.copy()
-    tensions, slack = np.empty((n, 3)), np.empty((n, 3), dtype=bool)
-    w, s = np.empty((physics.WORK_ROWS, 3)), np.empty((physics.N_STAGES, physics.N_STATE))
+    hold, scalar, lanes, (tensions, slack, w, s) = _robots_at_rest(starts, params)
     z = np.full((physics.BLOCK_ROWS, physics.BLOCK), np.nan)
     slackened = 0
     for _ in range(60):
@@ -512,23 +528,19 @@ def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int)
 @pytest.mark.parametrize("mixed", [False, True], ids=["rigid", "rigid-elastic-coulomb"])
 def test_blocks_whose_cables_are_all_slack_equal_step_robot(mixed: bool) -> None:
     # a block in which no rigid lane has a candidate cable skips the derivative's LCP and its
-    # matrix (physics._any_candidate), and the cable enforcement with no taut cable its LCP
-    # (_any_taut): the bits of step_robot all the same (+0.0 tensions, not -0.0), through a fall
-    # with every cable slack and back; the scratch is NaN before every block (a row that a
-    # skipped path left and a later one read would show); rigid robots alone, or mixed with
-    # elastic cables and Coulomb friction
-    kinds = [PARAMS, PARAMS.replace(cable_model="elastic"), PARAMS.replace(coulomb_friction=(0.02, 0.0, 0.01))]
+    # matrix, and the cable enforcement with no taut cable its LCP (physics._any_rigid_cable):
+    # the bits of step_robot all the same (+0.0 tensions, not -0.0), through a fall with every
+    # cable slack and back; the scratch is NaN before every block (a row that a skipped path left
+    # and a later one read would show); rigid robots alone, or mixed with elastic cables and
+    # Coulomb friction
+    kinds = BLOCK_KINDS
     n = physics.BLOCK + 5
     rows = np.array([k % 3 if mixed else 0 for k in range(n)], dtype=np.int64)
     table = np.array([physics.pack_params(prm) for prm in (kinds if mixed else kinds[:1])])
     params = [kinds[r] for r in rows]
     rng = np.random.default_rng(21)
     starts = rng.uniform(-0.05, 0.05, (n, 3)) + np.array(POSES[0])
-    hold = np.array([physics.holding_torques(q, prm) for q, prm in zip(starts, params, strict=True)])
-    scalar = np.array([physics.initial_state(q, prm) for q, prm in zip(starts, params, strict=True)])
-    lanes = scalar.copy()
-    tensions, slack = np.empty((n, 3)), np.empty((n, 3), dtype=bool)
-    w, s = np.empty((physics.WORK_ROWS, 3)), np.empty((physics.N_STAGES, physics.N_STATE))
+    hold, scalar, lanes, (tensions, slack, w, s) = _robots_at_rest(starts, params)
     z = np.empty((physics.BLOCK_ROWS, physics.BLOCK))
     forces = np.zeros((n, 3))
     no_candidate, none_taut, some_tension = 0, 0, 0
