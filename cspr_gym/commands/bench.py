@@ -238,6 +238,17 @@ def _step_outputs(sim: Any) -> tuple[Any, ...]:
     )  # fmt: skip
 
 
+def _robot_numbers(sim: Any) -> tuple[Any, ...]:
+    """Copies of what a step of ``sim`` changes of its robots (their floats, integers and slack
+    flags), for :func:`_restore_robot_numbers`."""
+    return sim._floats.copy(), sim._ints.copy(), sim.slack.copy()
+
+
+def _restore_robot_numbers(sim: Any, kept: tuple[Any, ...]) -> None:
+    """The robots of ``sim`` back to the numbers :func:`_robot_numbers` copied."""
+    sim._floats[:], sim._ints[:], sim.slack[:] = kept
+
+
 def kernel_parts_ns(num_envs: int, steps: int, samples: int, seed: int) -> dict[str, float]:
     """CPU time (ns a robot, one thread, median over ``samples`` consecutive steps) of the
     compiled kernels of one agent step of the native vector env with ``num_envs`` robots, on
@@ -263,11 +274,11 @@ def kernel_parts_ns(num_envs: int, steps: int, samples: int, seed: int) -> dict[
     times: dict[str, list[float]] = {"step": [], "advance": [], "evaluate": [], "observe": []}
     for a in actions[steps:]:
         flat = np.ascontiguousarray(a, dtype=np.float64).reshape(-1)
-        kept = sim._floats.copy(), sim._ints.copy(), sim.slack.copy()
+        kept = _robot_numbers(sim)
         t0 = time.thread_time()
         step(0, n, 0, flat, *sim._fused_args, *fused)
         times["step"].append(time.thread_time() - t0)
-        sim._floats[:], sim._ints[:], sim.slack[:] = kept
+        _restore_robot_numbers(sim, kept)
         sim._previous[:] = sim.torque  # as the step leaves them
         sim.torque[:] = flat.reshape(n, 3)  # the parts step under these torques (the one-call step saturates them)
         for name, kernel, args in (
@@ -305,9 +316,9 @@ def thread_split_us(num_envs: int, steps: int, samples: int, seed: int) -> dict[
     times: dict[str, list[float]] = {name: [] for name in calls}
     for a in actions[steps:]:
         flat = np.ascontiguousarray(a, dtype=np.float64).reshape(-1)
-        kept = sim._floats.copy(), sim._ints.copy(), sim.slack.copy()
+        kept = _robot_numbers(sim)
         for name, call in calls.items():  # the last leaves the state the step leaves
-            sim._floats[:], sim._ints[:], sim.slack[:] = kept
+            _restore_robot_numbers(sim, kept)
             t0 = time.perf_counter()
             call(flat)
             times[name].append(time.perf_counter() - t0)
