@@ -54,7 +54,11 @@ P_DAMPING = 31
 # step): r_i²/J_i of each motor, and the anchors' trilateration frame of the forward kinematics.
 P_REFLECTED_1 = 32
 P_FRAME = 35  # e_x (3), e_y (3), e_z (3), then d, i, j (see _forward_kinematics)
-N_PARAMS = 47
+# 1/m and each motor's 1/J_i: the dynamics multiply by them instead of dividing by m and J_i at
+# every stage (a division costs several multiplications; docs/speed.md, round 13).
+P_INV_MASS = 47
+P_INV_INERTIA_1 = 48
+N_PARAMS = 51
 P_GRAVITY = slice(P_GRAVITY_X, P_GRAVITY_X + 3)
 P_ANCHORS = slice(P_ANCHOR_1, P_ANCHOR_1 + 9)
 P_INERTIA = slice(P_INERTIA_1, P_INERTIA_1 + 3)
@@ -99,12 +103,15 @@ def pack_params(params: RobotParams) -> FloatArray:
 
 @njit_noalloc
 def _derive_params(prm: FloatArray) -> None:
-    """The derived entries of packed parameters: r_i²/J_i from ``P_REFLECTED_1`` on, and the
+    """The derived entries of packed parameters: r_i²/J_i from ``P_REFLECTED_1`` on, 1/m and 1/J_i
+    (``P_INV_MASS``, ``P_INV_INERTIA_1`` on), and the
     frame of the anchors from ``P_FRAME`` on (unit vectors e_x from A1 to A2, e_y towards A3 in
     their plane, e_z = e_x × e_y; d = |A2 - A1|, i and j the coordinates of A3 along e_x, e_y)."""
+    prm[P_INV_MASS] = 1.0 / prm[P_MASS]
     for i in range(3):
         r = prm[P_RADIUS_1 + i]
         prm[P_REFLECTED_1 + i] = r * r / prm[P_INERTIA_1 + i]
+        prm[P_INV_INERTIA_1 + i] = 1.0 / prm[P_INERTIA_1 + i]
     a1, a2, a3 = P_ANCHOR_1, P_ANCHOR_1 + 3, P_ANCHOR_1 + 6  # first index of each anchor
     ex0, ex1, ex2 = prm[a2] - prm[a1], prm[a2 + 1] - prm[a1 + 1], prm[a2 + 2] - prm[a1 + 2]
     d = math.sqrt(ex0**2 + ex1**2 + ex2**2)
@@ -144,9 +151,10 @@ def _geometry(x: FloatArray, xr: int, prm: FloatArray, w: FloatArray, o: int) ->
         dz = x[xr, 2] - prm[P_ANCHOR_1 + 3 * i + 2]
         li = math.sqrt(dx * dx + dy * dy + dz * dz)
         w[o, i] = li
-        w[o + 1 + i, 0] = dx / li
-        w[o + 1 + i, 1] = dy / li
-        w[o + 1 + i, 2] = dz / li
+        inv = 1.0 / li  # one division, three multiplications (as _geometry_block)
+        w[o + 1 + i, 0] = dx * inv
+        w[o + 1 + i, 1] = dy * inv
+        w[o + 1 + i, 2] = dz * inv
 
 
 @njit_noalloc
@@ -322,7 +330,7 @@ def _derivative_rows(
         _geometry(x, xr, prm, w, o)  # lengths w[o], u_i w[o + 1 + i]
     t_row = o + DERIV_TENSIONS
     tau_row = o + 5  # net motor torque before the cable: C_m - friction
-    mass = prm[P_MASS]
+    inv_mass = prm[P_INV_MASS]
     gx, gy, gz = load
     vx, vy, vz = x[xr, 3], x[xr, 4], x[xr, 5]
     for i in range(3):
@@ -340,18 +348,18 @@ def _derivative_rows(
         v2 = vx * vx + vy * vy + vz * vz
         for i in range(3):
             r = prm[P_RADIUS_1 + i]
-            j_m = prm[P_INERTIA_1 + i]
+            inv_j = prm[P_INV_INERTIA_1 + i]
             u = o + 1 + i
             uv = w[u, 0] * vx + w[u, 1] * vy + w[u, 2] * vz
             ug = w[u, 0] * gx + w[u, 1] * gy + w[u, 2] * gz
             centripetal = (v2 - uv * uv) / w[o, i]  # l̈ = u·p̈ + (|ṗ|² - (u·ṗ)²)/l
-            w[kr + 3, i] = r * w[tau_row, i] / j_m + ug + centripetal
+            w[kr + 3, i] = r * w[tau_row, i] * inv_j + ug + centripetal
             for c in range(i):  # K is symmetric: u_i·u_c is u_c·u_i to the bit (products commute)
                 w[kr + i, c] = w[kr + c, i]
             for c in range(i, 3):
                 uc = o + 1 + c
                 dot = w[u, 0] * w[uc, 0] + w[u, 1] * w[uc, 1] + w[u, 2] * w[uc, 2]
-                w[kr + i, c] = dot / mass
+                w[kr + i, c] = dot * inv_mass
             w[kr + i, i] += prm[P_REFLECTED_1 + i]  # r²/J
         _lcp3(w, kr, cand_mask, w, t_row)
     # Eq. 1: m·p̈ = m·g - Σ T_i·u_i (+ external force)
@@ -360,12 +368,12 @@ def _derivative_rows(
         x[dr, a] = x[xr, 3 + a]
         acc = g[a]
         for i in range(3):
-            acc -= w[t_row, i] * w[o + 1 + i, a] / mass
+            acc -= w[t_row, i] * w[o + 1 + i, a] * inv_mass
         x[dr, 3 + a] = acc
     # Eq. 15 as the plant: J·θ̈ = C_m - f_v·θ̇ - C_friction - r·T
     for i in range(3):
         x[dr, 6 + i] = x[xr, 9 + i]
-        x[dr, 9 + i] = (w[tau_row, i] - prm[P_RADIUS_1 + i] * w[t_row, i]) / prm[P_INERTIA_1 + i]
+        x[dr, 9 + i] = (w[tau_row, i] - prm[P_RADIUS_1 + i] * w[t_row, i]) * prm[P_INV_INERTIA_1 + i]
 
 
 @njit_noalloc
@@ -399,7 +407,7 @@ def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray
     The state is ``x[xr]`` (updated in place); scratch rows ``w[o:o + 5 + LCP_ROWS]``.
     """
     _geometry(x, xr, prm, w, o)  # lengths w[o], u_i w[o + 1 + i]
-    mass = prm[P_MASS]
+    inv_mass = prm[P_INV_MASS]
     constrained = 0
     for i in range(3):
         if _gap(x, xr, prm, i, w[o, i]) <= TAUT_TOLERANCE:
@@ -419,7 +427,7 @@ def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray
         for c in range(i, 3):
             uc = o + 1 + c
             dot = w[u, 0] * w[uc, 0] + w[u, 1] * w[uc, 1] + w[u, 2] * w[uc, 2]
-            w[kr + i, c] = dot / mass
+            w[kr + i, c] = dot * inv_mass
         w[kr + i, i] += prm[P_REFLECTED_1 + i]  # r²/J
     # LCP in Q: v = K·(Q - carried) + rate >= 0, Q >= 0, Q·v = 0
     for i in range(3):
@@ -432,8 +440,8 @@ def _enforce_cables(x: FloatArray, xr: int, prm: FloatArray, carried: FloatArray
         impulse = w[total, i] - carried[i] if (constrained >> i) & 1 else 0.0
         if impulse != 0.0:
             for a in range(3):
-                x[xr, 3 + a] -= impulse * w[o + 1 + i, a] / mass
-            x[xr, 9 + i] -= prm[P_RADIUS_1 + i] * impulse / prm[P_INERTIA_1 + i]
+                x[xr, 3 + a] -= impulse * w[o + 1 + i, a] * inv_mass
+            x[xr, 9 + i] -= prm[P_RADIUS_1 + i] * impulse * prm[P_INV_INERTIA_1 + i]
 
 
 #: Scratch rows of one robot step (``w`` of shape (WORK_ROWS, 3)): the carried impulse, then
@@ -1006,8 +1014,8 @@ BLOCK = 32
 Z_X, Z_K1, Z_K2, Z_K3, Z_K4, Z_PROBE = 0, 12, 24, 36, 48, 60  # states and RK4 stages (12 rows each)
 Z_LENGTH, Z_UNIT, Z_TAU, Z_TENSION = 72, 75, 84, 87  # l_i, u_i (row Z_UNIT + 3i + a), C_m - friction, T_i
 Z_K, Z_B, Z_CARRIED, Z_LOAD, Z_TORQUE = 90, 99, 102, 105, 108  # K (row Z_K + 3i + c), b, carried impulse
-Z_ANCHOR, Z_LENGTH0, Z_RADIUS, Z_INERTIA, Z_REFLECTED = 111, 120, 123, 126, 129  # parameters, gathered
-Z_MASS, Z_STIFFNESS, Z_DAMPING, Z_CANDIDATE, Z_RIGID, Z_VISCOUS = 132, 133, 134, 135, 136, 137
+Z_ANCHOR, Z_LENGTH0, Z_RADIUS, Z_INV_INERTIA, Z_REFLECTED = 111, 120, 123, 126, 129  # parameters, gathered
+Z_INV_MASS, Z_STIFFNESS, Z_DAMPING, Z_CANDIDATE, Z_RIGID, Z_VISCOUS = 132, 133, 134, 135, 136, 137
 Z_MASK, Z_SCALAR, Z_BITS = 140, 141, 142  # an LCP's index set and its lanes left to _lcp3; the taut cables (3 rows)
 #: Rows of a block's scratch ``z`` (BLOCK_ROWS, BLOCK).
 BLOCK_ROWS = 145
@@ -1063,13 +1071,13 @@ def load_block(
         for i in range(3):
             z[Z_LENGTH0 + i, b] = prm[P_LENGTH0_1 + i]
             z[Z_RADIUS + i, b] = prm[P_RADIUS_1 + i]
-            z[Z_INERTIA + i, b] = prm[P_INERTIA_1 + i]
+            z[Z_INV_INERTIA + i, b] = prm[P_INV_INERTIA_1 + i]
             z[Z_REFLECTED + i, b] = prm[P_REFLECTED_1 + i]
             z[Z_VISCOUS + i, b] = prm[P_VISCOUS_1 + i]
             coulomb = coulomb or prm[P_COULOMB_1 + i] != 0.0
         for k in range(9):
             z[Z_ANCHOR + k, b] = prm[P_ANCHOR_1 + k]
-        z[Z_MASS, b] = prm[P_MASS]
+        z[Z_INV_MASS, b] = prm[P_INV_MASS]
         z[Z_STIFFNESS, b] = prm[P_STIFFNESS]
         z[Z_DAMPING, b] = prm[P_DAMPING]
         z[Z_RIGID, b] = 1.0 if prm[P_CABLE_MODEL] < 0.5 else 0.0
@@ -1079,13 +1087,13 @@ def load_block(
         for i in range(3):
             _fill_row(z, Z_LENGTH0 + i, nb, prm[P_LENGTH0_1 + i])
             _fill_row(z, Z_RADIUS + i, nb, prm[P_RADIUS_1 + i])
-            _fill_row(z, Z_INERTIA + i, nb, prm[P_INERTIA_1 + i])
+            _fill_row(z, Z_INV_INERTIA + i, nb, prm[P_INV_INERTIA_1 + i])
             _fill_row(z, Z_REFLECTED + i, nb, prm[P_REFLECTED_1 + i])
             _fill_row(z, Z_VISCOUS + i, nb, prm[P_VISCOUS_1 + i])
             coulomb = coulomb or prm[P_COULOMB_1 + i] != 0.0
         for k in range(9):
             _fill_row(z, Z_ANCHOR + k, nb, prm[P_ANCHOR_1 + k])
-        _fill_row(z, Z_MASS, nb, prm[P_MASS])
+        _fill_row(z, Z_INV_MASS, nb, prm[P_INV_MASS])
         _fill_row(z, Z_STIFFNESS, nb, prm[P_STIFFNESS])
         _fill_row(z, Z_DAMPING, nb, prm[P_DAMPING])
         rigid = prm[P_CABLE_MODEL] < 0.5
@@ -1114,9 +1122,10 @@ def _geometry_block(z: FloatArray, xr: int, nb: int) -> None:
             dz = pz[b] - az[b]
             li = math.sqrt(dx * dx + dy * dy + dz * dz)
             length[b] = li
-            ux[b] = dx / li
-            uy[b] = dy / li
-            uz[b] = dz / li
+            inv = 1.0 / li
+            ux[b] = dx * inv
+            uy[b] = dy * inv
+            uz[b] = dz * inv
 
 
 @njit_noalloc
@@ -1142,7 +1151,7 @@ def _candidates_block(z: FloatArray, nb: int) -> None:
 @njit_noalloc
 def _matrix_block(z: FloatArray, nb: int) -> None:
     """The LCP's matrix K (rows ``Z_K``) of every lane from its unit vectors: u_i·u_c/m + r_i²/J_i on the diagonal."""
-    mass = z[Z_MASS]
+    inv_mass = z[Z_INV_MASS]
     for i in range(3):
         ui = Z_UNIT + 3 * i
         for c in range(i, 3):
@@ -1150,7 +1159,7 @@ def _matrix_block(z: FloatArray, nb: int) -> None:
             a0, a1, a2, c0, c1, c2 = z[ui], z[ui + 1], z[ui + 2], z[uc], z[uc + 1], z[uc + 2]
             k = z[Z_K + 3 * i + c]
             for b in range(nb):
-                k[b] = (a0[b] * c0[b] + a1[b] * c1[b] + a2[b] * c2[b]) / mass[b]
+                k[b] = (a0[b] * c0[b] + a1[b] * c1[b] + a2[b] * c2[b]) * inv_mass[b]
         kd, refl = z[Z_K + 4 * i], z[Z_REFLECTED + i]
         for b in range(nb):
             kd[b] += refl[b]
@@ -1312,13 +1321,14 @@ def _derivative_block(
     if rigid and _any_rigid_cable(z, nb, Z_CANDIDATE):
         for i in range(3):
             ux, uy, uz = z[Z_UNIT + 3 * i], z[Z_UNIT + 3 * i + 1], z[Z_UNIT + 3 * i + 2]
-            length, r, j_m, tau, rhs = z[Z_LENGTH + i], z[Z_RADIUS + i], z[Z_INERTIA + i], z[Z_TAU + i], z[Z_B + i]
+            length, r, tau, rhs = z[Z_LENGTH + i], z[Z_RADIUS + i], z[Z_TAU + i], z[Z_B + i]
+            inv_j = z[Z_INV_INERTIA + i]
             for b in range(nb):
                 v2 = vx[b] * vx[b] + vy[b] * vy[b] + vz[b] * vz[b]
                 uv = ux[b] * vx[b] + uy[b] * vy[b] + uz[b] * vz[b]
                 ug = ux[b] * gx[b] + uy[b] * gy[b] + uz[b] * gz[b]
                 centripetal = (v2 - uv * uv) / length[b]
-                rhs[b] = r[b] * tau[b] / j_m[b] + ug + centripetal
+                rhs[b] = r[b] * tau[b] * inv_j[b] + ug + centripetal
         if not matrix:
             _matrix_block(z, nb)
         _lcp_block(z, nb, Z_CANDIDATE, Z_TENSION, w)
@@ -1336,7 +1346,7 @@ def _derivative_block(
             t = z[Z_STIFFNESS, b] * stretch + z[Z_DAMPING, b] * rate if stretch > 0.0 else 0.0
             z[Z_TENSION + i, b] = t if t > 0.0 else 0.0
     # Eq. 1: m·p̈ = m·g - Σ T_i·u_i (+ external force)
-    mass = z[Z_MASS]
+    inv_mass = z[Z_INV_MASS]
     t0, t1, t2 = z[Z_TENSION], z[Z_TENSION + 1], z[Z_TENSION + 2]
     for a in range(3):
         _copy_row(z, xr + 3 + a, dr + a, nb)
@@ -1344,16 +1354,16 @@ def _derivative_block(
         u0, u1, u2 = z[Z_UNIT + a], z[Z_UNIT + 3 + a], z[Z_UNIT + 6 + a]
         for b in range(nb):
             acc = g[b]
-            acc -= t0[b] * u0[b] / mass[b]
-            acc -= t1[b] * u1[b] / mass[b]
-            acc -= t2[b] * u2[b] / mass[b]
+            acc -= t0[b] * u0[b] * inv_mass[b]
+            acc -= t1[b] * u1[b] * inv_mass[b]
+            acc -= t2[b] * u2[b] * inv_mass[b]
             d[b] = acc
     # Eq. 15 as the plant: J·θ̈ = C_m - f_v·θ̇ - C_friction - r·T
     for i in range(3):
         _copy_row(z, xr + 9 + i, dr + 6 + i, nb)
-        d, tau, r, t, j_m = z[dr + 9 + i], z[Z_TAU + i], z[Z_RADIUS + i], z[Z_TENSION + i], z[Z_INERTIA + i]
+        d, tau, r, t, inv_j = z[dr + 9 + i], z[Z_TAU + i], z[Z_RADIUS + i], z[Z_TENSION + i], z[Z_INV_INERTIA + i]
         for b in range(nb):
-            d[b] = (tau[b] - r[b] * t[b]) / j_m[b]
+            d[b] = (tau[b] - r[b] * t[b]) * inv_j[b]
 
 
 @njit_noalloc
@@ -1366,7 +1376,7 @@ def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> bool:
     candidate cable of the derivative that follows at this position is a taut one, so that
     derivative never needs K when this one skipped it; the flag keeps that from being assumed."""
     _geometry_block(z, Z_X, nb)
-    rigid, mask, mass = z[Z_RIGID], z[Z_MASK], z[Z_MASS]
+    rigid, mask, inv_mass = z[Z_RIGID], z[Z_MASK], z[Z_INV_MASS]
     vx, vy, vz = z[Z_X + 3], z[Z_X + 4], z[Z_X + 5]
     for b in range(nb):
         mask[b] = 0.0
@@ -1398,15 +1408,15 @@ def _enforce_block(z: FloatArray, nb: int, w: FloatArray) -> bool:
     _lcp_block(z, nb, Z_MASK, Z_PROBE, w)  # the total impulse Q (the probe rows are free now)
     for i in range(3):
         total, carried, taut = z[Z_PROBE + i], z[Z_CARRIED + i], z[Z_BITS + i]
-        speed, r, j_m = z[Z_X + 9 + i], z[Z_RADIUS + i], z[Z_INERTIA + i]
+        speed, r, inv_j = z[Z_X + 9 + i], z[Z_RADIUS + i], z[Z_INV_INERTIA + i]
         ux, uy, uz = z[Z_UNIT + 3 * i], z[Z_UNIT + 3 * i + 1], z[Z_UNIT + 3 * i + 2]
         for b in range(nb):
             impulse = total[b] - carried[b] if taut[b] != 0.0 else 0.0
             moved = impulse != 0.0
-            nx = vx[b] - impulse * ux[b] / mass[b]
-            ny = vy[b] - impulse * uy[b] / mass[b]
-            nz = vz[b] - impulse * uz[b] / mass[b]
-            ns = speed[b] - r[b] * impulse / j_m[b]
+            nx = vx[b] - impulse * ux[b] * inv_mass[b]
+            ny = vy[b] - impulse * uy[b] * inv_mass[b]
+            nz = vz[b] - impulse * uz[b] * inv_mass[b]
+            ns = speed[b] - r[b] * impulse * inv_j[b]
             vx[b] = nx if moved else vx[b]
             vy[b] = ny if moved else vy[b]
             vz[b] = nz if moved else vz[b]

@@ -259,6 +259,30 @@ def test_tensions_satisfy_eq1_and_eq15() -> None:
     assert 0 < n_slack < 300  # both regimes were exercised
 
 
+@pytest.mark.parametrize(
+    ("mass", "inertia"),
+    [(2.94, (2.6e-05, 2.6e-05, 2.6e-05)), (1.3, (1.1e-05, 4.7e-05, 9.3e-05)), (7.7, (3e-04, 2e-06, 6e-05))],
+)
+def test_packed_reciprocals_enter_eq1_and_eq15(mass: float, inertia: tuple[float, float, float]) -> None:
+    """The packed 1/m and 1/J_i (the dynamics multiply by them) are the reciprocals of this robot's
+    mass and of each motor's own inertia: on slack cables under torques, p̈ = g + F/m and
+    J_i·θ̈_i = C_m,i - f_v,i·θ̇_i (Eq. 1 and Eq. 15 with T = 0) to 1e-15, motor by motor."""
+    params = PARAMS.replace(mass=mass, motor_inertia=inertia, viscous_friction=(3e-5, 5e-5, 7e-5))
+    prm = physics.pack_params(params)
+    assert prm[physics.P_INV_MASS] == 1.0 / mass
+    assert prm[physics.P_INV_INERTIA_1 : physics.P_INV_INERTIA_1 + 3].tolist() == [1.0 / j for j in inertia]
+    state = physics.initial_state(np.array([0.1, -0.2, -0.8]), params)
+    state[6:9] -= 0.05  # every cable paid out: slack
+    state[9:12] = [2.0, -3.0, 1.0]
+    torque, force = np.array([0.2, -0.1, 0.05]), np.array([1.5, -2.0, 0.5])
+    tensions, _ = physics.outputs(state, torque, params, force=force)
+    np.testing.assert_array_equal(tensions, 0.0)
+    deriv = physics.derivative(state, torque, params, force=force)
+    np.testing.assert_allclose(deriv[3:6], params.gravity_vector + force / mass, rtol=1e-15, atol=0.0)
+    friction = np.array(params.viscous_friction) * state[9:12]
+    np.testing.assert_allclose(deriv[9:12] * np.array(inertia), torque - friction, rtol=1e-15, atol=0.0)
+
+
 def test_motor_torques_eq15() -> None:
     params = PARAMS.replace(coulomb_friction=(0.1, 0.2, 0.3), coulomb_velocity_scale=2.0)
     rng = np.random.default_rng(2)
