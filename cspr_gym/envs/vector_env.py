@@ -9,6 +9,7 @@ env reset with seed ``s + i``.
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Sequence
 from typing import Any
 
@@ -43,6 +44,17 @@ _COLUMNS = {name: ("out", column) for name, column in _FLOAT_COLUMNS} | {
 }
 _NONE = np.zeros(0, dtype=np.int64)  # no robot
 _MASK_NAMES = {name: f"_{name}" for name in INFO_NAMES}
+#: A step's entries that are views of its results, in the order of the info: the scalar columns
+#: of ``out``, its rows of 3, the flags' rows of 3 (each getter takes them in one C call).
+_VIEW_NAMES = tuple(name for name, _ in [*INFO_FLOAT_SCALARS, *_VECTOR_ROWS, *_FLAG_ROWS])
+_SCALAR_COLUMNS = operator.itemgetter(*(column for _, column in INFO_FLOAT_SCALARS))
+_VECTOR_ROW_INDEX = operator.itemgetter(*(row for _, row in _VECTOR_ROWS))
+_FLAG_ROW_INDEX = operator.itemgetter(*(row for _, row in _FLAG_ROWS))
+assert min(len(INFO_FLOAT_SCALARS), len(_VECTOR_ROWS), len(_FLAG_ROWS)) > 1, "itemgetter(one item) gives no tuple"
+#: Every step entry's mask name (:meth:`CSPRVectorEnv._all_step_infos`' entries, in its order).
+_ALL_STEP_MASKS = tuple(
+    _MASK_NAMES[name] for name in (*_VIEW_NAMES, "tension_min", "tension_max", "termination_reason")
+)
 #: The entries of ``cspr_env.reset_info``, in its order; those that are numbers for all robots,
 #: and the state's columns of those that are its rows.
 _RESET_INFO_ORDER = (
@@ -361,6 +373,8 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
             infos.update(
                 {_MASK_NAMES[name]: everyone.copy() if name in RESET_INFO_NAMES else stepped for name in list(infos)}
             )
+        elif self._info_keys is None:
+            infos.update(dict.fromkeys(_ALL_STEP_MASKS, stepped))
         else:
             infos.update(dict.fromkeys([_MASK_NAMES[name] for name in infos], stepped))
         return infos
@@ -370,12 +384,12 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
     ) -> dict[str, Any]:
         """Every step entry, without masks (see :meth:`_step_infos`)."""
         out, flags, n = result.out, result.flags, self.num_envs
-        # the same views as out[:, column] and out[:, 3r:3r + 3], made with one index each (cheaper)
-        columns, rows = out.T, out.reshape(n, N_FLOAT_ROWS, 3)
-        infos: dict[str, Any] = {name: columns[column] for name, column in INFO_FLOAT_SCALARS}
-        infos.update({name: rows[:, row] for name, row in _VECTOR_ROWS})
-        flag_rows = flags.reshape(n, N_FLAG_ROWS, 3)
-        infos.update({name: flag_rows[:, row] for name, row in _FLAG_ROWS})
+        # the same views as out[:, column], out[:, 3r:3r + 3] and flags[:, 3r:3r + 3]: rows of the
+        # transposed arrays, taken by operator.itemgetter in C (no Python per entry)
+        by_row = out.reshape(n, N_FLOAT_ROWS, 3).transpose(1, 0, 2)
+        flags_by_row = flags.reshape(n, N_FLAG_ROWS, 3).transpose(1, 0, 2)
+        views = (*_SCALAR_COLUMNS(out.T), *_VECTOR_ROW_INDEX(by_row), *_FLAG_ROW_INDEX(flags_by_row))
+        infos: dict[str, Any] = dict(zip(_VIEW_NAMES, views, strict=True))
         if separate_masks:  # the resets' infos write their tension bounds into these
             infos["tension_min"], infos["tension_max"] = (bound.copy() for bound in self._tension_bounds)
         else:
