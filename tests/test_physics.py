@@ -266,7 +266,9 @@ def test_tensions_satisfy_eq1_and_eq15() -> None:
 def test_packed_reciprocals_enter_eq1_and_eq15(mass: float, inertia: tuple[float, float, float]) -> None:
     """The packed 1/m and 1/J_i (the dynamics multiply by them) are the reciprocals of this robot's
     mass and of each motor's own inertia: on slack cables under torques, p̈ = g + F/m and
-    J_i·θ̈_i = C_m,i - f_v,i·θ̇_i (Eq. 1 and Eq. 15 with T = 0) to 1e-15, motor by motor."""
+    J_i·θ̈_i = C_m,i - f_v,i·θ̇_i (Eq. 1 and Eq. 15 with T = 0) to 1e-15, motor by motor; on
+    taut cables (where 1/m also enters the LCP's matrix), m·p̈ = m·g + F - V·T and Eq. 15 with
+    the tensions."""
     params = PARAMS.replace(mass=mass, motor_inertia=inertia, viscous_friction=(3e-5, 5e-5, 7e-5))
     prm = physics.pack_params(params)
     assert prm[physics.P_INV_MASS] == 1.0 / mass
@@ -281,6 +283,16 @@ def test_packed_reciprocals_enter_eq1_and_eq15(mass: float, inertia: tuple[float
     np.testing.assert_allclose(deriv[3:6], params.gravity_vector + force / mass, rtol=1e-15, atol=0.0)
     friction = np.array(params.viscous_friction) * state[9:12]
     np.testing.assert_allclose(deriv[9:12] * np.array(inertia), torque - friction, rtol=1e-15, atol=0.0)
+    p = np.array([0.1, -0.2, -0.8])
+    taut = physics.initial_state(p, params)
+    torque = physics.holding_torques(p, params) + np.array([0.02, -0.01, 0.015])
+    tensions, slack = physics.outputs(taut, torque, params, force=force)
+    assert not slack.any()
+    deriv = physics.derivative(taut, torque, params, force=force)
+    _, u = _units(p, params)
+    np.testing.assert_allclose(mass * deriv[3:6], mass * params.gravity_vector + force - u.T @ tensions, atol=1e-9)
+    r = np.array(params.drum_radius)
+    np.testing.assert_allclose(np.array(inertia) * deriv[9:12] + r * tensions, torque, atol=1e-12)
 
 
 def test_motor_torques_eq15() -> None:

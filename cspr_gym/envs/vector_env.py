@@ -55,6 +55,7 @@ assert min(len(INFO_FLOAT_SCALARS), len(_VECTOR_ROWS), len(_FLAG_ROWS)) > 1, "it
 _ALL_STEP_MASKS = tuple(
     _MASK_NAMES[name] for name in (*_VIEW_NAMES, "tension_min", "tension_max", "termination_reason")
 )
+assert _ALL_STEP_MASKS == tuple(_MASK_NAMES[name] for name in INFO_NAMES if name != "observation_clipped")
 #: The entries of ``cspr_env.reset_info``, in its order; those that are numbers for all robots,
 #: and the state's columns of those that are its rows.
 _RESET_INFO_ORDER = (
