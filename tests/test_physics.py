@@ -273,7 +273,8 @@ def test_packed_reciprocals_enter_eq1_and_eq15(mass: float, inertia: tuple[float
     prm = physics.pack_params(params)
     assert prm[physics.P_INV_MASS] == 1.0 / mass
     assert prm[physics.P_INV_INERTIA_1 : physics.P_INV_INERTIA_1 + 3].tolist() == [1.0 / j for j in inertia]
-    state = physics.initial_state(np.array([0.1, -0.2, -0.8]), params)
+    p = np.array([0.1, -0.2, -0.8])
+    state = physics.initial_state(p, params)
     state[6:9] -= 0.05  # every cable paid out: slack
     state[9:12] = [2.0, -3.0, 1.0]
     torque, force = np.array([0.2, -0.1, 0.05]), np.array([1.5, -2.0, 0.5])
@@ -283,7 +284,6 @@ def test_packed_reciprocals_enter_eq1_and_eq15(mass: float, inertia: tuple[float
     np.testing.assert_allclose(deriv[3:6], params.gravity_vector + force / mass, rtol=1e-15, atol=0.0)
     friction = np.array(params.viscous_friction) * state[9:12]
     np.testing.assert_allclose(deriv[9:12] * np.array(inertia), torque - friction, rtol=1e-15, atol=0.0)
-    p = np.array([0.1, -0.2, -0.8])
     taut = physics.initial_state(p, params)
     torque = physics.holding_torques(p, params) + np.array([0.02, -0.01, 0.015])
     tensions, slack = physics.outputs(taut, torque, params, force=force)
@@ -525,11 +525,10 @@ def test_blocks_of_robots_in_lanes_equal_step_robot(substeps: int, periods: int)
     # lane, for a last block that is not full, rigid and elastic cables and Coulomb friction mixed
     # in one block, external forces, and torques that slacken and re-tauten the cables; each lane
     # reads its robot's row of a parameter table (rows shared and in another order than the robots)
-    kinds = BLOCK_KINDS
     n = 2 * physics.BLOCK + 3
-    params = [kinds[k % 3] for k in range(n)]
-    table = np.array([physics.pack_params(prm) for prm in (PARAMS.replace(mass=9.0), *kinds[::-1])])
-    rows = np.array([3 - k % 3 for k in range(n)], dtype=np.int64)  # kinds[k % 3] is table row 3 - k % 3
+    params = [BLOCK_KINDS[k % 3] for k in range(n)]
+    table = np.array([physics.pack_params(prm) for prm in (PARAMS.replace(mass=9.0), *BLOCK_KINDS[::-1])])
+    rows = np.array([3 - k % 3 for k in range(n)], dtype=np.int64)  # BLOCK_KINDS[k % 3] is table row 3 - k % 3
     packed = table[rows]
     rng = np.random.default_rng(15)
     starts = rng.uniform(-0.1, 0.1, (n, 3)) + np.array(POSES[0])
@@ -569,11 +568,10 @@ def test_blocks_whose_cables_are_all_slack_equal_step_robot(mixed: bool) -> None
     # cable slack and back; the scratch is NaN before every block (a row that a skipped path left
     # and a later one read would show); rigid robots alone, or mixed with elastic cables and
     # Coulomb friction
-    kinds = BLOCK_KINDS
     n = physics.BLOCK + 5
     rows = np.array([k % 3 if mixed else 0 for k in range(n)], dtype=np.int64)
-    table = np.array([physics.pack_params(prm) for prm in (kinds if mixed else kinds[:1])])
-    params = [kinds[r] for r in rows]
+    table = np.array([physics.pack_params(prm) for prm in (BLOCK_KINDS if mixed else BLOCK_KINDS[:1])])
+    params = [BLOCK_KINDS[r] for r in rows]
     rng = np.random.default_rng(21)
     starts = rng.uniform(-0.05, 0.05, (n, 3)) + np.array(POSES[0])
     hold, scalar, lanes, (tensions, slack, w, s) = _robots_at_rest(starts, params)
