@@ -663,11 +663,12 @@ _RANDOMIZED_ONLY = {k: scenario_env_kwargs("randomized")[k] for k in ("params", 
     "kwargs",
     [
         {"reference": "random", "preview_steps": 2},
+        {"reference": SHORT},  # one reference, the nominal robot: the compiled reset's one row for all
         {"reference": SHORT, "info_keys": ("cost", "tensions", "termination_reason")},
         {"reference": SHORT, **scenario_env_kwargs("randomized")},
         {"reference": SHORT, "preview_steps": 1, **_RANDOMIZED_ONLY},
     ],
-    ids=["random", "some-info-keys", "randomized", "randomized-no-hooks"],
+    ids=["random", "one-reference", "some-info-keys", "randomized", "randomized-no-hooks"],
 )
 def test_reset_infos_of_a_step_in_one_pass_are_those_of_each_robot(kwargs: dict[str, Any]) -> None:
     # several robots reset in one step (autoreset and reset_mask), at different times: their

@@ -681,15 +681,20 @@ def reset_robots(
     stages: FloatArray,
     out: FloatArray,
     flags: BoolArray,
+    rewards: FloatArray,
+    ends: BoolArray,
     obs: NDArray[np.float32],
 ) -> None:
     """Start a new episode of each robot ``robots[j]`` at rest: its rows of the packed buffers
     (``floats``, ``ints``, ``slack``; see :data:`FLOAT_BLOCKS`) from ``starts[j]`` (the ``R_*``
     columns) and ``at_rest[j]`` (state, holding torques, static tensions), the clock at 0, no
-    external force, no slack cable, no nearest chunk of the path known.
+    external force, no slack cable, no nearest chunk of the path known. ``starts`` and
+    ``at_rest`` may also hold one row, every robot's (robots on the same reference, nominal).
 
     With a step's results ``out`` (N, N_STEP_FLOATS) and ``flags`` (N, N_STEP_FLAGS) (else
-    arrays of 0 rows), the robot's rows there become a reset robot's (:func:`reset_result_row`);
+    arrays of 0 rows), the robot's rows there become a reset robot's (:func:`reset_result_row`),
+    and its reward (``rewards`` (N,)) and ``terminated`` and ``truncated`` (rows 0 and 1 of
+    ``ends`` (3, N)) 0 and False;
     with an observation ``obs`` (N, D) (else 0 rows), the robot is observed into it with the
     true encoder readings (:func:`observe`), its clipped flag into the ``observation_clipped``
     column of ``flags``."""
@@ -708,23 +713,28 @@ def reset_robots(
     path_vertices = _int_rows(ints, m, I_PATH_VERTICES)
     path_hint = _int_rows(ints, m, I_PATH_HINT)
     nominal_row = _int_rows(ints, m, I_NOMINAL_ROW)
+    shared = starts.shape[0] == 1  # one row for every robot
     for j in range(robots.shape[0]):
         n = robots[j]
-        table_start[n] = starts[j, R_TABLE_START]
-        path_start[n] = starts[j, R_PATH_START]
-        path_vertices[n] = starts[j, R_PATH_VERTICES]
+        r = 0 if shared else j
+        table_start[n] = starts[r, R_TABLE_START]
+        path_start[n] = starts[r, R_PATH_START]
+        path_vertices[n] = starts[r, R_PATH_VERTICES]
         path_hint[n] = -1
-        n_steps[n] = starts[j, R_N_STEPS]
+        n_steps[n] = starts[r, R_N_STEPS]
         step_index[n] = 0
         for c in range(physics.N_STATE):
-            state[n, c] = at_rest[j, R_STATE + c]
+            state[n, c] = at_rest[r, R_STATE + c]
         for a in range(3):
-            torque[n, a] = at_rest[j, R_TORQUE + a]
-            tensions[n, a] = at_rest[j, R_TENSIONS + a]
+            torque[n, a] = at_rest[r, R_TORQUE + a]
+            tensions[n, a] = at_rest[r, R_TENSIONS + a]
             slack[n, a] = False
             force[n, a] = 0.0
         if out.shape[0] > 0:
             reset_result_row(n, state, tensions, out, flags)
+            rewards[n] = 0.0
+            ends[0, n] = False
+            ends[1, n] = False
         if obs.shape[0] > 0:
             observe(
                 n,

@@ -139,10 +139,12 @@ class Simulation:
         self._one_robot_ends = (np.empty(1), np.empty((len(END_FLAGS), 1), dtype=np.bool_))  # and its rewards, ends
         self._observe_entry: Callable[..., None] | None = None  # observe's compiled form (observe, _observe_stale)
         self._reset_entry: Callable[..., None] | None = None  # kernels.reset_robots' compiled form
-        # what reset_robots passes for no step results and no observation
+        # what reset_robots passes for no step results (results, flags, rewards, ends) and no observation
         self._no_rows = (
             np.zeros((0, N_STEP_FLOATS)),
             np.zeros((0, N_STEP_FLAGS), dtype=np.bool_),
+            np.zeros(0),
+            np.zeros((len(END_FLAGS), 0), dtype=np.bool_),
             np.zeros((0, self._obs_high.shape[0]), dtype=np.float32),
         )
 
@@ -238,37 +240,48 @@ class Simulation:
         cfg = self.config
         index = np.array(robots, dtype=np.int64)  # a new C-ordered array: the kept compiled form reads it
         each: list[int] = index.tolist()
-        blocks = self._take_all_rows(each, references)
-        if result is not None:  # as reset_result_row leaves their rows of out and flags
-            result.rewards[index] = 0.0
-            result.ends[0, index] = False
-            result.ends[1, index] = False
+        if not each:
+            return
+        one = len(set(map(id, references))) == 1  # every robot on the same reference (the usual autoreset)
+        blocks = self._take_all_rows(each, references, one)
         if self._hooks or not self.compiled_resets:
+            if result is not None:  # as reset_result_row leaves their rows of out and flags
+                result.rewards[index] = 0.0
+                result.ends[0, index] = False
+                result.ends[1, index] = False
             self._reset_in_python(blocks, each, references, rngs, result)
             return
-        starts, rows = [], []
-        # robots on the same reference and the nominal robot share their starts and state at rest
-        shared: dict[int, tuple[tuple[int, int, int, int], FloatArray]] = {}
-        for (table, path), i, reference, rng in zip(blocks, each, references, rngs, strict=True):
-            if cfg.randomization is None:
+        if one and cfg.randomization is None:  # the nominal robot on one reference: one row for all
+            for i in each:
                 self.true_params[i] = cfg.params
-                both = shared.get(id(reference))
-                if both is None:
-                    both = shared[id(reference)] = self._starts_and_rest(table, path, reference, cfg.params)
-            else:
-                true = self._randomized(i, rng)
-                self.true_params[i] = true
-                both = self._starts_and_rest(table, path, reference, true)
-            starts.append(both[0])
-            rows.append(both[1])
-        out, flags = (result.out, result.flags) if result is not None else self._no_rows[:2]
-        obs = self._no_rows[2]
+            start, row = self._starts_and_rest(*blocks[0], references[0], cfg.params)
+            starts, rows = np.array([start], dtype=np.int64), row.reshape(1, -1)
+        else:
+            starts_of, rows_of = [], []
+            # robots on the same reference and the nominal robot share their starts and state at rest
+            shared: dict[int, tuple[tuple[int, int, int, int], FloatArray]] = {}
+            for (table, path), i, reference, rng in zip(blocks, each, references, rngs, strict=True):
+                if cfg.randomization is None:
+                    self.true_params[i] = cfg.params
+                    both = shared.get(id(reference))
+                    if both is None:
+                        both = shared[id(reference)] = self._starts_and_rest(table, path, reference, cfg.params)
+                else:
+                    true = self._randomized(i, rng)
+                    self.true_params[i] = true
+                    both = self._starts_and_rest(table, path, reference, true)
+                starts_of.append(both[0])
+                rows_of.append(both[1])
+            starts, rows = np.array(starts_of, dtype=np.int64), np.array(rows_of)
+        out, flags, rewards, ends, obs = self._no_rows
+        if result is not None:
+            out, flags, rewards, ends = result.out, result.flags, result.rewards, result.ends
         if self._pending is not None:  # the step's observation stands for the others; these anew
             obs, marks = self._pending
             flags = marks.reshape(self.num_envs, N_STEP_FLAGS)
         kernel = self._reset_entry
-        args = (index, np.array(starts, dtype=np.int64), np.array(rows), self._floats, self._ints, self.slack,
-                self._tables.data, self._obs_high, self._work, self._stages, out, flags, obs)  # fmt: skip
+        args = (index, starts, rows, self._floats, self._ints, self.slack, self._tables.data, self._obs_high,
+                self._work, self._stages, out, flags, rewards, ends, obs)  # fmt: skip
         if kernel is None:  # numba's dispatch once, then its compiled form (the arguments' types never change)
             dispatch: Callable[..., None] = kernels.reset_robots
             dispatch(*args)
@@ -285,24 +298,36 @@ class Simulation:
         start = (table.start, path.start, reference.path.vertices.shape[0], n_steps)
         return start, self._at_rest_row(table.extra, true, reference.initial_position)
 
+    @property
+    def draws_at_reset(self) -> bool:
+        """Whether :meth:`reset_robots` draws from the robots' generators (randomization,
+        disturbances, sensors); without them it needs none (``None`` will do)."""
+        return self.config.randomization is not None or self.disturbance is not None or self.sensors is not None
+
     #: Whether :meth:`reset_robots` writes the robots' numbers in one compiled call when it can
     #: (False: robot after robot in Python, as with per-period hooks; the same numbers).
     compiled_resets = True
 
-    def _take_all_rows(self, robots: list[int], references: Sequence[Reference]) -> list[tuple[Any, Any]]:
+    def _take_all_rows(
+        self, robots: list[int], references: Sequence[Reference], one: bool = False
+    ) -> list[tuple[Any, Any]]:
         """The blocks of the robots' new references (:meth:`_take_rows`), every robot's starts
-        updated if blocks moved, and the kernels' arguments with the shared rows as they are now."""
-        blocks = []
-        kept: dict[int, tuple[Any, Any]] = {}  # the blocks of a reference that robots keep
+        updated if blocks moved, and the kernels' arguments with the shared rows as they are now.
+        ``one``: every reference is the same object."""
         current = self.references
-        for i, reference in zip(robots, references, strict=True):
-            if current[i] is reference:  # nothing changes: the blocks only
-                both = kept.get(id(reference))
-                if both is None:
-                    both = kept[id(reference)] = self._take_rows(i, reference)
-            else:
-                both = self._take_rows(i, reference)
-            blocks.append(both)
+        if one and all(current[i] is references[0] for i in robots):  # nothing changes: the blocks only
+            blocks = [self._take_rows(robots[0], references[0])] * len(robots)
+        else:
+            blocks = []
+            kept: dict[int, tuple[Any, Any]] = {}  # the blocks of a reference that robots keep
+            for i, reference in zip(robots, references, strict=True):
+                if current[i] is reference:  # nothing changes: the blocks only
+                    both = kept.get(id(reference))
+                    if both is None:
+                        both = kept[id(reference)] = self._take_rows(i, reference)
+                else:
+                    both = self._take_rows(i, reference)
+                blocks.append(both)
         layout = (self._tables.version, self._paths.version)
         if layout != self._layout:  # blocks moved: every robot's start
             self._layout = layout

@@ -229,15 +229,20 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         """Start a new episode of each robot of ``robots`` (ascending); ``result``: the step they
         did not take (their rows become a reset robot's, see ``Simulation.reset_robots``)."""
         each = robots.tolist()
-        rngs = [self._rng(i) for i in each]
         chosen = None if options is None else options.get("reference")
+        default = self.default_reference
+        fixed = default if (options is None or "reference" not in options) and isinstance(default, Reference) else None
+        if fixed is not None and not self._sim.draws_at_reset:  # nothing to draw or build: no generator needed
+            self._sim.reset_robots(robots, [fixed] * len(each), [None] * len(each), result)
+            return
+        rngs = [self._rng(i) for i in each]
         if isinstance(chosen, (list, tuple)):  # robot i's at index i
             references = [
                 episode_reference(self.default_reference, {"reference": chosen[i]}, rng, self.params)
                 for i, rng in zip(each, rngs, strict=True)
             ]
-        elif (options is None or "reference" not in options) and isinstance(self.default_reference, Reference):
-            references = [self.default_reference] * len(each)  # nothing to draw or build
+        elif fixed is not None:
+            references = [fixed] * len(each)  # nothing to draw or build
         else:
             references = [episode_reference(self.default_reference, options, rng, self.params) for rng in rngs]
         self._sim.reset_robots(robots, references, rngs, result)
