@@ -683,17 +683,30 @@ def test_reset_infos_of_a_step_in_one_pass_are_those_of_each_robot(kwargs: dict[
     outs = [e.reset(seed=5) for e in (batched, per_robot)]
     _assert_same_bits(outs[0][1], outs[1][1], "reset")
     assert {k for k in outs[0][1] if not k.startswith("_")} == RESET_INFO_NAMES  # the masks resets write into
-    several = 0
+    several = terminated = 0
     for t, a in enumerate(actions):
-        if t in (20, 25):  # white box: robots 0, 3 and 5, then 2 alone, reach their episode's end
-            ending = [0, 3, 5] if t == 20 else [2]  # (random paths are long)
+        if t in (20, 25, 45):  # white box: robots 0, 3 and 5, then 2 alone, then 0 and 2 reach their episode's end
+            ending = {20: [0, 3, 5], 25: [2], 45: [0, 2]}[t]  # (random paths are long)
             for e in (batched, per_robot):
                 e._sim.step_index[ending] = e._sim.n_steps[ending] - 1
+        if t == 33:  # robot 4 leaves the workspace: it terminates, and its reset clears the flag
+            for e in (batched, per_robot):
+                e._sim.state[4, :3] = e._sim._bounds[1] + 0.5
         if t == 40:  # robots 1 and 4 start again by themselves
             mask = np.isin(np.arange(num_envs), [1, 4])
             outs = [e.reset(options={"reset_mask": mask}) for e in (batched, per_robot)]
             _assert_same_bits(outs[0][1], outs[1][1], "reset_mask")
+        if t == 42:  # robot 2 on a reference of its own: its autoreset at 46 goes back with robot 0's
+            mask = np.isin(np.arange(num_envs), [2])
+            outs = [e.reset(options={"reset_mask": mask, "reference": "line"}) for e in (batched, per_robot)]
+            _assert_same_bits(outs[0][1], outs[1][1], "reset_mask with a reference")
+        if t == 60:  # robots 3 and 5 given a list of references, all the env's own
+            mask = np.isin(np.arange(num_envs), [3, 5])
+            same = [batched.default_reference] * num_envs
+            outs = [e.reset(options={"reset_mask": mask, "reference": same}) for e in (batched, per_robot)]
+            _assert_same_bits(outs[0][1], outs[1][1], "reset_mask with a list of references")
         (obs_b, *flags_b, infos_b), (obs_p, *flags_p, infos_p) = batched.step(a), per_robot.step(a)
+        terminated += t == 33 and bool(flags_b[0][4])
         assert obs_b.tobytes() == obs_p.tobytes()
         for x, y in zip(flags_b, flags_p, strict=True):
             assert x.tobytes() == y.tobytes()
@@ -702,9 +715,30 @@ def test_reset_infos_of_a_step_in_one_pass_are_those_of_each_robot(kwargs: dict[
             assert getattr(batched._sim, name).tobytes() == getattr(per_robot._sim, name).tobytes(), (t, name)
         several += 2 <= int(infos_b.get("_reference_name", np.zeros(1)).sum()) < num_envs
     assert several >= 1  # a step where some robots (not all) reset together
+    assert terminated  # robot 4 terminated at step 33 (and reset at 34)
     np.testing.assert_array_equal(batched.state, per_robot.state)
     assert (batched._sim._reset_entry is not None) == (not batched._sim._hooks)  # the compiled reset ran
     assert per_robot._sim._reset_entry is None
+
+
+def test_autoresets_make_generators_only_where_a_reset_draws() -> None:
+    # on the env's fixed reference with the nominal robot a reset draws nothing: robots never
+    # seeded get no generator; disturbances draw at every reset, so there the vector env hands
+    # each robot its generator (it matches single envs with the same seeds across autoresets)
+    env = CSPRVectorEnv(3, reference=SHORT)
+    env.reset()
+    ends = sum(int(np.sum(out[2] | out[3])) for out in (env.step(a) for a in _actions(70, 3, seed=1)))
+    assert ends >= 3 and not env._sim.draws_at_reset and env._rngs == [None, None, None]
+    disturbed = {"reference": SHORT, "disturbances": scenario_env_kwargs("realistic")["disturbances"]}
+    assert CSPRVectorEnv(1, **disturbed)._sim.draws_at_reset
+    _, resets = _run_both(disturbed, 3, 100, seed=4, actions=_actions(100, 3, seed=5, scale=1.0))
+    assert resets >= 3
+    # no robots: nothing happens (the compiled reset is not even loaded)
+    sim = Simulation(env.config, 3)
+    sim.reset_robots([], [], [])
+    assert sim._unset == 3 and sim._reset_entry is None
+    with pytest.raises(ValueError, match="one reference and one generator per robot: got 2 robots, 1 references"):
+        sim.reset_robots([0, 1], [SHORT], [None, None])
 
 
 def test_reset_robots_at_once_is_reset_robot_after_robot() -> None:

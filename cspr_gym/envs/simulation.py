@@ -240,6 +240,11 @@ class Simulation:
         cfg = self.config
         index = np.array(robots, dtype=np.int64)  # a new C-ordered array: the kept compiled form reads it
         each: list[int] = index.tolist()
+        if not len(each) == len(references) == len(rngs):
+            raise ValueError(
+                f"reset_robots needs one reference and one generator per robot: got {len(each)} robots, "
+                f"{len(references)} references and {len(rngs)} generators"
+            )
         if not each:
             return
         one = len(set(map(id, references))) == 1  # every robot on the same reference (the usual autoreset)
@@ -300,8 +305,8 @@ class Simulation:
 
     @property
     def draws_at_reset(self) -> bool:
-        """Whether :meth:`reset_robots` draws from the robots' generators (randomization,
-        disturbances, sensors); without them it needs none (``None`` will do)."""
+        """Whether :meth:`reset_robots` may draw from the robots' generators (randomization,
+        disturbances, sensors: noisy ones draw); without them it needs none (``None`` will do)."""
         return self.config.randomization is not None or self.disturbance is not None or self.sensors is not None
 
     #: Whether :meth:`reset_robots` writes the robots' numbers in one compiled call when it can

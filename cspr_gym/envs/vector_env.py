@@ -242,7 +242,7 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
                 for i, rng in zip(each, rngs, strict=True)
             ]
         elif fixed is not None:
-            references = [fixed] * len(each)  # nothing to draw or build
+            references = [fixed] * len(each)  # nothing to build (the reset itself draws)
         else:
             references = [episode_reference(self.default_reference, options, rng, self.params) for rng in rngs]
         self._sim.reset_robots(robots, references, rngs, result)
