@@ -1,4 +1,5 @@
-"""The choice between one thread and several (cspr_gym.envs.threads), on synthetic timings."""
+"""The choice between one thread and several (cspr_gym.envs.threads), on synthetic timings;
+and the kernels an adaptive simulation loads for it."""
 
 from typing import Any
 
@@ -188,3 +189,39 @@ def test_a_probe_counts_its_steps_after_the_waking_ones() -> None:
             choice.add(1e-3 + run * 1e-5)
             run += 1
     assert probes == 2 and choice.averages()["one_thread"] == pytest.approx(1.03e-3)
+
+
+def test_the_probes_one_thread_kernels_are_loaded_after_the_first_parallel_step(monkeypatch: Any) -> None:
+    # an adaptive simulation loads each kernel's one-thread form right after its first parallel
+    # call (from numba's cache: ~50 ms), instead of at the first probe in the middle of a run;
+    # once per kernel, and never when the thread count is fixed
+    numba = pytest.importorskip("numba")
+
+    from cspr_gym.envs import kernels, simulation
+
+    loaded: list[tuple[Any, tuple[Any, ...]]] = []
+
+    def spy(kernel: Any, *args: Any) -> None:
+        loaded.append((kernel, args[:3]))
+        kernels.load_compiled(kernel, *args)
+
+    monkeypatch.setattr(simulation, "load_compiled", spy)
+    per_period = [kernels.advance, kernels.evaluate, kernels.observe]  # with a torque delay
+    for kwargs, expected in (({}, [kernels.step_robots]), ({"torque_delay": 1}, per_period)):
+        loaded.clear()
+        env = CSPRVectorEnv(8, num_threads=2, **kwargs)
+        env.reset(seed=0)
+        env._sim.threads = ThreadChoice(parallel=True, adaptive=True)  # adaptive whatever the cores
+        for _ in range(3):
+            env.step(np.zeros((8, 3), dtype=np.float32))
+        assert [k for k, _ in loaded] == expected
+        assert all(first == (0, 8, 0) for _, first in loaded)
+    # load_compiled makes the form ready without calling it
+    weights = np.ones(3)
+    kernels.load_compiled(kernels.reward, 0.1, 0.2, 0.3, True, weights)
+    assert tuple(numba.typeof(a) for a in (0.1, 0.2, 0.3, True, weights)) in kernels.reward.overloads
+    loaded.clear()
+    fixed = CSPRVectorEnv(8, num_threads=2)
+    fixed.reset(seed=0)
+    fixed.step(np.zeros((8, 3), dtype=np.float32))
+    assert loaded == []

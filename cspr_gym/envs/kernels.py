@@ -774,6 +774,19 @@ def compiled_entry(kernel: Callable[..., Any], *args: Any) -> Callable[..., Any]
         return kernel
 
 
+def load_compiled(kernel: Callable[..., Any], *args: Any) -> None:
+    """Make ready the compiled form of ``kernel`` for arguments of the types of ``args``, without
+    calling it: loaded from numba's cache (compiled if it is not there), as its first call with
+    such arguments would. Nothing without numba."""
+    try:
+        import numba
+    except ImportError:
+        return
+    compile_form = getattr(kernel, "compile", None)
+    if compile_form is not None:
+        compile_form(tuple(numba.typeof(a) for a in args))
+
+
 # One parallel form per kernel, not one generic form taking the kernel as an argument: numba
 # does not cache a function that takes another compiled function (it would compile anew in
 # every process).

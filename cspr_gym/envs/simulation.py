@@ -21,7 +21,16 @@ from cspr_gym import physics
 from cspr_gym.config import SimulationConfig
 from cspr_gym.disturbances import ForceProfiles, randomize_params
 from cspr_gym.envs import kernels
-from cspr_gym.envs.kernels import IN_RANGES, advance, command, compiled_entry, evaluate, observe, step_robots
+from cspr_gym.envs.kernels import (
+    IN_RANGES,
+    advance,
+    command,
+    compiled_entry,
+    evaluate,
+    load_compiled,
+    observe,
+    step_robots,
+)
 from cspr_gym.envs.layout import (
     END_FLAGS,
     N_FLAG_ROWS,
@@ -139,6 +148,8 @@ class Simulation:
         self._one_robot_ends = (np.empty(1), np.empty((len(END_FLAGS), 1), dtype=np.bool_))  # and its rewards, ends
         self._observe_entry: Callable[..., None] | None = None  # observe's compiled form (observe, _observe_stale)
         self._reset_entry: Callable[..., None] | None = None  # kernels.reset_robots' compiled form
+        # the kernels whose one-thread form the thread choice's probes will run is loaded (_for_robots)
+        self._one_thread_forms: set[Callable[..., Any]] = set()
         # what reset_robots passes for no step results (results, flags, rewards, ends) and no observation
         self._no_rows = (
             np.zeros((0, N_STEP_FLOATS)),
@@ -187,7 +198,7 @@ class Simulation:
     _VIEWS = (
         "state", "torque", "_previous", "force", "tensions", "param_table", "_pose", "step_index", "n_steps",
         "_table_start", "_path_start", "_path_vertices", "_path_hint", "_param_row", "_nominal_row", "_bounds",
-        "_weights", "_fused_args", "_entries", "_spares", "_observe_entry", "_reset_entry",
+        "_weights", "_fused_args", "_entries", "_spares", "_observe_entry", "_reset_entry", "_one_thread_forms",
     )  # fmt: skip
 
     def __getstate__(self) -> dict[str, Any]:
@@ -201,6 +212,7 @@ class Simulation:
         self._spares = []
         self._observe_entry = None
         self._reset_entry = None
+        self._one_thread_forms = set()
 
     # --- episodes -------------------------------------------------------------------------
     def _reference_table(self, reference: Reference) -> FloatArray:
@@ -567,13 +579,20 @@ class Simulation:
         if ParallelState.forbidden and self.threads.parallel:  # a forked child: one thread from now on
             self.threads = ThreadChoice(parallel=False, adaptive=False)
         t0 = time.perf_counter() if self.threads.adaptive else 0.0
-        if self.threads.parallel:
+        parallel = self.threads.parallel
+        if parallel:
             ParallelState.started = True
             result = IN_RANGES[kernel](self._range_bounds, *args)
         else:
             result = kernel(0, self.num_envs, 0, *args)
         if self.threads.adaptive:
             self.threads.add(time.perf_counter() - t0)
+            if parallel and kernel not in self._one_thread_forms:
+                # the one-thread form that the choice's probes run, loaded now, after the first
+                # parallel call (which loaded its own), not at the first probe: loading it takes
+                # ~50 ms, a step 50 times too slow in the middle of a run
+                self._one_thread_forms.add(kernel)
+                load_compiled(kernel, 0, self.num_envs, 0, *args)
         return result
 
     # --- one agent step ------------------------------------------------------------------
