@@ -191,37 +191,52 @@ def test_a_probe_counts_its_steps_after_the_waking_ones() -> None:
     assert probes == 2 and choice.averages()["one_thread"] == pytest.approx(1.03e-3)
 
 
-def test_the_probes_one_thread_kernels_are_loaded_after_the_first_parallel_step(monkeypatch: Any) -> None:
-    # an adaptive simulation loads each kernel's one-thread form right after its first parallel
-    # call (from numba's cache: ~50 ms), instead of at the first probe in the middle of a run;
-    # once per kernel, and never when the thread count is fixed
+_PROBE_FORMS = """
+import numpy as np
+from cspr_gym.config import SensorConfig
+from cspr_gym.envs import CSPRVectorEnv, kernels
+from cspr_gym.envs.threads import ThreadChoice
+
+out = {}
+encoders = {"sensors": SensorConfig(encoder_counts=4096, delay=1)}
+for name, kwargs in (("plain", {}), ("delay", {"torque_delay": 1}), ("sensors", encoders)):
+    env = CSPRVectorEnv(8, num_threads=2, **kwargs)
+    env._sim.threads = ThreadChoice(parallel=True, adaptive=True)  # adaptive whatever the cores
+    env.reset(seed=0)  # its observation in parallel: no load (a step's arrays may differ in layout)
+    actions = np.full((8, 3), 0.01, dtype=np.float32)
+    for _ in range(3):
+        env.step(actions)
+    kinds = (kernels.step_robots, kernels.advance, kernels.evaluate, kernels.observe)
+    def forms():  # what numba has made ready: forms, and those loaded from its cache or compiled
+        return [(len(k.overloads), sum(k.stats.cache_hits.values()), sum(k.stats.cache_misses.values())) for k in kinds]
+    ready = forms()
+    env._sim.threads = ThreadChoice(parallel=False, adaptive=False)  # a probe's step: the kernels in one thread
+    env.step(actions)
+    out[name] = [tuple(b - a for a, b in zip(x, y)) for x, y in zip(ready, forms())]
+print(out)
+"""
+
+
+def test_the_probes_one_thread_kernels_are_loaded_after_the_first_parallel_step() -> None:
+    # an adaptive simulation loads each kernel's one-thread form right after the first parallel
+    # call of a step (from numba's cache; 5-60 ms), instead of at the first probe in the middle
+    # of a run: a probe's one-thread step then loads nothing (in a new process, where no other
+    # test has loaded these forms), with the one-call step, the per-period kernels (a torque
+    # delay) and the encoders' readings (whose arrays a step gives another layout)
+    import ast
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _PROBE_FORMS], capture_output=True, text=True, timeout=600, check=True)
+    new_forms = ast.literal_eval(done.stdout.strip().splitlines()[-1])
+    nothing = [(0, 0, 0)] * 4  # for each kernel: no new form, none loaded, none compiled
+    assert new_forms == {"plain": nothing, "delay": nothing, "sensors": nothing}
+
+
+def test_load_compiled_makes_a_form_ready_without_calling_it() -> None:
     numba = pytest.importorskip("numba")
+    from cspr_gym.envs import kernels
 
-    from cspr_gym.envs import kernels, simulation
-
-    loaded: list[tuple[Any, tuple[Any, ...]]] = []
-
-    def spy(kernel: Any, *args: Any) -> None:
-        loaded.append((kernel, args[:3]))
-        kernels.load_compiled(kernel, *args)
-
-    monkeypatch.setattr(simulation, "load_compiled", spy)
-    per_period = [kernels.advance, kernels.evaluate, kernels.observe]  # with a torque delay
-    for kwargs, expected in (({}, [kernels.step_robots]), ({"torque_delay": 1}, per_period)):
-        loaded.clear()
-        env = CSPRVectorEnv(8, num_threads=2, **kwargs)
-        env.reset(seed=0)
-        env._sim.threads = ThreadChoice(parallel=True, adaptive=True)  # adaptive whatever the cores
-        for _ in range(3):
-            env.step(np.zeros((8, 3), dtype=np.float32))
-        assert [k for k, _ in loaded] == expected
-        assert all(first == (0, 8, 0) for _, first in loaded)
-    # load_compiled makes the form ready without calling it
-    weights = np.ones(3)
+    weights = np.ones(3, dtype=np.float32)  # a signature no other test calls reward with
     kernels.load_compiled(kernels.reward, 0.1, 0.2, 0.3, True, weights)
     assert tuple(numba.typeof(a) for a in (0.1, 0.2, 0.3, True, weights)) in kernels.reward.overloads
-    loaded.clear()
-    fixed = CSPRVectorEnv(8, num_threads=2)
-    fixed.reset(seed=0)
-    fixed.step(np.zeros((8, 3), dtype=np.float32))
-    assert loaded == []

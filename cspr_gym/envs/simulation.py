@@ -9,6 +9,7 @@ vector env with N robots.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -465,6 +466,10 @@ class Simulation:
         ``observation_clipped`` (N,) then says which robots' observation had a value outside the
         Box (clipped to it) or NaN (read as 0), e.g. the encoders' pose while a cable is slack.
         """
+        return self._observe(in_step=False)
+
+    def _observe(self, in_step: bool) -> NDArray[np.float32]:
+        """:meth:`observe`; ``in_step``: called by a step (see :meth:`_for_robots`)."""
         if self._pending is not None:  # computed by the step that just ran (its flags say which were clipped)
             obs, self._clipped_flags = self._pending
             self._clipped = None
@@ -477,7 +482,7 @@ class Simulation:
         args = self._observe_args(obs, self._clipped)
         threads = self.threads
         if threads.parallel or threads.adaptive or self.sensors is not None:
-            self._for_robots(observe, *args)
+            self._for_robots(observe, *args, in_step=in_step)
         elif self._observe_entry is not None:  # one thread, untimed: observe's compiled form, no dispatch
             self._observe_entry(0, self.num_envs, 0, *args)
         else:
@@ -571,11 +576,13 @@ class Simulation:
             self._clipped = self._clipped_flags.reshape(self.num_envs, N_STEP_FLAGS)[:, _CLIPPED]
         return self._clipped
 
-    def _for_robots(self, kernel: Callable[..., Any], *args: Any) -> Any:
+    def _for_robots(self, kernel: Callable[..., Any], *args: Any, in_step: bool = False) -> Any:
         """``kernel(lo, hi, thread, *args)`` on every robot range: one call for all robots when
         the step runs in one thread (``self.threads``; always in a child forked after OpenMP
         started, see :class:`~cspr_gym.envs.threads.ParallelState`), else the ranges in parallel
-        (the kernel's form in ``IN_RANGES``); timed for the thread choice when it measures."""
+        (the kernel's form in ``IN_RANGES``); timed for the thread choice when it measures.
+        ``in_step``: a call of an agent step (with the argument types of the steps to come),
+        after which the thread choice's probes would call the kernel in one thread."""
         if ParallelState.forbidden and self.threads.parallel:  # a forked child: one thread from now on
             self.threads = ThreadChoice(parallel=False, adaptive=False)
         t0 = time.perf_counter() if self.threads.adaptive else 0.0
@@ -587,12 +594,13 @@ class Simulation:
             result = kernel(0, self.num_envs, 0, *args)
         if self.threads.adaptive:
             self.threads.add(time.perf_counter() - t0)
-            if parallel and kernel not in self._one_thread_forms:
-                # the one-thread form that the choice's probes run, loaded now, after the first
-                # parallel call (which loaded its own), not at the first probe: loading it takes
-                # ~50 ms, a step 50 times too slow in the middle of a run
+            if parallel and in_step and kernel not in self._one_thread_forms:
+                # the one-thread form that the choice's probes run, loaded now, after the step's
+                # first parallel call (which loaded its own), not at the first probe: loading it
+                # takes 5-60 ms, a step up to 50 times too slow in the middle of a run
                 self._one_thread_forms.add(kernel)
-                load_compiled(kernel, 0, self.num_envs, 0, *args)
+                with contextlib.suppress(Exception):  # only ahead of time: the probe's call loads it, or says why not
+                    load_compiled(kernel, 0, self.num_envs, 0, *args)
         return result
 
     # --- one agent step ------------------------------------------------------------------
@@ -646,13 +654,15 @@ class Simulation:
                 acting = self._torque_line.push(commanded)
             if self.disturbance is not None:
                 self.force[:] = self.disturbance.at(self.step_index * cfg.frame_skip + j)
-            self._for_robots(advance, *self._advance_args(acting, 1 if hooks else cfg.frame_skip, out, flags))
+            self._for_robots(
+                advance, *self._advance_args(acting, 1 if hooks else cfg.frame_skip, out, flags), in_step=True
+            )
             if self.sensors is not None:
                 self.sensors.measure(self.state[:, physics.S_ANGLE], self.state[:, physics.S_SPEED])
-        self._for_robots(evaluate, *self._evaluate_args(commanded, previous, acting, out, flags))
+        self._for_robots(evaluate, *self._evaluate_args(commanded, previous, acting, out, flags), in_step=True)
         # the observation after the step, as the one-call step leaves it (its flags in ``flags``)
         self._pending = None
-        obs = self.observe()
+        obs = self._observe(in_step=True)
         flags[:, _CLIPPED] = self.observation_clipped
         self._stale = []
         self._pending = (obs, flags)
@@ -680,7 +690,9 @@ class Simulation:
         flat = actions if actions.ndim == 1 else actions.reshape(-1)
         threads = self.threads
         if threads.parallel or threads.adaptive or ParallelState.forbidden:
-            done = self._for_robots(step_robots, flat, *self._fused_args, results, marks, obs, rewards, ends)
+            done = self._for_robots(
+                step_robots, flat, *self._fused_args, results, marks, obs, rewards, ends, in_step=True
+            )
         else:  # one thread, nothing to measure: the call itself
             kernel: Callable[..., bool] = step_robots
             done = kernel(0, n, 0, flat, *self._fused_args, results, marks, obs, rewards, ends)
