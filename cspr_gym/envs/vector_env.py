@@ -232,19 +232,18 @@ class CSPRVectorEnv(ConfigView, VectorEnv[NDArray[np.float32], NDArray[np.float3
         chosen = None if options is None else options.get("reference")
         default = self.default_reference
         fixed = default if (options is None or "reference" not in options) and isinstance(default, Reference) else None
-        if fixed is not None and not self._sim.draws_at_reset:  # nothing to draw or build: no generator needed
-            self._sim.reset_robots(robots, [fixed] * len(each), [None] * len(each), result)
+        if fixed is not None:  # nothing to build; a generator only where the reset draws from it
+            drawn = [self._rng(i) for i in each] if self._sim.draws_at_reset else [None] * len(each)
+            self._sim.reset_robots(robots, [fixed] * len(each), drawn, result)
             return
         rngs = [self._rng(i) for i in each]
         if isinstance(chosen, (list, tuple)):  # robot i's at index i
             references = [
-                episode_reference(self.default_reference, {"reference": chosen[i]}, rng, self.params)
+                episode_reference(default, {"reference": chosen[i]}, rng, self.params)
                 for i, rng in zip(each, rngs, strict=True)
             ]
-        elif fixed is not None:
-            references = [fixed] * len(each)  # nothing to build (the reset itself draws)
         else:
-            references = [episode_reference(self.default_reference, options, rng, self.params) for rng in rngs]
+            references = [episode_reference(default, options, rng, self.params) for rng in rngs]
         self._sim.reset_robots(robots, references, rngs, result)
 
     def _add_reset_infos(self, infos: dict[str, Any], robots: NDArray[np.int64]) -> None:
