@@ -326,9 +326,7 @@ class Simulation:
     #: (False: robot after robot in Python, as with per-period hooks; the same numbers).
     compiled_resets = True
 
-    def _take_all_rows(
-        self, robots: list[int], references: Sequence[Reference], one: bool
-    ) -> list[tuple[Any, Any]]:
+    def _take_all_rows(self, robots: list[int], references: Sequence[Reference], one: bool) -> list[tuple[Any, Any]]:
         """The blocks of the robots' new references (:meth:`_take_rows`), every robot's starts
         updated if blocks moved, and the kernels' arguments with the shared rows as they are now.
         ``one``: every reference is the same object."""
