@@ -219,7 +219,7 @@ print(out)
 
 def test_the_probes_one_thread_kernels_are_loaded_after_the_first_parallel_step() -> None:
     # an adaptive simulation loads each kernel's one-thread form right after the first parallel
-    # call of a step (from numba's cache; 5-60 ms), instead of at the first probe in the middle
+    # call of a step (from numba's cache), instead of at the first probe in the middle
     # of a run: a probe's one-thread step then loads nothing (in a new process, where no other
     # test has loaded these forms), with the one-call step, the per-period kernels (a torque
     # delay) and the encoders' readings (whose arrays a step gives another layout)

@@ -594,8 +594,8 @@ class Simulation:
             self.threads.add(time.perf_counter() - t0)
             if parallel and in_step and kernel not in self._one_thread_forms:
                 # the one-thread form that the choice's probes run, loaded now, after the step's
-                # first parallel call (which loaded its own), not at the first probe: loading it
-                # takes 5-60 ms, a step up to 50 times too slow in the middle of a run
+                # first parallel call (which loaded its own), not at the first probe, whose step
+                # the load would make many times slower (docs/speed.md, round 14)
                 self._one_thread_forms.add(kernel)
                 with contextlib.suppress(Exception):  # only ahead of time: the probe's call loads it, or says why not
                     load_compiled(kernel, 0, self.num_envs, 0, *args)
