@@ -137,7 +137,8 @@ def polyline_distance(
     px: float, py: float, pz: float, data: FloatArray, start: int, n_vertices: int, hint: int
 ) -> tuple[float, int]:
     """Exact distance (m) from point p to the polyline packed at ``data[start:]`` (see
-    :class:`Polyline`), and the chunk that holds its nearest segment.
+    :class:`Polyline`; ``data`` in its rows of 4 floats or flat, ``data.reshape(data.size)``,
+    ``start`` counted in rows either way), and the chunk that holds its nearest segment.
 
     Branch and bound over three levels of bounding capsules: a seed chunk gives a first distance,
     then every node whose bound is not below it is skipped (8 siblings tested at once). The seed
@@ -147,7 +148,9 @@ def polyline_distance(
     m; the square root of the smallest squared distance is exactly the smallest distance).
     """
     n_seg = n_vertices - 1
-    v = data.reshape(data.size)
+    # a caller with many points passes the flat view, made once: a reshape is a call into
+    # numba's C helper, which costs a noticeable share of one search (docs/speed.md, round 15)
+    v = data if data.ndim == 1 else data.reshape(data.size)
     base = 4 * start
     if n_seg == 0:
         dx, dy, dz = px - v[base], py - v[base + _SPAN], pz - v[base + 2 * _SPAN]
@@ -202,8 +205,9 @@ def polyline_distance(
 @njit_noalloc
 def _polyline_distances(points: FloatArray, data: FloatArray, n_vertices: int, out: FloatArray) -> None:
     """Distance of each point (rows of ``points``) to the polyline packed in ``data``."""
+    flat = data.reshape(data.size)
     for k in range(points.shape[0]):
-        out[k] = polyline_distance(points[k, 0], points[k, 1], points[k, 2], data, 0, n_vertices, -1)[0]
+        out[k] = polyline_distance(points[k, 0], points[k, 1], points[k, 2], flat, 0, n_vertices, -1)[0]
 
 
 @njit_noalloc

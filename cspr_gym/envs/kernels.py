@@ -263,6 +263,7 @@ def evaluate(
     weights (tracking, tension, torque change). Tables and paths are packed by
     :class:`~cspr_gym.envs.rows.SharedRows`; the contour error is :func:`references.polyline_distance`.
     """
+    flat_paths = paths.reshape(paths.size)  # once here, not in each robot's search (a reshape is a C call)
     for n in range(lo, hi):
         k = min(step_index[n] + 1, n_steps[n])
         step_index[n] = k
@@ -281,7 +282,7 @@ def evaluate(
         contour = math.nan
         if finite:
             contour, path_hint[n] = polyline_distance(
-                state[n, 0], state[n, 1], state[n, 2], paths, path_start[n], path_vertices[n], path_hint[n]
+                state[n, 0], state[n, 1], state[n, 2], flat_paths, path_start[n], path_vertices[n], path_hint[n]
             )
         violation = out[n, _VIOLATION] + out[n, _VIOLATION + 1] + out[n, _VIOLATION + 2]
         change = 0.0
