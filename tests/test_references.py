@@ -464,14 +464,19 @@ def test_polyline_distance_is_the_brute_force_bit_for_bit(n_vertices: int) -> No
     expected = np.array([_scalar_distance(p, vertices) for p in points])
     np.testing.assert_array_equal(poly.distance(points), expected)
     # any seed chunk (the env's hint from the previous step, or none) gives the same bits
+    # (and so does the packed path passed flat, as the env's kernels pass it: the same chunk too)
     packed, n_chunks = poly.packed, -(-max(n_vertices - 1, 1) // 16)
     for k, p in enumerate(points):
         for hint in (-1, 0, n_chunks - 1, int(rng.integers(0, n_chunks)), n_chunks):
             d, nearest = R.polyline_distance(p[0], p[1], p[2], packed, 0, n_vertices, hint)
             assert d == expected[k] and 0 <= nearest < n_chunks
-    # a polyline packed after others (as the env's shared rows hold them) reads the same
+            assert R.polyline_distance(p[0], p[1], p[2], packed.reshape(-1), 0, n_vertices, hint) == (d, nearest)
+    # a polyline packed after others (as the env's shared rows hold them) reads the same, in
+    # rows or flat (``start`` counted in rows either way)
     rows = np.concatenate([np.full((7, 4), 9.0), packed])
-    assert R.polyline_distance(*points[0], rows, 7, n_vertices, -1)[0] == expected[0]
+    for k in range(len(points)):
+        assert R.polyline_distance(*points[k], rows, 7, n_vertices, -1)[0] == expected[k]
+        assert R.polyline_distance(*points[k], rows.reshape(-1), 7, n_vertices, -1)[0] == expected[k]
 
 
 def _segment_distances2(point: np.ndarray, vertices: np.ndarray) -> np.ndarray:
