@@ -70,6 +70,44 @@ try:
 
         return _types.float64(_types.uint64), codegen
 
+    @_intrinsic
+    def _rows_of(typingctx: Any, array: Any, start: Any, rows: Any, width: Any) -> Any:
+        if not (isinstance(array, _types.Array) and array.layout == "C"):
+            return None
+        result = array.copy(ndim=2, layout="C")
+
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            from numba.core import cgutils
+            from numba.core.imputils import impl_ret_borrowed
+            from numba.np.arrayobj import make_array, populate_array
+
+            source = make_array(signature.args[0])(context, builder, args[0])
+            view = make_array(signature.return_type)(context, builder)
+            _, first, n_rows, n_cols = args
+            itemsize = source.itemsize
+            populate_array(
+                view,
+                data=builder.gep(source.data, [first], inbounds=True),
+                shape=cgutils.pack_array(builder, [n_rows, n_cols]),
+                strides=cgutils.pack_array(builder, [builder.mul(n_cols, itemsize), itemsize]),
+                itemsize=itemsize,
+                meminfo=source.meminfo,
+                parent=source.parent,
+            )
+            # a new reference to the array's memory where numba counts them (no-op in the kernels)
+            return impl_ret_borrowed(context, builder, signature.return_type, view._getvalue())
+
+        return result(array, _types.intp, _types.intp, _types.intp), codegen
+
+    @_njit(**_NOALLOC, inline="always")
+    def rows_view(array: Any, start: int, rows: int, width: int) -> Any:
+        """The (rows, width) view of a C-contiguous array's elements from ``start`` on (flat
+        order): ``array.reshape(-1)[start:start + rows * width].reshape(rows, width)`` without
+        numba's reshape, a call into its C helper. ValueError if they are not all inside."""
+        if start < 0 or rows < 0 or width < 0 or start + rows * width > array.size:
+            raise ValueError("rows_view: the rows are not inside the array")
+        return _rows_of(array, start, rows, width)  # type: ignore[call-arg]
+
     @_njit(**_NOALLOC)
     def float_bits(x: float) -> int:
         """The 64 bits of float ``x`` read as an unsigned integer (nothing converted).
@@ -88,6 +126,12 @@ try:
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
     prange = range  # type: ignore[misc]
+
+    def rows_view(array: Any, start: int, rows: int, width: int) -> Any:
+        """The (rows, width) view of a C-contiguous array's elements from ``start`` on (see the numba form)."""
+        if start < 0 or rows < 0 or width < 0 or start + rows * width > array.size:
+            raise ValueError("rows_view: the rows are not inside the array")
+        return array.reshape(-1)[start : start + rows * width].reshape(rows, width)
 
     def float_bits(x: float) -> int:
         """The 64 bits of float ``x`` read as an unsigned integer (see the numba form)."""
@@ -141,4 +185,5 @@ __all__ = [
     "njit_noalloc_using",
     "njit_parallel_noalloc",
     "prange",
+    "rows_view",
 ]

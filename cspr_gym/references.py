@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cspr_gym import physics
-from cspr_gym._numba import bits_float, float_bits, njit_noalloc
+from cspr_gym._numba import bits_float, float_bits, njit_noalloc, rows_view
 from cspr_gym.params import RobotParams, Workspace
 from cspr_gym.physics import inverse_dynamics_tensions
 
@@ -148,9 +148,7 @@ def polyline_distance(
     m; the square root of the smallest squared distance is exactly the smallest distance).
     """
     n_seg = n_vertices - 1
-    # a caller with many points passes the flat view, made once: a reshape is a call into
-    # numba's C helper, which costs a noticeable share of one search (docs/speed.md, round 15)
-    v = data if data.ndim == 1 else data.reshape(data.size)
+    v = rows_view(data, 0, 1, data.size)[0]  # flat, without numba's reshape (a call into its C helper)
     base = 4 * start
     if n_seg == 0:
         dx, dy, dz = px - v[base], py - v[base + _SPAN], pz - v[base + 2 * _SPAN]
@@ -205,9 +203,8 @@ def polyline_distance(
 @njit_noalloc
 def _polyline_distances(points: FloatArray, data: FloatArray, n_vertices: int, out: FloatArray) -> None:
     """Distance of each point (rows of ``points``) to the polyline packed in ``data``."""
-    flat = data.reshape(data.size)
     for k in range(points.shape[0]):
-        out[k] = polyline_distance(points[k, 0], points[k, 1], points[k, 2], flat, 0, n_vertices, -1)[0]
+        out[k] = polyline_distance(points[k, 0], points[k, 1], points[k, 2], data, 0, n_vertices, -1)[0]
 
 
 @njit_noalloc

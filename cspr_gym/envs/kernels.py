@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cspr_gym import physics, references
-from cspr_gym._numba import njit_noalloc, njit_noalloc_using, prange
+from cspr_gym._numba import njit_noalloc, njit_noalloc_using, prange, rows_view
 from cspr_gym.envs import layout
 from cspr_gym.envs.layout import STEP_FLAGS, STEP_FLOATS
 from cspr_gym.references import polyline_distance
@@ -192,7 +192,7 @@ def advance(
     than ``_FEW_LANES`` robots (a single env's) one by one."""
     w = work[thread]
     z = stages[thread]
-    s = z.reshape(z.size)[: physics.N_STAGES * physics.N_STATE].reshape((physics.N_STAGES, physics.N_STATE))
+    s = rows_view(z, 0, physics.N_STAGES, physics.N_STATE)
     for first in range(lo, hi, physics.BLOCK):
         nb = min(physics.BLOCK, hi - first)
         if nb < _FEW_LANES:  # too few robots to fill a SIMD register: one at a time, the same numbers
@@ -263,7 +263,6 @@ def evaluate(
     weights (tracking, tension, torque change). Tables and paths are packed by
     :class:`~cspr_gym.envs.rows.SharedRows`; the contour error is :func:`references.polyline_distance`.
     """
-    flat_paths = paths.reshape(paths.size)  # once here, not in each robot's search (a reshape is a C call)
     for n in range(lo, hi):
         k = min(step_index[n] + 1, n_steps[n])
         step_index[n] = k
@@ -282,7 +281,7 @@ def evaluate(
         contour = math.nan
         if finite:
             contour, path_hint[n] = polyline_distance(
-                state[n, 0], state[n, 1], state[n, 2], flat_paths, path_start[n], path_vertices[n], path_hint[n]
+                state[n, 0], state[n, 1], state[n, 2], paths, path_start[n], path_vertices[n], path_hint[n]
             )
         violation = out[n, _VIOLATION] + out[n, _VIOLATION + 1] + out[n, _VIOLATION + 2]
         change = 0.0
@@ -476,14 +475,14 @@ def _float_rows(floats: FloatArray, m: int, k: int) -> FloatArray:
     """:func:`float_block` inside a compiled kernel (compiled into it: a kernel without reference
     counting can make a view but not receive one from a call)."""
     start = float_block_start(m, k)
-    return floats[start : start + m * _FLOAT_WIDTHS[k]].reshape((m, _FLOAT_WIDTHS[k]))
+    return rows_view(floats, start, m, _FLOAT_WIDTHS[k])
 
 
 @njit_noalloc_using(physics, inline=True)
 def _param_rows(floats: FloatArray, m: int) -> FloatArray:
     """:func:`param_table` inside a compiled kernel (as :func:`_float_rows`)."""
     start = float_block_start(m, N_FLOAT_BLOCKS)
-    return floats[start:].reshape(((floats.shape[0] - start) // physics.N_PARAMS, physics.N_PARAMS))
+    return rows_view(floats, start, (floats.shape[0] - start) // physics.N_PARAMS, physics.N_PARAMS)
 
 
 @njit_noalloc_using(inline=True)
@@ -536,9 +535,9 @@ def step_robots(
                 return False
     # the blocks of the packed buffers (views, made in this kernel: _float_rows, _int_rows)
     m = actions.shape[0] // 3
-    out = results.reshape((m, layout.N_STEP_FLOATS))
-    flags = marks.reshape((m, layout.N_STEP_FLAGS))
-    observations = obs.reshape((m, obs.size // m))
+    out = rows_view(results, 0, m, layout.N_STEP_FLOATS)
+    flags = rows_view(marks, 0, m, layout.N_STEP_FLAGS)
+    observations = rows_view(obs, 0, m, obs.size // m)
     state = _float_rows(floats, m, B_STATE)
     torque = _float_rows(floats, m, B_TORQUE)
     previous = _float_rows(floats, m, B_PREVIOUS)
@@ -608,7 +607,7 @@ def step_robots(
         path_start,
         path_vertices,
         path_hint,
-        floats[C_BOUNDS : C_BOUNDS + 6].reshape((2, 3)),
+        rows_view(floats, C_BOUNDS, 2, 3),
         floats[C_WEIGHTS : C_WEIGHTS + 3],
         floats[C_AGENT_PERIOD],
         out,

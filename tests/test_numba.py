@@ -1,0 +1,42 @@
+"""The compiled helpers of cspr_gym._numba that the kernels build on."""
+
+from typing import Any
+
+import numba
+import numpy as np
+import pytest
+
+from cspr_gym._numba import rows_view
+
+
+@numba.njit(cache=False)
+def _rows_copy(array: Any, start: int, rows: int, width: int, mark: Any) -> Any:
+    """A copy of ``rows_view(array, start, rows, width)``, and ``mark`` written into the view's
+    last entry (it must land in ``array``: a view, not a copy)."""
+    view = rows_view(array, start, rows, width)
+    copy = view.copy()
+    if rows > 0 and width > 0:
+        view[rows - 1, width - 1] = mark
+    return copy
+
+
+# the kernels' cases: a flat buffer's blocks (float64), results and flags in rows of 3 (3-D,
+# float64 and bool), the observation (float32), the packed path flat (one row of all)
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, np.bool_, np.int64])
+@pytest.mark.parametrize("shape", [(30,), (6, 5), (2, 5, 3)])
+@pytest.mark.parametrize(("start", "rows", "width"), [(0, 3, 4), (7, 4, 5), (0, 1, 30), (29, 1, 1), (4, 0, 3)])
+def test_rows_view_is_the_reshaped_slice(dtype: Any, shape: tuple[int, ...], start: int, rows: int, width: int) -> None:
+    array = np.arange(1, 31).astype(dtype).reshape(shape)
+    expected = array.reshape(-1)[start : start + rows * width].reshape(rows, width).copy()
+    got = _rows_copy(array, start, rows, width, dtype(0))
+    assert got.dtype == expected.dtype and got.shape == (rows, width)
+    np.testing.assert_array_equal(got, expected)
+    if rows > 0:  # the view's last entry is the array's, now 0
+        assert array.reshape(-1)[start + rows * width - 1] == 0
+        assert np.count_nonzero(array == 0) == 1
+
+
+@pytest.mark.parametrize(("start", "rows", "width"), [(-1, 2, 2), (0, 31, 1), (27, 2, 2), (0, -1, 3), (0, 3, -1)])
+def test_rows_view_outside_the_array_is_an_error(start: int, rows: int, width: int) -> None:
+    with pytest.raises(ValueError, match="not inside the array"):
+        _rows_copy(np.arange(30.0), start, rows, width, 0.0)
