@@ -159,12 +159,14 @@ def njit_noalloc_using(*modules: ModuleType, parallel: bool = False, inline: boo
     reads their constants.
 
     numba's cache only checks the kernel's own file: after an edit of a called module the cached
-    kernel would go on running the old code. The modules' file stamps (time, size) go into the
-    kernel's cache name instead, so such an edit compiles it anew. ``inline``: compiled into
+    kernel would go on running the old code. The modules' file stamps (time, size), and this
+    file's (its helpers: :func:`rows_view`, :func:`float_bits`, ...), go into the kernel's cache
+    name instead, so such an edit compiles it anew. ``inline``: compiled into
     every compiled caller (numba's ``inline="always"``) instead of called, which saves passing
     its arguments when the call does little work.
     """
-    stamps = [(os.stat(m.__file__ or "").st_mtime_ns, os.stat(m.__file__ or "").st_size) for m in modules]
+    files = [__file__, *(m.__file__ or "" for m in modules)]
+    stamps = [(os.stat(f).st_mtime_ns, os.stat(f).st_size) for f in files]
     tag = hashlib.sha1(repr(stamps).encode()).hexdigest()[:10]
 
     def wrap(fn: F) -> F:

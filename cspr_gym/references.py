@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cspr_gym import physics
-from cspr_gym._numba import bits_float, float_bits, njit_noalloc, rows_view
+from cspr_gym._numba import bits_float, float_bits, njit_noalloc, njit_noalloc_using, rows_view
 from cspr_gym.params import RobotParams, Workspace
 from cspr_gym.physics import inverse_dynamics_tensions
 
@@ -109,7 +109,7 @@ def _near_capsules(px: float, py: float, pz: float, v: FloatArray, group: int, c
     return mask
 
 
-@njit_noalloc
+@njit_noalloc_using()  # calls float_bits (this module's cache does not see an edit of _numba's)
 def _chunk_bits(px: float, py: float, pz: float, v: FloatArray, start: int, n_seg: int, c: int) -> int:
     """The smallest squared distance (m²) from p to the segments of chunk c, as its bits
     (:func:`~cspr_gym._numba.float_bits`: the integer minimum runs in SIMD lanes)."""
@@ -132,7 +132,7 @@ def _lowest_bound(px: float, py: float, pz: float, v: FloatArray, groups: int, c
     return best
 
 
-@njit_noalloc
+@njit_noalloc_using()  # calls rows_view and bits_float (as _chunk_bits)
 def polyline_distance(
     px: float, py: float, pz: float, data: FloatArray, start: int, n_vertices: int, hint: int
 ) -> tuple[float, int]:

@@ -40,3 +40,26 @@ def test_rows_view_is_the_reshaped_slice(dtype: Any, shape: tuple[int, ...], sta
 def test_rows_view_outside_the_array_is_an_error(start: int, rows: int, width: int) -> None:
     with pytest.raises(ValueError, match="not inside the array"):
         _rows_copy(np.arange(30.0), start, rows, width, 0.0)
+
+
+def test_a_kernel_using_other_modules_is_cached_under_their_stamps_and_this_files() -> None:
+    """numba's cache checks only a kernel's own file; ``njit_noalloc_using`` puts the stamps of the
+    modules it names, and of ``_numba`` itself (whose helpers, e.g. ``rows_view``, are compiled
+    into the kernels), into the cache name, so that an edit of any of them compiles it anew."""
+    import hashlib
+    import os
+
+    from cspr_gym import _numba, physics
+
+    def kernel() -> int:
+        return 0
+
+    def tag(*files: str) -> str:
+        stamps = [(os.stat(f).st_mtime_ns, os.stat(f).st_size) for f in files]
+        return hashlib.sha1(repr(stamps).encode()).hexdigest()[:10]
+
+    for modules in ((), (physics,)):
+        compiled = _numba.njit_noalloc_using(*modules)(kernel)
+        expected = tag(_numba.__file__, *(m.__file__ for m in modules))
+        assert compiled.py_func.__qualname__.endswith(f"_{expected}")  # type: ignore[attr-defined]
+        kernel.__qualname__ = "kernel"  # each decoration renames the function it is given
