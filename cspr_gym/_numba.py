@@ -103,8 +103,11 @@ try:
     def rows_view(array: Any, start: int, rows: int, width: int) -> Any:
         """The (rows, width) view of a C-contiguous array's elements from ``start`` on (flat
         order): ``array.reshape(-1)[start:start + rows * width].reshape(rows, width)`` without
-        numba's reshape, a call into its C helper. ValueError if they are not all inside."""
-        if start < 0 or rows < 0 or width < 0 or start + rows * width > array.size:
+        numba's reshape, a call into its C helper. ValueError if they are not all inside (the
+        product in floats, exact for any array's size, so that no integer overflow passes).
+        Not for a ``prange`` loop's body itself: its ``raise`` would keep numba from running
+        that loop in parallel (inside a kernel that the loop calls, as the step's are, it is fine)."""
+        if start < 0 or rows < 0 or width < 0 or start > array.size or float(rows) * float(width) > array.size - start:
             raise ValueError("rows_view: the rows are not inside the array")
         return _rows_of(array, start, rows, width)  # type: ignore[call-arg]
 
@@ -129,6 +132,8 @@ except ImportError:  # pragma: no cover - exercised only without numba
 
     def rows_view(array: Any, start: int, rows: int, width: int) -> Any:
         """The (rows, width) view of a C-contiguous array's elements from ``start`` on (see the numba form)."""
+        if not array.flags.c_contiguous:
+            raise ValueError("rows_view: the array must be C-contiguous")
         if start < 0 or rows < 0 or width < 0 or start + rows * width > array.size:
             raise ValueError("rows_view: the rows are not inside the array")
         return array.reshape(-1)[start : start + rows * width].reshape(rows, width)

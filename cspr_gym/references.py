@@ -200,7 +200,7 @@ def polyline_distance(
     return best, nearest
 
 
-@njit_noalloc
+@njit_noalloc_using()  # calls polyline_distance (as _chunk_bits)
 def _polyline_distances(points: FloatArray, data: FloatArray, n_vertices: int, out: FloatArray) -> None:
     """Distance of each point (rows of ``points``) to the polyline packed in ``data``."""
     for k in range(points.shape[0]):

@@ -36,7 +36,11 @@ def test_rows_view_is_the_reshaped_slice(dtype: Any, shape: tuple[int, ...], sta
         assert np.count_nonzero(array == 0) == 1
 
 
-@pytest.mark.parametrize(("start", "rows", "width"), [(-1, 2, 2), (0, 31, 1), (27, 2, 2), (0, -1, 3), (0, 3, -1)])
+# the last two: products that overflow 64-bit integers (they wrapped round to pass)
+@pytest.mark.parametrize(
+    ("start", "rows", "width"),
+    [(-1, 2, 2), (0, 31, 1), (27, 2, 2), (0, -1, 3), (0, 3, -1), (31, 0, 1), (0, 2**62, 4), (2**62, 2**62, 2)],
+)
 def test_rows_view_outside_the_array_is_an_error(start: int, rows: int, width: int) -> None:
     with pytest.raises(ValueError, match="not inside the array"):
         _rows_copy(np.arange(30.0), start, rows, width, 0.0)
@@ -63,3 +67,25 @@ def test_a_kernel_using_other_modules_is_cached_under_their_stamps_and_this_file
         expected = tag(_numba.__file__, *(m.__file__ for m in modules))
         assert compiled.py_func.__qualname__.endswith(f"_{expected}")  # type: ignore[attr-defined]
         kernel.__qualname__ = "kernel"  # each decoration renames the function it is given
+
+
+def test_the_one_call_step_refuses_output_arrays_of_another_size() -> None:
+    """``step_robots`` makes its views of the outputs with ``rows_view``, which only checks that
+    they lie inside the arrays: the step checks their sizes itself (as numba's reshape did)."""
+    import gymnasium as gym
+
+    from cspr_gym.commands.bench import _step_outputs
+    from cspr_gym.envs import kernels
+
+    env = gym.make_vec("CSPR-v0", num_envs=3, vectorization_mode="vector_entry_point")
+    env.reset(seed=0)
+    sim = env.unwrapped._sim  # type: ignore[attr-defined]
+    results, marks, obs, rewards, ends = _step_outputs(sim)
+    flat = np.zeros(9)
+    assert kernels.step_robots(0, 3, 0, flat, *sim._fused_args, results, marks, obs, rewards, ends)
+    bigger = np.empty((4, *results.shape[1:]))
+    with pytest.raises(ValueError, match="output arrays"):
+        kernels.step_robots(0, 3, 0, flat, *sim._fused_args, bigger, marks, obs, rewards, ends)
+    with pytest.raises(ValueError, match="output arrays"):
+        kernels.step_robots(0, 3, 0, flat, *sim._fused_args, results, marks[:2].copy(), obs, rewards, ends)
+    env.close()

@@ -535,6 +535,10 @@ def step_robots(
                 return False
     # the blocks of the packed buffers (views, made in this kernel: _float_rows, _int_rows)
     m = actions.shape[0] // 3
+    if results.size != m * layout.N_STEP_FLOATS or marks.size != m * layout.N_STEP_FLAGS or obs.size % m != 0:
+        raise ValueError("step_robots: the output arrays are not those of the actions' robots")
+    if (floats.shape[0] - float_block_start(m, N_FLOAT_BLOCKS)) % physics.N_PARAMS != 0:
+        raise ValueError("step_robots: floats is not the packed buffer of the actions' robots")
     out = rows_view(results, 0, m, layout.N_STEP_FLOATS)
     flags = rows_view(marks, 0, m, layout.N_STEP_FLAGS)
     observations = rows_view(obs, 0, m, obs.size // m)
