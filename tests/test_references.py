@@ -464,7 +464,7 @@ def test_polyline_distance_is_the_brute_force_bit_for_bit(n_vertices: int) -> No
     expected = np.array([_scalar_distance(p, vertices) for p in points])
     np.testing.assert_array_equal(poly.distance(points), expected)
     # any seed chunk (the env's hint from the previous step, or none) gives the same bits
-    # (and so does the packed path passed flat, as the env's kernels pass it: the same chunk too)
+    # (and so does the packed path passed flat, ``packed.reshape(-1)``: the same chunk too)
     packed, n_chunks = poly.packed, -(-max(n_vertices - 1, 1) // 16)
     for k, p in enumerate(points):
         for hint in (-1, 0, n_chunks - 1, int(rng.integers(0, n_chunks)), n_chunks):

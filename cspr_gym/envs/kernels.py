@@ -480,8 +480,11 @@ def _float_rows(floats: FloatArray, m: int, k: int) -> FloatArray:
 
 @njit_noalloc_using(physics, inline=True)
 def _param_rows(floats: FloatArray, m: int) -> FloatArray:
-    """:func:`param_table` inside a compiled kernel (as :func:`_float_rows`)."""
+    """:func:`param_table` inside a compiled kernel (as :func:`_float_rows`); ValueError unless
+    the buffer ends in whole rows (what a reshape checked)."""
     start = float_block_start(m, N_FLOAT_BLOCKS)
+    if (floats.shape[0] - start) % physics.N_PARAMS != 0:
+        raise ValueError("floats is not the packed buffer of the kernel's robots")
     return rows_view(floats, start, (floats.shape[0] - start) // physics.N_PARAMS, physics.N_PARAMS)
 
 
@@ -537,8 +540,6 @@ def step_robots(
     m = actions.shape[0] // 3
     if results.size != m * layout.N_STEP_FLOATS or marks.size != m * layout.N_STEP_FLAGS or obs.size % m != 0:
         raise ValueError("step_robots: the output arrays are not those of the actions' robots")
-    if (floats.shape[0] - float_block_start(m, N_FLOAT_BLOCKS)) % physics.N_PARAMS != 0:
-        raise ValueError("step_robots: floats is not the packed buffer of the actions' robots")
     out = rows_view(results, 0, m, layout.N_STEP_FLOATS)
     flags = rows_view(marks, 0, m, layout.N_STEP_FLAGS)
     observations = rows_view(obs, 0, m, obs.size // m)
